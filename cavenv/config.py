@@ -1,0 +1,306 @@
+"""One validated, immutable configuration for the whole simulator.
+
+Every parameter of the plant, the intersection, the demand, the faults and the reward lives
+in :class:`CAVConfig` (with nested groups).  Defaults are the paper's example (Sec. VI):
+N = 10 CAVs, dt = 0.01 s, [T1, T2] = [0, 100] s, delta = 1.8 m, M = 30 mph = 13.4112 m/s.
+
+A config is built from keyword arguments, a mapping (``CAVConfig.from_dict``) or a YAML
+file (``CAVConfig.from_yaml``).  Nested groups may be given as mappings.  An unknown key, a
+value of the wrong type or a value out of range raises :class:`ValueError` naming the field
+(with its dotted path) and what is allowed.  Configs are frozen dataclasses: hashable,
+picklable and serialisable (``to_dict`` / ``config_hash``), so sweeps can key results on them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+MPH = 0.44704  # [m/s] per mile per hour
+
+FAULT_KINDS = ("bias", "ramp", "loss_of_effectiveness", "sensor_bias", "stop")
+DEMAND_MODES = ("batch", "poisson")
+
+
+def _f(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "",
+       doc: str = "", choices: tuple | None = None, lo_open: bool = False) -> Any:
+    """A dataclass field carrying its allowed range, unit and description."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "unit": unit, "doc": doc,
+                                            "choices": choices, "lo_open": lo_open})
+
+
+class _Validated:
+    """Mixin: validate every field against its metadata after construction."""
+
+    def __post_init__(self) -> None:
+        _validate(self, "")
+
+
+@dataclass(frozen=True)
+class VehicleConfig(_Validated):
+    """The per-vehicle closed loop (2) and the vehicle body (DESIGN.md note 1)."""
+
+    kp: float = _f(1.0, 0.0, 100.0, "1/s^2", "PD position gain k_p of the tracking loop", lo_open=True)
+    kd: float = _f(2.0, 0.0, 100.0, "1/s", "PD damping gain k_d of the tracking loop", lo_open=True)
+    kc: float = _f(0.5, 0.0, 10.0, "1/s", "V2V velocity-coupling gain of C_ij (follower <- same-lane predecessor)")
+    length: float = _f(5.0, 1.0, 20.0, "m", "vehicle length (SUMO passenger default)")
+    width: float = _f(1.8, 0.5, 4.0, "m", "vehicle width (SUMO passenger default)")
+    comfort_accel: float = _f(2.0, 0.1, 9.0, "m/s^2", "acceleration and deceleration of scheduled speed changes")
+    lateral_accel: float = _f(3.0, 0.1, 9.0, "m/s^2", "lateral acceleration that sets the speed through a turn")
+    emergency_decel: float = _f(9.0, 0.1, 15.0, "m/s^2", "deceleration of a vehicle hit by a 'stop' fault")
+
+
+@dataclass(frozen=True)
+class IntersectionConfig(_Validated):
+    """Geometry of the 4-way intersection (right-hand traffic)."""
+
+    lanes: int = _f(1, 1, 4, "", "lanes per direction on each road")
+    lane_width: float = _f(3.5, 2.0, 5.0, "m", "lane width")
+    corner_radius: float = _f(8.0, 0.0, 50.0, "m", "kerb radius: the crossing box is lanes*lane_width + this on each side")
+    approach_length: float = _f(200.0, 50.0, 2000.0, "m", "length of each approach up to the crossing box")
+    exit_length: float = _f(100.0, 10.0, 2000.0, "m", "length of each exit road; an agent leaves at its end")
+
+
+@dataclass(frozen=True)
+class DemandConfig(_Validated):
+    """Which vehicles appear, where and when (nominal set-points r* come from the scheduler)."""
+
+    mode: str = _f("batch", choices=DEMAND_MODES, doc="'batch': vehicles on the approaches at t = 0 (paper, Sec. VI); 'poisson': arrivals per approach")
+    n_min: int = _f(10, 1, 256, "", "batch mode: fewest vehicles in an episode (Sec. VII.A: N is random)")
+    n_max: int = _f(10, 1, 256, "", "batch mode: most vehicles in an episode; poisson mode: cap on arrivals")
+    rate: float = _f(0.05, 0.0, 2.0, "veh/s", "poisson mode: arrival rate per approach", lo_open=True)
+    turn_probs: tuple = _f((0.6, 0.2, 0.2), doc="probabilities of (straight, left, right)")
+    batch_gap: float = _f(25.0, 6.0, 500.0, "m", "batch mode: smallest gap between vehicles in one lane at t = 0")
+
+
+@dataclass(frozen=True)
+class FaultConfig(_Validated):
+    """One entry of the fault schedule: f_i of (2) for ``vehicle`` from ``onset`` on.
+
+    Kinds (f in [m/s^2], entering through E_i = [0, 0, 1, 0]^T):
+      bias                  f = magnitude
+      ramp                  f = magnitude * min((t - onset) / duration, 1)   (incipient)
+      loss_of_effectiveness f = -magnitude * a_cmd, magnitude in [0, 1] the lost share
+      sensor_bias           the vehicle measures and broadcasts p + magnitude [m]; its loop
+                            then acts as f = -k_p * magnitude
+      stop                  an accident: brakes at emergency_decel and stays stopped
+    """
+
+    vehicle: int = _f(0, 0, 255, "", "index of the faulty vehicle")
+    onset: float = _f(10.0, 0.0, 1e6, "s", "time the fault starts")
+    kind: str = _f("bias", choices=FAULT_KINDS, doc="fault kind")
+    magnitude: float = _f(-0.5, -50.0, 50.0, "m/s^2 (m for sensor_bias, share for loss)", "size of the fault")
+    duration: float = _f(5.0, 0.0, 1e6, "s", "ramp: time to reach full magnitude", lo_open=True)
+
+
+@dataclass(frozen=True)
+class RewardConfig(_Validated):
+    """Weights of the per-agent reward built from J of (12) plus safety penalties."""
+
+    speed_weight: float = _f(1.0, 0.0, 1e6, "1/s", "weight of the integral of ((M - p_dot)/M)^2")
+    setpoint_weight: float = _f(0.01, 0.0, 1e6, "1/(m^2 s)", "vartheta of (12): weight of the integral of |dr|^2")
+    delta_penalty: float = _f(10.0, 0.0, 1e6, "1/s", "penalty per second closer than delta to another vehicle")
+    collision_penalty: float = _f(100.0, 0.0, 1e6, "", "one-off penalty when the footprint hits another")
+    speeding_penalty: float = _f(1.0, 0.0, 1e6, "1/s", "penalty per second faster than M + speed_tolerance")
+
+
+@dataclass(frozen=True)
+class CAVConfig:
+    """The full configuration; defaults are the paper's example (Sec. VI)."""
+
+    dt: float = _f(0.01, 1e-4, 1.0, "s", "physics step (exact zero-order-hold discretisation)")
+    decision_dt: float = _f(0.1, 1e-4, 10.0, "s", "env step: actions are held this long (a multiple of dt)")
+    horizon: float = _f(100.0, 0.01, 1e5, "s", "episode length T2 - T1")
+    delta: float = _f(1.8, 0.0, 50.0, "m", "safe distance between vehicle centres, (6)", lo_open=True)
+    speed_limit: float = _f(30 * MPH, 1.0, 60.0, "m/s", "speed limit M, (8)")
+    speed_tolerance: float = _f(0.05, 0.0, 10.0, "m/s", "speeding is p_dot > M + this")
+    max_delta_r: float = _f(5.0, 0.0, 1000.0, "m", "bound of the action |dr| per component", lo_open=True)
+    n_neighbors: int = _f(4, 0, 64, "", "K nearest received vehicles in an observation")
+    v2v_range: float = _f(150.0, 0.0, 1e5, "m", "V2V communication range")
+    schedule_dt: float = _f(0.05, 0.005, 1.0, "s", "time grid on which the scheduler checks conflicts")
+    schedule_margin: float = _f(1.0, 0.0, 20.0, "m", "extra clearance around footprints in the scheduler")
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    intersection: IntersectionConfig = field(default_factory=IntersectionConfig)
+    demand: DemandConfig = field(default_factory=DemandConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    faults: tuple = field(default=(), metadata={"doc": "fault schedule: a tuple of FaultConfig"})
+
+    def __post_init__(self) -> None:
+        _validate(self, "")
+        ratio = self.decision_dt / self.dt
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise ValueError(f"decision_dt: {self.decision_dt} s is not a multiple of dt = {self.dt} s")
+        if self.horizon < self.decision_dt:
+            raise ValueError(f"horizon: {self.horizon} s is shorter than decision_dt = {self.decision_dt} s")
+        d = self.demand
+        if d.n_min > d.n_max:
+            raise ValueError(f"demand.n_min: {d.n_min} is larger than demand.n_max = {d.n_max}")
+        probs = d.turn_probs
+        if len(probs) != 3 or any(not isinstance(p, (int, float)) or p < 0 for p in probs) \
+                or not math.isclose(sum(probs), 1.0, abs_tol=1e-9):
+            raise ValueError(f"demand.turn_probs: {probs!r}; expected three non-negative numbers "
+                             "(straight, left, right) summing to 1")
+        for k, fc in enumerate(self.faults):
+            if fc.vehicle >= d.n_max:
+                raise ValueError(f"faults[{k}].vehicle: {fc.vehicle} but there are at most "
+                                 f"demand.n_max = {d.n_max} vehicles (0 .. {d.n_max - 1})")
+            if fc.kind == "loss_of_effectiveness" and not 0.0 <= fc.magnitude <= 1.0:
+                raise ValueError(f"faults[{k}].magnitude: {fc.magnitude} for loss_of_effectiveness; "
+                                 "expected the lost share in [0, 1]")
+        if self.delta >= self.vehicle.length + self.schedule_margin + 50.0:
+            raise ValueError(f"delta: {self.delta} m is not attainable with the vehicle geometry")
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_steps(self) -> int:
+        """Physics steps in an episode."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per env (decision) step."""
+        return int(round(self.decision_dt / self.dt))
+
+    @property
+    def max_vehicles(self) -> int:
+        """Size of the vehicle axis (PettingZoo's possible_agents)."""
+        return self.demand.n_max
+
+    # ------------------------------------------------------------------ I/O
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "CAVConfig":
+        """Build from a (nested) mapping; unknown keys raise ``ValueError``."""
+        return _build(cls, data, "")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "CAVConfig":
+        """Build from a YAML file (a mapping at the top)."""
+        import yaml
+
+        text = Path(path).read_text()
+        data = yaml.safe_load(text) or {}
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{path}: expected a mapping of config keys at the top, got {type(data).__name__}")
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict:
+        """A plain nested dict (tuples become lists) that ``from_dict`` reads back."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def replace(self, **changes: Any) -> "CAVConfig":
+        """A copy with top-level fields changed (nested groups may be mappings)."""
+        data = self.to_dict()
+        for key, value in changes.items():
+            if dataclasses.is_dataclass(value):
+                value = json.loads(json.dumps(dataclasses.asdict(value)))
+            elif key == "faults":
+                value = [json.loads(json.dumps(dataclasses.asdict(v))) if dataclasses.is_dataclass(v) else v
+                         for v in value]
+            data[key] = value
+        return CAVConfig.from_dict(data)
+
+    def config_hash(self) -> str:
+        """A stable 16-hex-digit key of the full configuration."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def make_config(config: "CAVConfig | Mapping[str, Any] | str | Path | None" = None,
+                **overrides: Any) -> CAVConfig:
+    """Accept a config, a mapping, a YAML path or nothing (defaults), then apply overrides."""
+    if config is None:
+        cfg = CAVConfig()
+    elif isinstance(config, CAVConfig):
+        cfg = config
+    elif isinstance(config, Mapping):
+        cfg = CAVConfig.from_dict(config)
+    elif isinstance(config, (str, Path)):
+        cfg = CAVConfig.from_yaml(config)
+    else:
+        raise ValueError(f"config: expected a CAVConfig, a mapping or a YAML path, got {type(config).__name__}")
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+# ---------------------------------------------------------------------- internals
+_NESTED = {"vehicle": VehicleConfig, "intersection": IntersectionConfig,
+           "demand": DemandConfig, "reward": RewardConfig}
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    where = path.rstrip(".") or "config"
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where}: expected a mapping of keys, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed keys are {sorted(names)}")
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if cls is CAVConfig and key in _NESTED and not dataclasses.is_dataclass(value):
+            value = _build(_NESTED[key], value, f"{path}{key}.")
+        elif cls is CAVConfig and key == "faults":
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"{path}faults: expected a list of fault entries, got {type(value).__name__}")
+            value = tuple(v if isinstance(v, FaultConfig) else _build(FaultConfig, v, f"{path}faults[{k}].")
+                          for k, v in enumerate(value))
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        if path and not str(exc).startswith(path):
+            raise ValueError(f"{path}{exc}") from None
+        raise
+
+
+def _validate(obj: Any, path: str) -> None:
+    """Check every field of a config dataclass against its type and metadata."""
+    for f in dataclasses.fields(obj):
+        name = f"{path}{f.name}"
+        value = getattr(obj, f.name)
+        meta = f.metadata
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if f.name in _NESTED and isinstance(obj, CAVConfig):
+            if not isinstance(value, _NESTED[f.name]):
+                raise ValueError(f"{name}: expected a {_NESTED[f.name].__name__} or a mapping, got {value!r}")
+            continue
+        if f.name == "faults" and isinstance(obj, CAVConfig):
+            if not isinstance(value, tuple) or not all(isinstance(v, FaultConfig) for v in value):
+                raise ValueError(f"{name}: expected a tuple of FaultConfig, got {value!r}")
+            continue
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{name}: expected true or false, got {value!r}")
+        elif isinstance(default, int):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name}: expected an integer, got {value!r}")
+        elif isinstance(default, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name}: expected a number [{meta.get('unit', '')}], got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{name}: expected a finite number, got {value!r}")
+            object.__setattr__(obj, f.name, float(value))
+            value = float(value)
+        elif isinstance(default, str):
+            if not isinstance(value, str):
+                raise ValueError(f"{name}: expected a string, got {value!r}")
+        elif isinstance(default, tuple):
+            if not isinstance(value, tuple):
+                raise ValueError(f"{name}: expected a list, got {value!r}")
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            raise ValueError(f"{name}: {value!r} is not one of {list(choices)}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None and isinstance(value, (int, float)):
+            unit = f" {meta['unit']}" if meta.get("unit") else ""
+            bad_lo = value <= lo if meta.get("lo_open") else value < lo
+            if bad_lo or value > hi:
+                left = "(" if meta.get("lo_open") else "["
+                raise ValueError(f"{name}: {value}{unit} is out of range; expected a value in "
+                                 f"{left}{lo}, {hi}]{unit}")

@@ -1,0 +1,322 @@
+r"""Nominal set-points r*: demand, speed profiles, and a conflict-aware FCFS reservation.
+
+**Demand.**  ``batch`` mode (the paper, Sec. VI): N vehicles (random in [n_min, n_max],
+Sec. VII.A) stand on the approaches at t = 0, at least ``batch_gap`` apart in a lane.
+``poisson`` mode: arrivals per approach at ``rate`` [veh/s], shifted so the first is at
+t = 0, at most ``n_max`` in all.  Routes follow ``turn_probs``.  Vehicles enter at M.
+
+**Speed profile.**  A vehicle's planned position s(t) [m] along its route is piecewise
+constant-acceleration: cruise at M, a *dip* (decelerate at ``comfort_accel`` to v_c, hold
+for T_h, accelerate to v_box) ending ``b`` metres before the crossing box, cross the box at
+v_box = min(M, sqrt(a_lat R)) (R the turn radius; M when straight), then accelerate back to
+M.  Stored as phases ``(t_k, s_k, v_k, a_k)``.
+
+**Reservation.**  Vehicles are taken first come, first served in order of their free-flow
+arrival at the box.  For each, candidate dips are tried in order of increasing delay
+(v_c falling from v_box to 0, then a standstill T_h growing; for each, the stopping point
+``b`` moving back for queues); the first whose planned footprint, inflated by
+``schedule_margin``, never touches a planned footprint of an earlier vehicle and keeps centres
+more than delta + margin apart on a ``schedule_dt`` grid is reserved.  A vehicle for which no
+dip works enters the map later (insertion waits, as SUMO's insertion backlog).
+
+**Set-point.**  With the PD loop and coupling of (2), the set-point that makes the vehicle
+follow s(t) exactly in the fault-free case is
+
+.. math:: r^*_p = s + \big(\ddot s + k_d \dot s - \rho\, k_c(\dot s_j - \dot s)\big)/k_p,
+          \qquad r^*_q = 0,
+
+which includes the lead (k_d/k_p) v of DESIGN.md note 1 and cancels the coupling term
+(``j`` the coupled predecessor, rho = 1 while coupled).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .config import FAULT_KINDS, CAVConfig
+from .geometry import APPROACHES, C_LBOX, C_LIN, C_LTOT, C_R, TURNS, Intersection, route_pose
+from .safety import rectangles_overlap
+
+N_PHASES = 7
+FAULT_NONE = -1
+
+
+@njit(cache=True, inline="always")
+def profile_eval(ph: np.ndarray, t: float) -> tuple:
+    """Planned (s [m], s_dot [m/s], s_ddot [m/s^2]) at time t [s] of a phase table (P, 4)."""
+    k = 0
+    for m in range(1, ph.shape[0]):
+        if ph[m, 0] <= t:
+            k = m
+    d = t - ph[k, 0]
+    a = ph[k, 3]
+    return ph[k, 1] + ph[k, 2] * d + 0.5 * a * d * d, ph[k, 2] + a * d, a
+
+
+@njit(cache=True)
+def make_phases(out: np.ndarray, t0: float, s0: float, vmax: float, vc: float, th: float,
+                b: float, vbox: float, acc: float, l_in: float, l_box: float) -> bool:
+    """Fill ``out`` (P, 4) with the dip profile; False if the dip does not fit before the box."""
+    d1 = (vmax * vmax - vc * vc) / (2.0 * acc)
+    d3 = (vbox * vbox - vc * vc) / (2.0 * acc)
+    s_ds = l_in - b - d1 - vc * th - d3
+    if s_ds < s0 - 1e-9:
+        return False
+    durations = ((s_ds - s0) / vmax, (vmax - vc) / acc, th, (vbox - vc) / acc,
+                 (b + l_box) / vbox, (vmax - vbox) / acc, 0.0)
+    accels = (0.0, -acc, 0.0, acc, 0.0, acc, 0.0)
+    t, s, v = t0, s0, vmax
+    for k in range(N_PHASES):
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = t, s, v, accels[k]
+        d = durations[k]
+        s += v * d + 0.5 * accels[k] * d * d
+        v += accels[k] * d
+        t += d
+    return True
+
+
+@njit(cache=True)
+def _first_feasible(t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, vcs, ths, bs,
+                    grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin):
+    """Index (m, k) of the first candidate (vcs[m], ths[m], bs[k]) without conflict, or (-1, -1)."""
+    ph = np.empty((N_PHASES, 4))
+    dmin2 = dmin * dmin
+    for m in range(vcs.shape[0]):
+        for kb in range(bs.shape[0]):
+            if not make_phases(ph, t0, s0, vmax, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box):
+                break
+            ok = True
+            g = int(math.ceil(t0 / grid_dt - 1e-9))
+            while g < n_grid and ok:
+                s, _, _ = profile_eval(ph, g * grid_dt)
+                if s >= l_tot:
+                    break
+                x, y, h = route_pose(table, route, s, 0.0)
+                for j in range(n_comm):
+                    if g < comm_on[j, 0] or g >= comm_on[j, 1]:
+                        continue
+                    dx, dy = comm[j, g, 0] - x, comm[j, g, 1] - y
+                    if dx * dx + dy * dy < dmin2 or rectangles_overlap(
+                            x, y, h, comm[j, g, 0], comm[j, g, 1], comm[j, g, 2], hl, hw):
+                        ok = False
+                        break
+                g += 1
+            if ok:
+                return m, kb
+    return -1, -1
+
+
+@njit(cache=True)
+def _fill_track(ph, route, table, l_tot, grid_dt, n_grid, out):
+    """Planned poses on the grid into ``out`` (n_grid, 3); returns the [first, end) grid range."""
+    g0 = int(math.ceil(ph[0, 0] / grid_dt - 1e-9))
+    g = g0
+    while g < n_grid:
+        s, _, _ = profile_eval(ph, g * grid_dt)
+        if s >= l_tot:
+            break
+        x, y, h = route_pose(table, route, s, 0.0)
+        out[g, 0], out[g, 1], out[g, 2] = x, y, h
+        g += 1
+    return g0, g
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything static about one episode, as arrays over the vehicle axis (n_max).
+
+    ``present[i]`` is False for vehicle slots unused this episode.  ``start_step[i]`` is the
+    physics step at which vehicle i enters at ``phases[i, 0, 1]`` with speed M.
+    """
+
+    present: np.ndarray     # (n,) bool
+    route: np.ndarray       # (n,) int64
+    entry_lane: np.ndarray  # (n,) int64
+    phases: np.ndarray      # (n, N_PHASES, 4) float64: t_k [s], s_k [m], v_k [m/s], a_k [m/s^2]
+    start_step: np.ndarray  # (n,) int64
+    pred: np.ndarray        # (n,) int64, coupled same-lane predecessor or -1
+    fault: np.ndarray       # (n, 4) float64: kind code (-1 none), onset [s], magnitude, duration [s]
+    delay: np.ndarray       # (n,) float64 [s]: planned delay at the box against free flow
+    inserted_late: np.ndarray  # (n,) float64 [s]: insertion wait when no dip fitted
+
+    @property
+    def n_present(self) -> int:
+        return int(self.present.sum())
+
+
+def draw_demand(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator):
+    """Random demand: lists of (route, t_start [s], s_start [m]) for one episode."""
+    d = cfg.demand
+    probs = np.asarray(d.turn_probs, dtype=float)
+    vehicles = []
+    if d.mode == "batch":
+        n = int(rng.integers(d.n_min, d.n_max + 1))
+        approach = rng.integers(0, 4, size=n)
+        turn = rng.choice(3, size=n, p=probs)
+        routes = [int(rng.choice(inter.routes_for(APPROACHES[a], TURNS[t]))) for a, t in zip(approach, turn)]
+        lanes = [inter.routes[r].entry_lane_id for r in routes]
+        l_in = cfg.intersection.approach_length
+        front_hi = max(0.0, l_in - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)
+        for lane in sorted(set(lanes)):
+            members = [k for k in range(n) if lanes[k] == lane]
+            s = rng.uniform(0.4 * front_hi, front_hi)
+            for k in members:
+                t_start = 0.0 if s >= 0 else -s / cfg.speed_limit
+                vehicles.append((routes[k], t_start, max(s, 0.0)))
+                s -= d.batch_gap + rng.uniform(0.0, 0.5 * d.batch_gap)
+    else:
+        arrivals = []
+        for a in range(4):
+            t = 0.0
+            while True:
+                t += rng.exponential(1.0 / d.rate)
+                if t >= cfg.horizon:
+                    break
+                arrivals.append((t, a))
+        arrivals.sort()
+        arrivals = arrivals[:d.n_max]
+        t_first = arrivals[0][0] if arrivals else 0.0
+        for t, a in arrivals:
+            turn = int(rng.choice(3, p=probs))
+            route = int(rng.choice(inter.routes_for(APPROACHES[a], TURNS[turn])))
+            vehicles.append((route, t - t_first, 0.0))
+        if not vehicles:  # always at least one vehicle
+            vehicles.append((int(rng.integers(0, len(inter.routes))), 0.0, 0.0))
+    return vehicles
+
+
+def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator,
+                   vehicles: list | None = None) -> Scenario:
+    """Draw demand (or take ``vehicles``: a list of (route, t_start, s_start)) and reserve.
+
+    Vehicle slots are numbered in FCFS order, so ``cav_0`` reaches the box first.
+    """
+    if vehicles is None:
+        vehicles = draw_demand(cfg, inter, rng)
+    if len(vehicles) > cfg.max_vehicles:
+        raise ValueError(f"vehicles: {len(vehicles)} given but demand.n_max = {cfg.max_vehicles}")
+    M, acc = cfg.speed_limit, cfg.vehicle.comfort_accel
+    table, dt = inter.table, cfg.dt
+    # align entries with the physics grid, then FCFS order by free-flow box arrival
+    vehicles = [(int(r), round(t / dt) * dt, float(s)) for r, t, s in vehicles]
+    order = sorted(range(len(vehicles)),
+                   key=lambda k: (vehicles[k][1] + (table[vehicles[k][0], C_LIN] - vehicles[k][2]) / M, k))
+    vehicles = [vehicles[k] for k in order]
+
+    n_max = cfg.max_vehicles
+    grid_dt = cfg.schedule_dt
+    n_grid = int(math.ceil(cfg.horizon / grid_dt)) + 1
+    comm = np.zeros((max(len(vehicles), 1), n_grid, 3))
+    comm_on = np.zeros((max(len(vehicles), 1), 2), dtype=np.int64)
+    hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
+    hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
+    dmin = cfg.delta + cfg.schedule_margin
+    b_step = cfg.vehicle.length + cfg.schedule_margin + cfg.delta
+
+    present = np.zeros(n_max, dtype=bool)
+    route = np.zeros(n_max, dtype=np.int64)
+    entry_lane = np.full(n_max, -1, dtype=np.int64)
+    phases = np.zeros((n_max, N_PHASES, 4))
+    phases[:, :, 0] = np.inf  # absent vehicles never start
+    start_step = np.full(n_max, np.iinfo(np.int64).max // 2, dtype=np.int64)
+    pred = np.full(n_max, -1, dtype=np.int64)
+    delay = np.zeros(n_max)
+    late = np.zeros(n_max)
+    last_in_lane: dict[int, int] = {}
+    ph = np.empty((N_PHASES, 4))
+    n_comm = 0
+    for i, (r, t0, s0) in enumerate(vehicles):
+        row = table[r]
+        l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
+        vbox = M if row[C_R] == 0.0 else min(M, math.sqrt(cfg.vehicle.lateral_accel * row[C_R]))
+        vcs = np.concatenate([np.arange(vbox, 0.0, -0.2), np.zeros(int(60.0 / 0.1) + 1)])
+        ths = np.concatenate([np.zeros(len(vcs) - int(60.0 / 0.1) - 1), np.arange(int(60.0 / 0.1) + 1) * 0.1])
+        bs = np.arange(0.0, l_in, b_step)
+        t_try, s_try, wait = t0, s0, 0.0
+        while True:
+            m, kb = _first_feasible(t_try, s_try, M, vbox, acc, l_in, l_box, l_tot, r, table,
+                                    vcs, ths, bs, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin)
+            if m >= 0 or t_try >= cfg.horizon:
+                break
+            wait += 1.0  # no dip fits: enter the map later, at its start
+            t_try, s_try = t0 + s0 / M + wait, 0.0
+            t_try = round(t_try / dt) * dt
+        if m < 0:  # cannot enter within the horizon: the slot stays empty
+            continue
+        make_phases(ph, t_try, s_try, M, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box)
+        comm_on[n_comm] = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, comm[n_comm])
+        n_comm += 1
+        present[i] = True
+        route[i] = r
+        lane = inter.routes[r].entry_lane_id
+        entry_lane[i] = lane
+        phases[i] = ph
+        start_step[i] = int(round(t_try / dt))
+        pred[i] = last_in_lane.get(lane, -1)
+        last_in_lane[lane] = i
+        free_arrival = t0 + (l_in - s0) / M
+        planned_arrival = _time_at(ph, l_in)
+        delay[i] = planned_arrival - free_arrival
+        late[i] = wait
+    fault = np.zeros((n_max, 4))
+    fault[:, 0] = FAULT_NONE
+    for fc in cfg.faults:
+        fault[fc.vehicle] = (FAULT_KINDS.index(fc.kind), fc.onset, fc.magnitude, fc.duration)
+    arrays = dict(present=present, route=route, entry_lane=entry_lane, phases=phases,
+                  start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late)
+    for a in arrays.values():
+        a.setflags(write=False)
+    return Scenario(**arrays)
+
+
+def _time_at(ph: np.ndarray, s_target: float) -> float:
+    """First time [s] the planned profile reaches s_target [m] (bisection on monotone s)."""
+    lo, hi = ph[0, 0], ph[0, 0] + 1.0
+    while profile_eval(ph, hi)[0] < s_target:
+        hi = lo + 2.0 * (hi - lo)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if profile_eval(ph, mid)[0] < s_target:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def nominal_setpoints(cfg: CAVConfig, sc: Scenario, t: np.ndarray) -> np.ndarray:
+    """Planned r* (len(t), n, 2) [m] at times t [s], coupling on from the predecessor's start.
+
+    The simulator evaluates the same law with the coupling that is actually on (both on the
+    road); the two differ only after a predecessor leaves.  Zeros before a vehicle starts.
+    """
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    out = np.zeros((t.shape[0], sc.present.shape[0], 2))
+    _setpoints_into(t, sc.phases, sc.pred, sc.present, cfg.vehicle.kp, cfg.vehicle.kd,
+                    cfg.vehicle.kc, out)
+    return out
+
+
+@njit(cache=True)
+def _setpoints_into(t, phases, pred, present, kp, kd, kc, out):
+    for k in range(t.shape[0]):
+        for i in range(phases.shape[0]):
+            if present[i] and t[k] >= phases[i, 0, 0]:
+                j = pred[i]
+                coupled = j if j >= 0 and t[k] >= phases[j, 0, 0] else -1
+                out[k, i, 0] = setpoint_p(phases, i, coupled, t[k], kp, kd, kc)
+
+
+@njit(cache=True, inline="always")
+def setpoint_p(phases, i, j, t, kp, kd, kc):
+    """Longitudinal r*_p [m] of vehicle i at time t [s]; ``j`` is the vehicle it is coupled
+    to at t (-1: none), whose planned speed the feedforward cancels (module docstring)."""
+    s, v, a = profile_eval(phases[i], t)
+    extra = a + kd * v
+    if j >= 0:
+        _, vj, _ = profile_eval(phases[j], t)
+        extra -= kc * (vj - v)
+    return s + extra / kp

@@ -1,0 +1,268 @@
+r"""The batched simulator: state arrays shaped (batch, N, ·) and a pure step function.
+
+One physics step of vehicle ``i`` on the road (exact ZOH, :mod:`cavenv.group_model`):
+
+.. math::
+
+    r_i = r^*_i + \Delta r_i,\qquad
+    u^c_i = \rho_{ij} k_c (\dot p_j - \dot p_i),\qquad
+    a^{cmd}_i = k_p (r_{p,i} - p_i) - k_d \dot p_i + u^c_i,
+
+    X_i^+ = \Phi X_i + \Gamma_r r_i + \Gamma_u (f_i + u^c_i),
+
+with f_i the fault of (2) (:mod:`cavenv.faults`), then speeds are kept non-negative
+(``p_dot < 0`` -> 0: the brakes hold the car, DESIGN.md note 3).  ``rho_ij = 1`` while the
+predecessor ``j`` is on the road.  Vehicles enter at their ``start_step``, leave (status
+EXITED) when ``p`` passes the end of the route, and stop for good (status CRASHED) when their
+footprint touches another's; a crashed car stays on the road as an obstacle.
+
+After each physics step every pair of vehicles on the road is checked: centre distance in the
+plane (6) and footprint overlap (:mod:`cavenv.safety`).  Per vehicle and env step the kernel
+accumulates the integrals the reward needs.  All of it is compiled with numba; the batch loop
+runs in parallel threads for large batches.  Nothing here draws random numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .config import CAVConfig
+from .faults import fault_accel
+from .geometry import C_LTOT, Intersection, route_pose
+from .group_model import DiscreteVehicle
+from .safety import rectangles_overlap
+from .schedule import Scenario, setpoint_p
+
+WAITING, DRIVING, EXITED, CRASHED = 0, 1, 2, 3
+STATUS_NAMES = ("waiting", "driving", "exited", "crashed")
+
+# Columns of the per-vehicle accumulator filled by one call of the kernel.
+A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
+    A_FAULT, A_RNOM, A_NEAREST = range(10)
+N_ACC = 10
+
+# Layout of the scalar parameter vector passed to the kernel.
+P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE = range(11)
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Static, derived parameters of a config: matrices and the scalar vector."""
+
+    cfg: CAVConfig
+    inter: Intersection
+    model: DiscreteVehicle
+    scalars: np.ndarray
+
+    @classmethod
+    def from_config(cls, cfg: CAVConfig) -> "SimParams":
+        v = cfg.vehicle
+        scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
+                            cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
+                            cfg.v2v_range])
+        return cls(cfg, Intersection(cfg.intersection), DiscreteVehicle.from_config(v, cfg.dt), scalars)
+
+
+@dataclass(frozen=True)
+class BatchScenario:
+    """Static arrays of a batch of scenarios, shapes (B, N, ...) (see :class:`Scenario`)."""
+
+    present: np.ndarray
+    route: np.ndarray
+    phases: np.ndarray
+    start_step: np.ndarray
+    pred: np.ndarray
+    fault: np.ndarray
+
+    @classmethod
+    def stack(cls, scenarios: list[Scenario]) -> "BatchScenario":
+        return cls(*(np.ascontiguousarray(np.stack([getattr(s, name) for s in scenarios]))
+                     for name in ("present", "route", "phases", "start_step", "pred", "fault")))
+
+    @property
+    def batch_size(self) -> int:
+        return self.present.shape[0]
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Changing state of a batch: physics step ``k`` (shared), X (B, N, 4), status (B, N)."""
+
+    k: int
+    X: np.ndarray
+    status: np.ndarray
+
+    @classmethod
+    def initial(cls, batch: BatchScenario) -> "SimState":
+        B, N = batch.present.shape
+        return cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8))
+
+    @property
+    def t(self) -> float:
+        """Not stored: time is k * dt."""
+        raise AttributeError("SimState has no clock of its own: t = k * cfg.dt")
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Per-physics-step records of one :func:`advance` call, shapes (n_sub, B, N, ...)."""
+
+    X: np.ndarray
+    f: np.ndarray
+    r_nominal_p: np.ndarray
+    pose: np.ndarray
+    status: np.ndarray
+    nearest: np.ndarray
+
+
+def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray,
+            n_sub: int, record: bool = False) -> tuple[SimState, np.ndarray, Recording | None]:
+    """Advance ``n_sub`` physics steps with the set-point increments held; a pure function.
+
+    :param delta_r: (B, N, 2) [m] set-point increments, held over the ``n_sub`` steps.
+    :returns: the new state, the accumulator (B, N, N_ACC) of this call, and the per-step
+        recording when ``record`` is true.
+    """
+    B, N = batch.present.shape
+    X = state.X.copy()
+    status = state.status.copy()
+    acc = np.zeros((B, N, N_ACC))
+    if record:
+        rec = Recording(np.zeros((n_sub, B, N, 4)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)),
+                        np.zeros((n_sub, B, N, 3)), np.zeros((n_sub, B, N), dtype=np.int8),
+                        np.zeros((n_sub, B, N)))
+        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest)
+    else:
+        rec = None
+        buffers = _EMPTY_RECORD
+    kernel = _advance_parallel if B >= 32 else _advance_serial
+    m = params.model
+    kernel(n_sub, state.k, params.scalars, m.Phi, m.Gamma_r, m.Gamma_u, params.inter.table,
+           batch.route, batch.phases, batch.start_step, batch.pred, batch.fault, batch.present,
+           np.ascontiguousarray(delta_r, dtype=np.float64), X, status, acc, record, *buffers)
+    return SimState(state.k + n_sub, X, status), acc, rec
+
+
+_EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
+                 np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=np.int8), np.zeros((0, 0, 0)))
+
+
+def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step, pred, fault,
+                  present, dr, X, status, acc, record, rX, rf, rr, rpose, rstatus, rnear):
+    B, N = X.shape[0], X.shape[1]
+    dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
+    tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
+    for b in prange(B):
+        acc[b, :, A_MIN_DIST] = np.inf
+        r_p = np.zeros(N)
+        u = np.zeros(N)
+        hold = np.zeros(N, dtype=np.bool_)
+        moved = np.zeros(N, dtype=np.bool_)
+        pose = np.zeros((N, 3))
+        for m in range(n_sub):
+            k = k0 + m
+            t = k * dt
+            # 1. entries
+            for i in range(N):
+                if status[b, i] == WAITING and present[b, i] and k >= start_step[b, i]:
+                    status[b, i] = DRIVING
+                    X[b, i, 0] = phases[b, i, 0, 1]
+                    X[b, i, 1] = 0.0
+                    X[b, i, 2] = phases[b, i, 0, 2]
+                    X[b, i, 3] = 0.0
+            # 2. inputs from the states at t (coupling sampled and held)
+            for i in range(N):
+                if status[b, i] != DRIVING:
+                    continue
+                j = pred[b, i]
+                if j >= 0 and status[b, j] != DRIVING:
+                    j = -1
+                rn = setpoint_p(phases[b], i, j, t, kp, kd, kc)
+                r_p[i] = rn + dr[b, i, 0]
+                uc = kc * (X[b, j, 2] - X[b, i, 2]) if j >= 0 else 0.0
+                a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
+                f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
+                                         fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
+                u[i] = f + uc
+                acc[b, i, A_FAULT] = f
+                acc[b, i, A_RNOM] = rn
+            # 3. exact ZOH update
+            for i in range(N):
+                moved[i] = status[b, i] == DRIVING
+                if not moved[i]:
+                    continue
+                x0, x1, x2, x3 = X[b, i, 0], X[b, i, 1], X[b, i, 2], X[b, i, 3]
+                if hold[i]:  # a stopped car ("stop" fault) stays where it is
+                    X[b, i, 2] = 0.0
+                    X[b, i, 3] = 0.0
+                else:
+                    rq = dr[b, i, 1]
+                    for c in range(4):
+                        X[b, i, c] = (Phi[c, 0] * x0 + Phi[c, 1] * x1 + Phi[c, 2] * x2 + Phi[c, 3] * x3
+                                      + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * u[i])
+                    if X[b, i, 2] < 0.0:
+                        X[b, i, 2] = 0.0
+                        if X[b, i, 0] < x0:
+                            X[b, i, 0] = x0
+                if X[b, i, 0] >= table[route[b, i], C_LTOT]:
+                    status[b, i] = EXITED
+                    acc[b, i, A_EXITED_NOW] = 1.0
+            # 4. pairwise safety among vehicles on the road
+            for i in range(N):
+                if status[b, i] == DRIVING or status[b, i] == CRASHED:
+                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                    pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
+            nearest = np.full(N, np.inf)
+            for i in range(N):
+                si = status[b, i]
+                if si != DRIVING and si != CRASHED:
+                    continue
+                for j in range(i + 1, N):
+                    sj = status[b, j]
+                    if sj != DRIVING and sj != CRASHED:
+                        continue
+                    dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
+                    d = np.sqrt(dx * dx + dy * dy)
+                    if d < nearest[i]:
+                        nearest[i] = d
+                    if d < nearest[j]:
+                        nearest[j] = d
+                    if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
+                                          pose[j, 2], hl, hw):
+                        for v in (i, j):
+                            if status[b, v] == DRIVING:
+                                status[b, v] = CRASHED
+                                acc[b, v, A_CRASHED_NOW] = 1.0
+                            X[b, v, 2] = 0.0
+                            X[b, v, 3] = 0.0
+            # 5. integrals for the reward, (12)
+            for i in range(N):
+                if moved[i]:
+                    e = (M - X[b, i, 2]) / M
+                    acc[b, i, A_SPEED_ERR] += e * e * dt
+                    acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
+                    if nearest[i] < delta:
+                        acc[b, i, A_DELTA_TIME] += dt
+                    if X[b, i, 2] > M + tol:
+                        acc[b, i, A_SPEEDING_TIME] += dt
+                    if nearest[i] < acc[b, i, A_MIN_DIST]:
+                        acc[b, i, A_MIN_DIST] = nearest[i]
+                    acc[b, i, A_NEAREST] = nearest[i]
+            if record:
+                for i in range(N):
+                    for c in range(4):
+                        rX[m, b, i, c] = X[b, i, c]
+                    rf[m, b, i] = acc[b, i, A_FAULT] if moved[i] else 0.0
+                    rr[m, b, i] = acc[b, i, A_RNOM] if moved[i] else 0.0
+                    rstatus[m, b, i] = status[b, i]
+                    rnear[m, b, i] = nearest[i]
+                    if status[b, i] == DRIVING or status[b, i] == CRASHED:
+                        for c in range(3):
+                            rpose[m, b, i, c] = pose[i, c]
+
+
+_advance_serial = njit(cache=True)(_advance_impl)
+_advance_parallel = njit(cache=True, parallel=True)(_advance_impl)
