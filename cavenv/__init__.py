@@ -1,0 +1,15 @@
+"""cavenv: the plant and everything on board for collaborative fault-tolerant control of CAVs.
+
+``from cavenv import cavftc_v0; env = cavftc_v0.parallel_env()`` gives the PettingZoo
+environment; :func:`rollout` runs one closed-loop episode for research code.
+"""
+
+from . import cavftc_v0
+from .config import CAVConfig, FaultConfig, make_config
+from .controller import Controller, ControllerInput
+from .metrics import summarize
+from .rollout import Trajectory, rollout
+
+__all__ = ["cavftc_v0", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
+           "Trajectory", "rollout", "summarize"]
+__version__ = "0.1.0"

@@ -17,9 +17,10 @@ import dataclasses
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 MPH = 0.44704  # [m/s] per mile per hour
 
@@ -61,7 +62,8 @@ class IntersectionConfig(_Validated):
 
     lanes: int = _f(1, 1, 4, "", "lanes per direction on each road")
     lane_width: float = _f(3.5, 2.0, 5.0, "m", "lane width")
-    corner_radius: float = _f(8.0, 0.0, 50.0, "m", "kerb radius: the crossing box is lanes*lane_width + this on each side")
+    corner_radius: float = _f(8.0, 0.0, 50.0, "m",
+                              "kerb radius: the crossing box is lanes*lane_width + this on each side")
     approach_length: float = _f(200.0, 50.0, 2000.0, "m", "length of each approach up to the crossing box")
     exit_length: float = _f(100.0, 10.0, 2000.0, "m", "length of each exit road; an agent leaves at its end")
 
@@ -70,7 +72,8 @@ class IntersectionConfig(_Validated):
 class DemandConfig(_Validated):
     """Which vehicles appear, where and when (nominal set-points r* come from the scheduler)."""
 
-    mode: str = _f("batch", choices=DEMAND_MODES, doc="'batch': vehicles on the approaches at t = 0 (paper, Sec. VI); 'poisson': arrivals per approach")
+    mode: str = _f("batch", choices=DEMAND_MODES,
+                   doc="'batch': vehicles on the approaches at t = 0 (paper, Sec. VI); 'poisson': arrivals")
     n_min: int = _f(10, 1, 256, "", "batch mode: fewest vehicles in an episode (Sec. VII.A: N is random)")
     n_max: int = _f(10, 1, 256, "", "batch mode: most vehicles in an episode; poisson mode: cap on arrivals")
     rate: float = _f(0.05, 0.0, 2.0, "veh/s", "poisson mode: arrival rate per approach", lo_open=True)
@@ -173,12 +176,12 @@ class CAVConfig:
 
     # ------------------------------------------------------------------ I/O
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "CAVConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> CAVConfig:
         """Build from a (nested) mapping; unknown keys raise ``ValueError``."""
         return _build(cls, data, "")
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "CAVConfig":
+    def from_yaml(cls, path: str | Path) -> CAVConfig:
         """Build from a YAML file (a mapping at the top)."""
         import yaml
 
@@ -192,7 +195,7 @@ class CAVConfig:
         """A plain nested dict (tuples become lists) that ``from_dict`` reads back."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
-    def replace(self, **changes: Any) -> "CAVConfig":
+    def replace(self, **changes: Any) -> CAVConfig:
         """A copy with top-level fields changed (nested groups may be mappings)."""
         data = self.to_dict()
         for key, value in changes.items():
@@ -210,7 +213,7 @@ class CAVConfig:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def make_config(config: "CAVConfig | Mapping[str, Any] | str | Path | None" = None,
+def make_config(config: CAVConfig | Mapping[str, Any] | str | Path | None = None,
                 **overrides: Any) -> CAVConfig:
     """Accept a config, a mapping, a YAML path or nothing (defaults), then apply overrides."""
     if config is None:

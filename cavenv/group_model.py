@@ -121,7 +121,7 @@ class DiscreteVehicle:
     Gamma_u: np.ndarray  # (4,)   acceleration input (fault f_i and the coupling term)
 
     @classmethod
-    def from_config(cls, v: VehicleConfig, dt: float) -> "DiscreteVehicle":
+    def from_config(cls, v: VehicleConfig, dt: float) -> DiscreteVehicle:
         A, B, E = vehicle_matrices(v)
         Phi, G = zoh(A, np.hstack([B, E]), dt)
         return cls(np.ascontiguousarray(Phi), np.ascontiguousarray(G[:, :2]),

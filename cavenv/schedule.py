@@ -157,7 +157,8 @@ def draw_demand(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator):
         n = int(rng.integers(d.n_min, d.n_max + 1))
         approach = rng.integers(0, 4, size=n)
         turn = rng.choice(3, size=n, p=probs)
-        routes = [int(rng.choice(inter.routes_for(APPROACHES[a], TURNS[t]))) for a, t in zip(approach, turn)]
+        routes = [int(rng.choice(inter.routes_for(APPROACHES[a], TURNS[t])))
+                  for a, t in zip(approach, turn, strict=True)]
         lanes = [inter.routes[r].entry_lane_id for r in routes]
         l_in = cfg.intersection.approach_length
         front_hi = max(0.0, l_in - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)

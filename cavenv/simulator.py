@@ -12,7 +12,8 @@ One physics step of vehicle ``i`` on the road (exact ZOH, :mod:`cavenv.group_mod
 
 with f_i the fault of (2) (:mod:`cavenv.faults`), then speeds are kept non-negative
 (``p_dot < 0`` -> 0: the brakes hold the car, DESIGN.md note 3).  ``rho_ij = 1`` while the
-predecessor ``j`` is on the road.  Vehicles enter at their ``start_step``, leave (status
+predecessor ``j`` is on the road.  Vehicles enter at their ``start_step`` (placed at the end
+of the step before, so a state at step k already holds every vehicle due by k), leave (status
 EXITED) when ``p`` passes the end of the route, and stop for good (status CRASHED) when their
 footprint touches another's; a crashed car stays on the road as an obstacle.
 
@@ -58,7 +59,7 @@ class SimParams:
     scalars: np.ndarray
 
     @classmethod
-    def from_config(cls, cfg: CAVConfig) -> "SimParams":
+    def from_config(cls, cfg: CAVConfig) -> SimParams:
         v = cfg.vehicle
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
@@ -78,7 +79,7 @@ class BatchScenario:
     fault: np.ndarray
 
     @classmethod
-    def stack(cls, scenarios: list[Scenario]) -> "BatchScenario":
+    def stack(cls, scenarios: list[Scenario]) -> BatchScenario:
         return cls(*(np.ascontiguousarray(np.stack([getattr(s, name) for s in scenarios]))
                      for name in ("present", "route", "phases", "start_step", "pred", "fault")))
 
@@ -96,14 +97,12 @@ class SimState:
     status: np.ndarray
 
     @classmethod
-    def initial(cls, batch: BatchScenario) -> "SimState":
+    def initial(cls, batch: BatchScenario) -> SimState:
+        """Step 0, with the vehicles due at t = 0 already on the road."""
         B, N = batch.present.shape
-        return cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8))
-
-    @property
-    def t(self) -> float:
-        """Not stored: time is k * dt."""
-        raise AttributeError("SimState has no clock of its own: t = k * cfg.dt")
+        X, status = np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8)
+        _enter_all(0, batch.present, batch.start_step, batch.phases, X, status)
+        return cls(0, X, status)
 
 
 @dataclass(frozen=True)
@@ -165,15 +164,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
         for m in range(n_sub):
             k = k0 + m
             t = k * dt
-            # 1. entries
-            for i in range(N):
-                if status[b, i] == WAITING and present[b, i] and k >= start_step[b, i]:
-                    status[b, i] = DRIVING
-                    X[b, i, 0] = phases[b, i, 0, 1]
-                    X[b, i, 1] = 0.0
-                    X[b, i, 2] = phases[b, i, 0, 2]
-                    X[b, i, 3] = 0.0
-            # 2. inputs from the states at t (coupling sampled and held)
+            # 1. inputs from the states at t (coupling sampled and held)
             for i in range(N):
                 if status[b, i] != DRIVING:
                     continue
@@ -189,7 +180,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                 u[i] = f + uc
                 acc[b, i, A_FAULT] = f
                 acc[b, i, A_RNOM] = rn
-            # 3. exact ZOH update
+            # 2. exact ZOH update
             for i in range(N):
                 moved[i] = status[b, i] == DRIVING
                 if not moved[i]:
@@ -210,7 +201,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                 if X[b, i, 0] >= table[route[b, i], C_LTOT]:
                     status[b, i] = EXITED
                     acc[b, i, A_EXITED_NOW] = 1.0
-            # 4. pairwise safety among vehicles on the road
+            # 3. pairwise safety among vehicles on the road
             for i in range(N):
                 if status[b, i] == DRIVING or status[b, i] == CRASHED:
                     x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
@@ -238,7 +229,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                                 acc[b, v, A_CRASHED_NOW] = 1.0
                             X[b, v, 2] = 0.0
                             X[b, v, 3] = 0.0
-            # 5. integrals for the reward, (12)
+            # 4. integrals for the reward, (12)
             for i in range(N):
                 if moved[i]:
                     e = (M - X[b, i, 2]) / M
@@ -251,6 +242,8 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                     if nearest[i] < acc[b, i, A_MIN_DIST]:
                         acc[b, i, A_MIN_DIST] = nearest[i]
                     acc[b, i, A_NEAREST] = nearest[i]
+            # 5. vehicles whose time has come enter at the start of their route
+            _enter(b, k + 1, present, start_step, phases, X, status)
             if record:
                 for i in range(N):
                     for c in range(4):
@@ -264,5 +257,42 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                             rpose[m, b, i, c] = pose[i, c]
 
 
+@njit(cache=True)
+def _enter(b, k, present, start_step, phases, X, status):
+    """Vehicles of scenario b due by step k enter at (s_0, 0, v_0, 0)."""
+    for i in range(X.shape[1]):
+        if status[b, i] == WAITING and present[b, i] and k >= start_step[b, i]:
+            status[b, i] = DRIVING
+            X[b, i, 0] = phases[b, i, 0, 1]
+            X[b, i, 1] = 0.0
+            X[b, i, 2] = phases[b, i, 0, 2]
+            X[b, i, 3] = 0.0
+
+
+@njit(cache=True)
+def _enter_all(k, present, start_step, phases, X, status):
+    for b in range(X.shape[0]):
+        _enter(b, k, present, start_step, phases, X, status)
+
+
 _advance_serial = njit(cache=True)(_advance_impl)
 _advance_parallel = njit(cache=True, parallel=True)(_advance_impl)
+
+
+def current_setpoints(params: SimParams, batch: BatchScenario, state: SimState) -> np.ndarray:
+    """Nominal r* (B, N, 2) [m] at the state's time, with the coupling that is on now."""
+    out = np.zeros(batch.present.shape + (2,))
+    v = params.cfg.vehicle
+    _current_setpoints(state.k * params.cfg.dt, batch.phases, batch.pred, state.status, v.kp, v.kd, v.kc, out)
+    return out
+
+
+@njit(cache=True)
+def _current_setpoints(t, phases, pred, status, kp, kd, kc, out):
+    for b in range(status.shape[0]):
+        for i in range(status.shape[1]):
+            if status[b, i] == DRIVING:
+                j = pred[b, i]
+                if j >= 0 and status[b, j] != DRIVING:
+                    j = -1
+                out[b, i, 0] = setpoint_p(phases[b], i, j, t, kp, kd, kc)

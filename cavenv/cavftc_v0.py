@@ -1,0 +1,351 @@
+"""``cavftc_v0``: connected autonomous vehicles crossing a non-signalized intersection.
+
+A PettingZoo **parallel** environment of the CAV group of the paper (eqs. (2)-(5)): each
+agent ``cav_i`` is one CAV whose low-level loop tracks a position set-point; the agent
+chooses the increment Delta r_i of (16) on top of the nominal set-point r*_i that a
+first-come-first-served reservation of the crossing box planned for it.  A fault schedule
+(config ``faults``) injects f_i of (2).  The env is a thin view over the batched simulator
+(:mod:`cavenv.simulator`, batch of one).
+
+>>> from cavenv import cavftc_v0
+>>> env = cavftc_v0.parallel_env()
+>>> obs, infos = env.reset(seed=0)
+>>> len(env.agents)
+10
+>>> actions = {a: env.action_space(a).sample() * 0 for a in env.agents}
+>>> obs, rewards, terminations, truncations, infos = env.step(actions)
+>>> sorted(infos["cav_0"])[:3]
+['collided', 'delta_violation_s', 'exited']
+
+Agents
+    ``possible_agents`` = ``cav_0 .. cav_{n_max-1}``, numbered in the order they reach the
+    crossing box.  An agent joins when its vehicle enters the map (all at reset in ``batch``
+    demand; on arrival in ``poisson`` demand) and leaves when it passes the end of its exit
+    road (terminated) or collides (terminated; the wreck stays on the road as an obstacle).
+    If no agent is on the road while vehicles are still due, the env runs on until one enters.
+
+Action space
+    ``Box(-max_delta_r, max_delta_r, (2,), float32)``: Delta r = (Delta r_p, Delta r_q) [m],
+    held for ``decision_dt``.  Finite values outside the box are clipped to it; NaN or
+    infinite values, wrong shapes, unknown agents and agents that have left raise
+    ``ValueError`` and leave the env unchanged.  A live agent without an action gets 0.
+
+Observation space
+    ``Box(low, high, (9 + 6 K,), float32)``, see :mod:`cavenv.observations` for the table
+    (own state, nominal set-point offset, distances to box and exit, time, and the K nearest
+    received vehicles in the ego frame with their broadcast fault estimates and a mask).
+
+Rewards
+    Per agent and env step, from the objective (12) and the constraints (6), (8):
+    ``-(w_v * int ((M - p_dot)/M)^2 dt + vartheta * int |Delta r|^2 dt
+    + c_delta * (seconds closer than delta) + c_speed * (seconds above M + tol)
+    + c_collision * [collided])``, weights in config ``reward``.
+
+Starting state
+    Drawn from the seed: the number of vehicles (``demand.n_min .. n_max``), their routes and
+    positions or arrival times; every vehicle enters at the speed limit M on its lane centre.
+
+Episode end
+    Termination per agent: exit reached or collision.  Truncation: all live agents at
+    ``horizon`` (default 100 s).
+
+Arguments
+    ``parallel_env(config=None, render_mode=None, **overrides)``: ``config`` a
+    :class:`~cavenv.config.CAVConfig`, a mapping or a YAML path; keyword overrides of
+    top-level fields (e.g. ``decision_dt=0.01``).  ``reset(seed, options)`` accepts
+    ``options={"scenario": Scenario}`` to replay a fixed scenario.
+
+Info
+    ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
+    ``delta_violation_s`` [s], ``collided``, ``exited``, ``speed`` [m/s], ``true_fault``
+    [m/s^2], ``x``, ``y`` [m].
+
+Version History
+    * v0: initial release.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from .config import CAVConfig, make_config
+from .geometry import C_LTOT
+from .observations import build_observations, obs_bounds, obs_dim
+from .schedule import Scenario, build_scenario
+from .simulator import (
+    A_CRASHED_NOW,
+    A_DELTA_TIME,
+    A_DR2,
+    A_EXITED_NOW,
+    A_FAULT,
+    A_MIN_DIST,
+    A_NEAREST,
+    A_SPEED_ERR,
+    A_SPEEDING_TIME,
+    CRASHED,
+    DRIVING,
+    WAITING,
+    BatchScenario,
+    SimParams,
+    SimState,
+    advance,
+)
+
+__all__ = ["env", "parallel_env", "raw_env", "CAVFTCEnv"]
+
+
+class CAVFTCEnv(ParallelEnv):
+    """The parallel environment; see the module docstring for the specification."""
+
+    metadata = {"name": "cavftc_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+                "is_parallelizable": True}
+
+    def __init__(self, config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
+                 **overrides: Any):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} or None")
+        self.config = make_config(config, **overrides)
+        self.render_mode = render_mode
+        self.params = SimParams.from_config(self.config)
+        n = self.config.max_vehicles
+        self.possible_agents = [f"cav_{i}" for i in range(n)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        lo, hi = obs_bounds(self.config, float(self.params.inter.table[:, C_LTOT].max()))
+        self._obs_space = {a: gymnasium.spaces.Box(lo, hi, (obs_dim(self.config),), np.float32)
+                           for a in self.possible_agents}
+        m = np.float32(self.config.max_delta_r)
+        self._act_space = {a: gymnasium.spaces.Box(-m, m, (2,), np.float32) for a in self.possible_agents}
+        big = np.float32(1e6)
+        self.state_space = gymnasium.spaces.Box(-big, big, (5 * n + 1,), np.float32)
+        self.agents: list[str] = []
+        self._rng: np.random.Generator | None = None
+        self._state: SimState | None = None
+        self._batch: BatchScenario | None = None
+        self.scenario: Scenario | None = None
+        self._obs_buf = np.zeros((n, obs_dim(self.config)))
+        self._pose_buf = np.zeros((n, 3))
+        self._f_hat = np.zeros(n)
+        self._finished: set[str] = set()
+        self._viewer = None
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The same Box object on every call, as PettingZoo asks."""
+        return self._obs_space[self._check_name(agent)]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The same Box object on every call, as PettingZoo asks."""
+        return self._act_space[self._check_name(agent)]
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        scenario = options.pop("scenario", None)
+        if options:  # PettingZoo's API test passes arbitrary options: warn, do not fail
+            gymnasium.logger.warn(f"reset options {sorted(options)} ignored; the only option is 'scenario'")
+        if scenario is None:
+            scenario = build_scenario(self.config, self.params.inter, self._rng)
+        elif not isinstance(scenario, Scenario) or scenario.present.shape[0] != self.config.max_vehicles:
+            raise ValueError(f"options['scenario']: expected a Scenario with {self.config.max_vehicles} "
+                             "vehicle slots (from cavenv.schedule.build_scenario with this config)")
+        self.scenario = scenario
+        self._batch = BatchScenario.stack([scenario])
+        self._state = SimState.initial(self._batch)
+        self._f_hat[:] = 0.0
+        self._finished = set()
+        self._run_until_someone_drives()
+        self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
+        obs = self._observations()
+        return obs, self._infos(dict.fromkeys(self.agents))
+
+    def step(self, actions: dict):
+        if self._state is None:
+            raise RuntimeError("step() before reset(): call env.reset(seed=...) first")
+        dr = self._actions_to_array(actions)
+        cfg = self.config
+        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps)
+        acc = acc[0]
+        w = cfg.reward
+        rewards, terms, truncs, accs = {}, {}, {}, {}
+        truncate = self._state.k >= cfg.n_steps
+        rows = acc.tolist()
+        for a in self.agents:
+            r = rows[self._index[a]]
+            rewards[a] = -(w.speed_weight * r[A_SPEED_ERR] + w.setpoint_weight * r[A_DR2]
+                           + w.delta_penalty * r[A_DELTA_TIME] + w.speeding_penalty * r[A_SPEEDING_TIME]
+                           + w.collision_penalty * r[A_CRASHED_NOW])
+            done = r[A_EXITED_NOW] > 0 or r[A_CRASHED_NOW] > 0
+            terms[a] = done
+            truncs[a] = truncate and not done
+            accs[a] = r
+        leaving = {a for a in self.agents if terms[a] or truncs[a]}
+        self._finished |= leaving
+        staying = [a for a in self.agents if a not in leaving]
+        if not truncate and not staying:
+            self._run_until_someone_drives()
+        status = self._state.status[0]
+        joined = [] if truncate else [a for a, i in self._index.items() if status[i] == DRIVING
+                                      and a not in self._finished and a not in rewards]
+        for a in joined:
+            rewards[a], terms[a], truncs[a] = 0.0, False, False
+            accs[a] = None
+        self.agents = sorted(staying + joined, key=self._index.__getitem__)
+        obs = self._observations(extra=leaving)
+        infos = self._infos(accs)
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        """Global state: all X (N*4), the driving mask (N) and t [s], float32."""
+        if self._state is None:
+            raise RuntimeError("state() before reset()")
+        X = self._state.X[0]
+        driving = (self._state.status[0] == DRIVING).astype(np.float64)
+        t = self._state.k * self.config.dt
+        return np.concatenate([X.ravel(), driving, [t]]).astype(np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without render_mode: pass render_mode='rgb_array' or 'human'")
+            return None
+        from .rendering import render_frame
+
+        frame = render_frame(self.params.inter, self._poses(), self._state.status[0], self._faulty(),
+                             t=self._state.k * self.config.dt, vehicle_length=self.config.vehicle.length,
+                             vehicle_width=self.config.vehicle.width)
+        if self.render_mode == "rgb_array":
+            return frame
+        self._show(frame)
+        return None
+
+    def close(self):
+        if self._viewer is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._viewer[0])
+            self._viewer = None
+
+    # ------------------------------------------------------------------ internals
+    def _check_name(self, agent: str) -> str:
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}; agents are cav_0 .. cav_{len(self.possible_agents) - 1}")
+        return agent
+
+    def _actions_to_array(self, actions: dict) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions: expected a dict agent -> Box(2,) action, got {type(actions).__name__}")
+        live = set(self.agents)
+        extra = [a for a in actions if a not in live]
+        if extra:
+            unknown = [a for a in extra if a not in self._index]
+            if unknown:
+                raise ValueError(f"actions: unknown agent(s) {unknown}; agents are "
+                                 f"cav_0 .. cav_{len(self.possible_agents) - 1}")
+            raise ValueError(f"actions: agent(s) {extra} are not on the road (they have left or not "
+                             f"entered yet); live agents are {self.agents}")
+        dr = np.zeros((self.config.max_vehicles, 2))
+        if not actions:
+            return dr
+        try:
+            stacked = np.array(list(actions.values()), dtype=np.float64)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"actions: each action must be a length-2 array of numbers [m] ({exc})") from None
+        if stacked.shape != (len(actions), 2):
+            shapes = {a: np.shape(v) for a, v in actions.items() if np.shape(v) != (2,)}
+            raise ValueError(f"actions: expected shape (2,) per agent (Delta r_p, Delta r_q) [m]; got {shapes}")
+        if not np.isfinite(stacked).all():
+            bad = [a for a, row in zip(actions, stacked, strict=True) if not np.isfinite(row).all()]
+            raise ValueError(f"actions: NaN or infinite set-point increment for {bad}; expected finite values "
+                             f"in [-{self.config.max_delta_r}, {self.config.max_delta_r}] m")
+        m = self.config.max_delta_r
+        if np.abs(stacked).max() > m:
+            stacked = np.clip(stacked, -m, m)
+        dr[[self._index[a] for a in actions]] = stacked
+        return dr
+
+    def _run_until_someone_drives(self) -> None:
+        """With nobody driving but vehicles still due, advance until one enters (or the horizon)."""
+        cfg = self.config
+        zero = np.zeros((1, cfg.max_vehicles, 2))
+        while self._state.k < cfg.n_steps:
+            status = self._state.status[0]
+            if (status == DRIVING).any() or not ((status == WAITING) & self.scenario.present).any():
+                return
+            self._state, _, _ = advance(self.params, self._batch, self._state, zero, cfg.substeps)
+
+    def _observations(self, extra: set[str] = frozenset()) -> dict:
+        cfg, st, sc = self.config, self._state, self.scenario
+        v = cfg.vehicle
+        build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
+                           self._f_hat, st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
+                           self._obs_buf, self._pose_buf)
+        buf = self._obs_buf.astype(np.float32)
+        return {a: buf[self._index[a]] for a in (*self.agents, *sorted(extra))}
+
+    def _infos(self, accs: dict) -> dict:
+        """Per-agent info dicts; ``accs`` maps agent -> accumulator row as a list (None: joined).
+
+        Call after :meth:`_observations`, which fills the pose buffer."""
+        X = self._state.X[0].tolist()
+        status = self._state.status[0].tolist()
+        pose = self._pose_buf.tolist()
+        out = {}
+        for a, acc in accs.items():
+            i = self._index[a]
+            if acc is None:
+                out[a] = {"nearest_distance": float("inf"), "min_distance": float("inf"), "delta_violation_s": 0.0,
+                          "collided": False, "exited": False, "speed": X[i][2], "true_fault": 0.0,
+                          "x": pose[i][0], "y": pose[i][1]}
+                continue
+            out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
+                      "delta_violation_s": acc[A_DELTA_TIME], "collided": status[i] == CRASHED,
+                      "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2], "true_fault": acc[A_FAULT],
+                      "x": pose[i][0], "y": pose[i][1]}
+        return out
+
+    def _poses(self) -> np.ndarray:
+        X = self._state.X[0]
+        return self.params.inter.poses(self.scenario.route, X[:, 0], X[:, 1])
+
+    def _faulty(self) -> np.ndarray:
+        fault = self.scenario.fault
+        return (fault[:, 0] >= 0) & (self._state.k * self.config.dt >= fault[:, 1])
+
+    def _show(self, frame: np.ndarray) -> None:
+        import matplotlib.pyplot as plt
+
+        if self._viewer is None:
+            fig, ax = plt.subplots(figsize=(6, 6))
+            ax.axis("off")
+            self._viewer = (fig, ax.imshow(frame))
+            plt.ion()
+            plt.show(block=False)
+        else:
+            self._viewer[1].set_data(frame)
+        self._viewer[0].canvas.draw_idle()
+        plt.pause(1.0 / self.metadata["render_fps"])
+
+
+def raw_env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
+            **overrides: Any) -> CAVFTCEnv:
+    """The unwrapped parallel environment."""
+    return CAVFTCEnv(config, render_mode=render_mode, **overrides)
+
+
+def parallel_env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> CAVFTCEnv:
+    """The parallel environment (this env is parallel by nature: no wrappers needed)."""
+    return raw_env(config, render_mode=render_mode, **overrides)
+
+
+def env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None, **overrides: Any):
+    """The AEC (agent-by-agent) view of the same environment."""
+    return parallel_to_aec(parallel_env(config, render_mode=render_mode, **overrides))

@@ -1,0 +1,52 @@
+"""The interface every decision law implements, and what it is allowed to see.
+
+A controller never reads simulator internals: at each decision instant it gets a
+:class:`ControllerInput` with what the vehicles broadcast over V2V (DESIGN.md, "the road
+ahead") and returns the set-point increments Delta r (N, 2) [m] of (16).  Controllers live
+in the ``controllers`` package; ``cavenv`` only defines the interface, so imports go one way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from .config import CAVConfig
+
+
+@dataclass(frozen=True)
+class ControllerInput:
+    """What is known at a decision instant t (arrays over the vehicle axis N).
+
+    :param t: time [s].
+    :param X: (N, 4) received states [p, q, p_dot, q_dot] ([m], [m], [m/s], [m/s]); zero rows
+        for vehicles not on the road.
+    :param active: (N,) bool, vehicle is driving.
+    :param r_nominal: (N, 2) [m] nominal set-points r* at t.
+    :param f_hat: (N,) [m/s^2] broadcast fault estimates (zeros until diagnosis runs).
+    :param route: (N,) route index of each vehicle.
+    :param pred: (N,) coupled same-lane predecessor, -1 for none.
+    """
+
+    t: float
+    X: np.ndarray
+    active: np.ndarray
+    r_nominal: np.ndarray
+    f_hat: np.ndarray
+    route: np.ndarray
+    pred: np.ndarray
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A decision law: ``reset`` once per episode, then ``act`` every decision step."""
+
+    name: str
+
+    def reset(self, config: CAVConfig, seed: int | None = None) -> None:
+        """Prepare for a new episode of ``config``."""
+
+    def act(self, obs: ControllerInput) -> np.ndarray:
+        """Set-point increments Delta r, shape (N, 2) [m]; rows of inactive vehicles ignored."""
