@@ -129,7 +129,6 @@ class CAVFTCEnv(ParallelEnv):
         self.scenario: Scenario | None = None
         self._obs_buf = np.zeros((n, obs_dim(self.config)))
         self._pose_buf = np.zeros((n, 3))
-        self._f_hat = np.zeros(n)
         self._finished: set[str] = set()
         self._viewer = None
 
@@ -158,7 +157,6 @@ class CAVFTCEnv(ParallelEnv):
         self.scenario = scenario
         self._batch = BatchScenario.stack([scenario])
         self._state = SimState.initial(self._batch)
-        self._f_hat[:] = 0.0
         self._finished = set()
         self._run_until_someone_drives()
         self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
@@ -285,7 +283,7 @@ class CAVFTCEnv(ParallelEnv):
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
         build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
-                           self._f_hat, st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
+                           st.f_hat[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
         return {a: buf[self._index[a]] for a in (*self.agents, *sorted(extra))}

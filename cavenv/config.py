@@ -26,6 +26,7 @@ MPH = 0.44704  # [m/s] per mile per hour
 
 FAULT_KINDS = ("bias", "ramp", "loss_of_effectiveness", "sensor_bias", "stop")
 DEMAND_MODES = ("batch", "poisson")
+ESTIMATORS = ("adaptive_observer", "none")
 
 
 def _f(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "",
@@ -102,6 +103,18 @@ class FaultConfig(_Validated):
 
 
 @dataclass(frozen=True)
+class DiagnosisConfig(_Validated):
+    """On-board fault diagnosis (:mod:`cavenv.adaptive_observer`): estimation and detection."""
+
+    estimator: str = _f("adaptive_observer", choices=ESTIMATORS, doc="fault estimator run on every vehicle")
+    observer_pole: float = _f(0.0, 0.0, 0.999999, "", "eigenvalue lambda of Phi - L_d (per step, [0, 1))")
+    adaptation_rate: float = _f(2.5, 0.0, 1e6, "1/s", "Gamma_f of the adaptive law; stable in "
+                                "(0, 2 (1 + observer_pole) / dt)", lo_open=True)
+    threshold: float = _f(0.1, 0.0, 100.0, "m/s^2", "detection threshold h on |f_hat|", lo_open=True)
+    hold: float = _f(0.1, 0.0, 100.0, "s", "|f_hat| > h must hold this long before a fault is declared")
+
+
+@dataclass(frozen=True)
 class RewardConfig(_Validated):
     """Weights of the per-agent reward built from J of (12) plus safety penalties."""
 
@@ -130,6 +143,7 @@ class CAVConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)
     demand: DemandConfig = field(default_factory=DemandConfig)
+    diagnosis: DiagnosisConfig = field(default_factory=DiagnosisConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     faults: tuple = field(default=(), metadata={"doc": "fault schedule: a tuple of FaultConfig"})
 
@@ -155,6 +169,11 @@ class CAVConfig:
             if fc.kind == "loss_of_effectiveness" and not 0.0 <= fc.magnitude <= 1.0:
                 raise ValueError(f"faults[{k}].magnitude: {fc.magnitude} for loss_of_effectiveness; "
                                  "expected the lost share in [0, 1]")
+        rate_hi = 2.0 * (1.0 + self.diagnosis.observer_pole) / self.dt
+        if self.diagnosis.adaptation_rate >= rate_hi:
+            raise ValueError(f"diagnosis.adaptation_rate: {self.diagnosis.adaptation_rate} 1/s makes the adaptive "
+                             f"observer unstable at dt = {self.dt} s; the stable range is (0, {rate_hi:g}) 1/s "
+                             "= (0, 2 (1 + observer_pole) / dt)")
         if self.delta >= self.vehicle.length + self.schedule_margin + 50.0:
             raise ValueError(f"delta: {self.delta} m is not attainable with the vehicle geometry")
 
@@ -231,7 +250,7 @@ def make_config(config: CAVConfig | Mapping[str, Any] | str | Path | None = None
 
 # ---------------------------------------------------------------------- internals
 _NESTED = {"vehicle": VehicleConfig, "intersection": IntersectionConfig,
-           "demand": DemandConfig, "reward": RewardConfig}
+           "demand": DemandConfig, "diagnosis": DiagnosisConfig, "reward": RewardConfig}
 
 
 def _build(cls: type, data: Any, path: str) -> Any:

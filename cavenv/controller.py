@@ -25,9 +25,12 @@ class ControllerInput:
         for vehicles not on the road.
     :param active: (N,) bool, vehicle is driving.
     :param r_nominal: (N, 2) [m] nominal set-points r* at t.
-    :param f_hat: (N,) [m/s^2] broadcast fault estimates (zeros until diagnosis runs).
+    :param f_hat: (N,) [m/s^2] fault estimates the vehicles broadcast (their own observers).
+    :param detected: (N,) bool, the vehicle has declared a fault.
     :param route: (N,) route index of each vehicle.
     :param pred: (N,) coupled same-lane predecessor, -1 for none.
+    :param plan: (N, P, 4) the reserved speed profiles (the reservation every vehicle shares,
+        :mod:`cavenv.schedule`), from which r* at future times follows.
     """
 
     t: float
@@ -35,8 +38,10 @@ class ControllerInput:
     active: np.ndarray
     r_nominal: np.ndarray
     f_hat: np.ndarray
+    detected: np.ndarray
     route: np.ndarray
     pred: np.ndarray
+    plan: np.ndarray
 
 
 @runtime_checkable

@@ -39,3 +39,11 @@ def fault_accel(kind: float, onset: float, mag: float, duration: float, t: float
     if speed <= 0.0:
         return -a_cmd, True
     return -a_cmd - emergency_decel, False
+
+
+@njit(cache=True, inline="always")
+def sensor_offset(kind: float, onset: float, mag: float, t: float) -> float:
+    """Offset [m] of the measured and broadcast position at time t (``sensor_bias`` only)."""
+    if kind >= 0.0 and int(kind) == SENSOR_BIAS and t >= onset:
+        return mag
+    return 0.0

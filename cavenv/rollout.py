@@ -124,7 +124,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     pose = np.zeros((T, N, 3))
     status = np.zeros((T, N), dtype=np.int8)
     nearest = np.zeros((T, N))
-    f_hat = np.zeros(N)
+    fh = np.zeros((T, N))
     zero = np.zeros((N, 2))
     end = T
     for d in range(n_dec):
@@ -134,20 +134,22 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
             view = ControllerInput(
                 t=state.k * cfg.dt, X=np.where((state.status[0] == DRIVING)[:, None], state.X[0], 0.0),
                 active=state.status[0] == DRIVING, r_nominal=current_setpoints(params, batch, state)[0],
-                f_hat=f_hat.copy(), route=sc.route, pred=sc.pred)
+                f_hat=state.f_hat[0].copy(), detected=state.detected[0].copy(), route=sc.route, pred=sc.pred,
+                plan=sc.phases)
             dr = check_delta_r(controller.act(view), N, f"{name}.act")
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
         sl = slice(d * n_sub, (d + 1) * n_sub)
         X[sl], f[sl], status[sl], nearest[sl], pose[sl] = rec.X[:, 0], rec.f[:, 0], rec.status[:, 0], \
             rec.nearest[:, 0], rec.pose[:, 0]
         rn[sl, :, 0] = rec.r_nominal_p[:, 0]
+        fh[sl] = rec.f_hat[:, 0]
         moved = rec.r_nominal_p[:, 0] != 0.0  # r*_p > 0 on the road (it leads p), 0 off it
         r[sl] = rn[sl] + np.where(moved[..., None], dr[None], 0.0)
         if stop_when_done and not np.any((state.status[0] <= DRIVING) & sc.present):
             end = (d + 1) * n_sub
             break
     t = (np.arange(end) + 1) * cfg.dt
-    return Trajectory(t=t, X=X[:end], r=r[:end], r_nominal=rn[:end], f=f[:end], f_hat=np.zeros((end, N)),
+    return Trajectory(t=t, X=X[:end], r=r[:end], r_nominal=rn[:end], f=f[:end], f_hat=fh[:end],
                       xy=pose[:end, :, :2], heading=pose[:end, :, 2], active=status[:end] == DRIVING,
                       status=status[:end], nearest=nearest[:end], route=sc.route.copy(),
                       present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),

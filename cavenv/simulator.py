@@ -17,6 +17,9 @@ of the step before, so a state at step k already holds every vehicle due by k), 
 EXITED) when ``p`` passes the end of the route, and stop for good (status CRASHED) when their
 footprint touches another's; a crashed car stays on the road as an obstacle.
 
+Every vehicle on the road runs its adaptive observer (:mod:`cavenv.adaptive_observer`) on its
+measured state inside the same step, so f_hat and the detection flags are part of the state.
+
 After each physics step every pair of vehicles on the road is checked: centre distance in the
 plane (6) and footprint overlap (:mod:`cavenv.safety`).  Per vehicle and env step the kernel
 accumulates the integrals the reward needs.  All of it is compiled with numba; the batch loop
@@ -30,8 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from .adaptive_observer import ObserverGains, design_observer, observer_correct, observer_predict
 from .config import CAVConfig
-from .faults import fault_accel
+from .faults import fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_pose
 from .group_model import DiscreteVehicle
 from .safety import rectangles_overlap
@@ -46,7 +50,8 @@ A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_
 N_ACC = 10
 
 # Layout of the scalar parameter vector passed to the kernel.
-P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE = range(11)
+P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_DIAG_ON, P_GAMMA, P_THRESH, \
+    P_HOLD = range(15)
 
 
 @dataclass(frozen=True)
@@ -56,15 +61,19 @@ class SimParams:
     cfg: CAVConfig
     inter: Intersection
     model: DiscreteVehicle
+    observer: ObserverGains
     scalars: np.ndarray
 
     @classmethod
     def from_config(cls, cfg: CAVConfig) -> SimParams:
-        v = cfg.vehicle
+        v, d = cfg.vehicle, cfg.diagnosis
+        model = DiscreteVehicle.from_config(v, cfg.dt)
+        observer = design_observer(model, d.observer_pole, d.adaptation_rate, cfg.dt)
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
-                            cfg.v2v_range])
-        return cls(cfg, Intersection(cfg.intersection), DiscreteVehicle.from_config(v, cfg.dt), scalars)
+                            cfg.v2v_range, float(d.estimator == "adaptive_observer"), observer.gamma,
+                            d.threshold, d.hold])
+        return cls(cfg, Intersection(cfg.intersection), model, observer, scalars)
 
 
 @dataclass(frozen=True)
@@ -90,19 +99,35 @@ class BatchScenario:
 
 @dataclass(frozen=True)
 class SimState:
-    """Changing state of a batch: physics step ``k`` (shared), X (B, N, 4), status (B, N)."""
+    """Changing state of a batch (physics step ``k`` is shared by the batch).
+
+    ``X`` (B, N, 4) true states; ``status`` (B, N); the on-board diagnosis of each vehicle:
+    ``X_hat`` (B, N, 4) and ``f_hat`` (B, N) [m/s^2] of the adaptive observer, ``alarm``
+    (B, N) [s] how long |f_hat| has exceeded the threshold, ``detected_at`` (B, N) [s] the
+    time the fault was declared (inf: not declared).
+    """
 
     k: int
     X: np.ndarray
     status: np.ndarray
+    X_hat: np.ndarray
+    f_hat: np.ndarray
+    alarm: np.ndarray
+    detected_at: np.ndarray
 
     @classmethod
     def initial(cls, batch: BatchScenario) -> SimState:
         """Step 0, with the vehicles due at t = 0 already on the road."""
         B, N = batch.present.shape
         X, status = np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8)
-        _enter_all(0, batch.present, batch.start_step, batch.phases, X, status)
-        return cls(0, X, status)
+        X_hat = np.zeros((B, N, 4))
+        _enter_all(0, batch.present, batch.start_step, batch.phases, X, status, X_hat)
+        return cls(0, X, status, X_hat, np.zeros((B, N)), np.zeros((B, N)), np.full((B, N), np.inf))
+
+    @property
+    def detected(self) -> np.ndarray:
+        """(B, N) bool: the vehicle's fault has been declared."""
+        return np.isfinite(self.detected_at)
 
 
 @dataclass(frozen=True)
@@ -115,6 +140,7 @@ class Recording:
     pose: np.ndarray
     status: np.ndarray
     nearest: np.ndarray
+    f_hat: np.ndarray
 
 
 def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray,
@@ -128,32 +154,38 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
     B, N = batch.present.shape
     X = state.X.copy()
     status = state.status.copy()
+    X_hat, f_hat, alarm, detected_at = (state.X_hat.copy(), state.f_hat.copy(), state.alarm.copy(),
+                                        state.detected_at.copy())
     acc = np.zeros((B, N, N_ACC))
     if record:
         rec = Recording(np.zeros((n_sub, B, N, 4)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)),
                         np.zeros((n_sub, B, N, 3)), np.zeros((n_sub, B, N), dtype=np.int8),
-                        np.zeros((n_sub, B, N)))
-        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest)
+                        np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)))
+        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest, rec.f_hat)
     else:
         rec = None
         buffers = _EMPTY_RECORD
     kernel = _advance_parallel if B >= 32 else _advance_serial
-    m = params.model
-    kernel(n_sub, state.k, params.scalars, m.Phi, m.Gamma_r, m.Gamma_u, params.inter.table,
+    m, ob = params.model, params.observer
+    kernel(n_sub, state.k, params.scalars, m.Phi, m.Gamma_r, m.Gamma_u, ob.L, ob.F, params.inter.table,
            batch.route, batch.phases, batch.start_step, batch.pred, batch.fault, batch.present,
-           np.ascontiguousarray(delta_r, dtype=np.float64), X, status, acc, record, *buffers)
-    return SimState(state.k + n_sub, X, status), acc, rec
+           np.ascontiguousarray(delta_r, dtype=np.float64), X, status, X_hat, f_hat, alarm, detected_at, acc,
+           record, *buffers)
+    return SimState(state.k + n_sub, X, status, X_hat, f_hat, alarm, detected_at), acc, rec
 
 
 _EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
-                 np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=np.int8), np.zeros((0, 0, 0)))
+                 np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=np.int8), np.zeros((0, 0, 0)),
+                 np.zeros((0, 0, 0)))
 
 
-def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step, pred, fault,
-                  present, dr, X, status, acc, record, rX, rf, rr, rpose, rstatus, rnear):
+def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases, start_step, pred, fault,
+                  present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                  rX, rf, rr, rpose, rstatus, rnear, rfhat):
     B, N = X.shape[0], X.shape[1]
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
+    diag_on, gamma, thresh, hold_time = par[P_DIAG_ON] > 0.0, par[P_GAMMA], par[P_THRESH], par[P_HOLD]
     for b in prange(B):
         acc[b, :, A_MIN_DIST] = np.inf
         r_p = np.zeros(N)
@@ -161,6 +193,8 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
         hold = np.zeros(N, dtype=np.bool_)
         moved = np.zeros(N, dtype=np.bool_)
         pose = np.zeros((N, 3))
+        ymeas = np.zeros(4)
+        x_pred = np.zeros((N, 4))
         for m in range(n_sub):
             k = k0 + m
             t = k * dt
@@ -180,6 +214,13 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                 u[i] = f + uc
                 acc[b, i, A_FAULT] = f
                 acc[b, i, A_RNOM] = rn
+                if diag_on:  # the on-board observer predicts from the measured state y_k
+                    off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
+                    for c in range(4):
+                        ymeas[c] = X[b, i, c]
+                    ymeas[0] += off
+                    observer_predict(Phi, Gr, Gu, Lobs, X_hat[b, i], ymeas, r_p[i], dr[b, i, 1], f_hat[b, i], uc,
+                                     x_pred[i])
             # 2. exact ZOH update
             for i in range(N):
                 moved[i] = status[b, i] == DRIVING
@@ -198,6 +239,20 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                         X[b, i, 2] = 0.0
                         if X[b, i, 0] < x0:
                             X[b, i, 0] = x0
+                if diag_on:  # ... and adapts f_hat on the innovation of y_{k+1}
+                    off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t + dt)
+                    for c in range(4):
+                        ymeas[c] = X[b, i, c]
+                    ymeas[0] += off
+                    f_hat[b, i] = observer_correct(Fobs, gamma, x_pred[i], ymeas, f_hat[b, i])
+                    for c in range(4):
+                        X_hat[b, i, c] = x_pred[i, c]
+                    if abs(f_hat[b, i]) > thresh:
+                        alarm[b, i] += dt
+                        if alarm[b, i] >= hold_time - 1e-9 and not np.isfinite(detected_at[b, i]):
+                            detected_at[b, i] = t + dt
+                    else:
+                        alarm[b, i] = 0.0
                 if X[b, i, 0] >= table[route[b, i], C_LTOT]:
                     status[b, i] = EXITED
                     acc[b, i, A_EXITED_NOW] = 1.0
@@ -243,7 +298,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                         acc[b, i, A_MIN_DIST] = nearest[i]
                     acc[b, i, A_NEAREST] = nearest[i]
             # 5. vehicles whose time has come enter at the start of their route
-            _enter(b, k + 1, present, start_step, phases, X, status)
+            _enter(b, k + 1, present, start_step, phases, X, status, X_hat)
             if record:
                 for i in range(N):
                     for c in range(4):
@@ -252,14 +307,15 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, table, route, phases, start_step,
                     rr[m, b, i] = acc[b, i, A_RNOM] if moved[i] else 0.0
                     rstatus[m, b, i] = status[b, i]
                     rnear[m, b, i] = nearest[i]
+                    rfhat[m, b, i] = f_hat[b, i]
                     if status[b, i] == DRIVING or status[b, i] == CRASHED:
                         for c in range(3):
                             rpose[m, b, i, c] = pose[i, c]
 
 
 @njit(cache=True)
-def _enter(b, k, present, start_step, phases, X, status):
-    """Vehicles of scenario b due by step k enter at (s_0, 0, v_0, 0)."""
+def _enter(b, k, present, start_step, phases, X, status, X_hat):
+    """Vehicles of scenario b due by step k enter at (s_0, 0, v_0, 0); their observer starts there."""
     for i in range(X.shape[1]):
         if status[b, i] == WAITING and present[b, i] and k >= start_step[b, i]:
             status[b, i] = DRIVING
@@ -267,12 +323,14 @@ def _enter(b, k, present, start_step, phases, X, status):
             X[b, i, 1] = 0.0
             X[b, i, 2] = phases[b, i, 0, 2]
             X[b, i, 3] = 0.0
+            for c in range(4):
+                X_hat[b, i, c] = X[b, i, c]
 
 
 @njit(cache=True)
-def _enter_all(k, present, start_step, phases, X, status):
+def _enter_all(k, present, start_step, phases, X, status, X_hat):
     for b in range(X.shape[0]):
-        _enter(b, k, present, start_step, phases, X, status)
+        _enter(b, k, present, start_step, phases, X, status, X_hat)
 
 
 _advance_serial = njit(cache=True)(_advance_impl)

@@ -1,0 +1,120 @@
+r"""On-board fault diagnosis: the adaptive observer of (13)-(15), discretised exactly.
+
+The paper's observer (13) with the adaptive law (15) is Wang & Daley's (IEEE TAC 41(7),
+1996): :math:`\dot{\hat x} = A\hat x + Br + E\hat f + L(y - \hat y)`,
+:math:`\dot{\hat f} = \Gamma F (y - \hat y)` with :math:`F = E^T P` and
+:math:`(A-L)^T P + P(A-L) = -Q`.  Here the full state is measured (C = I, DESIGN.md note 2)
+and the observer runs in discrete time on **the same exact ZOH model as the plant**
+(:class:`~cavenv.group_model.DiscreteVehicle`; an Euler observer beside an exact plant is
+biased).  For vehicle i with measured (received) state :math:`y_k`, applied set-point
+:math:`r_k` and coupling input :math:`u^c_k`:
+
+.. math::
+
+    \hat x^-_{k+1} &= \Phi \hat x_k + \Gamma_r r_k + \Gamma_u(\hat f_k + u^c_k) + L_d (y_k - \hat x_k),
+    \qquad L_d = \Phi - \lambda I,
+
+    \hat f_{k+1} &= \hat f_k + \gamma\, F\,(y_{k+1} - \hat x^-_{k+1}),
+    \qquad F = \Gamma_u^T / (\Gamma_u^T \Gamma_u),\quad \gamma = \Gamma_f\, dt,
+
+    \hat x_{k+1} &= \hat x^-_{k+1}.
+
+With :math:`e = y - \hat x` and :math:`\tilde f = f - \hat f` the error obeys
+:math:`e_{k+1} = \lambda e_k + \Gamma_u \tilde f_k`, so :math:`P = I` solves the discrete
+Lyapunov equation :math:`(\Phi - L_d)^T P (\Phi - L_d) - P = (\lambda^2 - 1) I < 0` and
+:math:`F = E_d^T P` up to the normalisation (the discrete Wang-Daley condition).  For a
+constant fault the pair :math:`(z, \tilde f)`, :math:`z = F e`, evolves with the matrix
+:math:`\begin{bmatrix}\lambda & 1\\ -\gamma\lambda & 1-\gamma\end{bmatrix}`, whose
+characteristic polynomial :math:`s^2 - (1 + \lambda - \gamma)s + \lambda` is Schur stable
+(Jury) **if and only if** :math:`0 \le \lambda < 1` and :math:`0 < \gamma < 2(1 + \lambda)`,
+i.e. :math:`0 < \Gamma_f < 2(1+\lambda)/dt`.  With the defaults (:math:`\lambda = 0`,
+:math:`\Gamma_f = 2.5\ s^{-1}`, dt = 0.01 s) :math:`\tilde f_{k} = (1-\gamma)^k \tilde f_0`:
+f_hat settles within 5 % of a step fault in :math:`\ln 0.05/\ln(1-\gamma) \approx 119` steps
+= 1.19 s.
+
+**Detection and isolation.**  Vehicle i is declared faulty once
+:math:`|\hat f_i| > h` (``threshold``, default 0.1 m/s^2) has held for ``hold`` seconds; the
+flag then stays set.  Without noise, f_hat is exactly 0 in a fault-free run up to rounding,
+so the false-alarm rate is zero; a ``sensor_bias`` fault is *not* observable this way (the
+vehicle's own loop and its broadcast state agree), which the tests state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .group_model import DiscreteVehicle
+
+
+@dataclass(frozen=True)
+class ObserverGains:
+    """Gains of the discrete adaptive observer (module docstring)."""
+
+    lam: float         # observer pole lambda of Phi - L_d, in [0, 1)
+    gamma: float       # adaptation gain per step, Gamma_f * dt
+    L: np.ndarray      # (4, 4) L_d = Phi - lambda I
+    F: np.ndarray      # (4,) Gamma_u^T / |Gamma_u|^2
+
+
+def stable_rate_range(pole: float, dt: float) -> tuple[float, float]:
+    """Open interval of adaptation rates Gamma_f [1/s] for which the observer is stable."""
+    return 0.0, 2.0 * (1.0 + pole) / dt
+
+
+def design_observer(model: DiscreteVehicle, pole: float, rate: float, dt: float) -> ObserverGains:
+    """Gains for observer pole ``pole`` (per step, in [0, 1)) and adaptation rate ``rate`` [1/s].
+
+    :raises ValueError: if the pair is outside the stable range, with the range.
+    """
+    if not 0.0 <= pole < 1.0:
+        raise ValueError(f"diagnosis.observer_pole: {pole} is outside the stable range [0, 1)")
+    lo, hi = stable_rate_range(pole, dt)
+    if not lo < rate < hi:
+        raise ValueError(f"diagnosis.adaptation_rate: {rate} 1/s makes the observer unstable at dt = {dt} s "
+                         f"and observer_pole = {pole}; the stable range is ({lo:g}, {hi:g}) 1/s "
+                         "(0 < rate * dt < 2 (1 + pole))")
+    g = model.Gamma_u
+    return ObserverGains(pole, rate * dt, np.ascontiguousarray(model.Phi - pole * np.eye(4)),
+                         np.ascontiguousarray(g / float(g @ g)))
+
+
+@njit(cache=True, inline="always")
+def observer_predict(Phi, Gr, Gu, L, xh, y, r_p, r_q, f_hat, u_c, out):
+    """``out`` = one-step prediction of the state, the first line of the module docstring."""
+    for c in range(4):
+        acc = Gr[c, 0] * r_p + Gr[c, 1] * r_q + Gu[c] * (f_hat + u_c)
+        for m in range(4):
+            acc += Phi[c, m] * xh[m] + L[c, m] * (y[m] - xh[m])
+        out[c] = acc
+
+
+@njit(cache=True, inline="always")
+def observer_correct(F, gamma, x_pred, y_next, f_hat):
+    """The adaptive law: f_hat + gamma * F (y_{k+1} - x_pred)."""
+    innov = 0.0
+    for c in range(4):
+        innov += F[c] * (y_next[c] - x_pred[c])
+    return f_hat + gamma * innov
+
+
+def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r: np.ndarray,
+                 u_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Run the observer offline over measurements ``y`` (T, 4) and set-points ``r`` (T, 2).
+
+    Returns (x_hat (T, 4), f_hat (T,)), where index k is the estimate after measurement k.
+    """
+    T = y.shape[0]
+    u_c = np.zeros(T) if u_c is None else u_c
+    xh = np.zeros((T, 4))
+    fh = np.zeros(T)
+    xh[0] = y[0]
+    pred = np.zeros(4)
+    for k in range(T - 1):
+        observer_predict(model.Phi, model.Gamma_r, model.Gamma_u, gains.L, xh[k], y[k], r[k, 0], r[k, 1],
+                         fh[k], u_c[k], pred)
+        fh[k + 1] = observer_correct(gains.F, gains.gamma, pred, y[k + 1], fh[k])
+        xh[k + 1] = pred
+    return xh, fh

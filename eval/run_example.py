@@ -1,0 +1,120 @@
+"""``cavftc run``: one episode of the paper's example, a summary table and pictures."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from cavenv import make_config, rollout, summarize
+from cavenv.geometry import Intersection
+from cavenv.rollout import Trajectory
+from controllers.nominal import NominalController
+
+PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write JSON atomically (temporary file in the same folder, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=2, default=float)
+    os.replace(tmp, path)
+
+
+def markdown_table(rows: list[dict], keys: list[str]) -> str:
+    """A Markdown table of ``rows`` with columns ``keys`` (floats to 4 significant digits)."""
+    def fmt(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def plot_episode(traj: Trajectory, path: Path) -> None:
+    """Paths in the plane, speeds against M, and nearest distances against delta."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = traj.config
+    inter = Intersection(cfg.intersection)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5))
+    ax = axes[0]
+    H = inter.half_size
+    view = H + 80.0
+    road = cfg.intersection.lanes * cfg.intersection.lane_width
+    ax.axhspan(-road, road, color="0.85", zorder=0)
+    ax.axvspan(-road, road, color="0.85", zorder=0)
+    ax.add_patch(plt.Rectangle((-H, -H), 2 * H, 2 * H, color="0.7", zorder=0))
+    faulty = {fc.vehicle for fc in cfg.faults}
+    for i in np.flatnonzero(traj.present):
+        m = traj.status[:, i] != 0
+        style = dict(lw=2.5, color="tab:orange") if i in faulty else dict(lw=1.0)
+        ax.plot(traj.xy[m, i, 0], traj.xy[m, i, 1], **style)
+    ax.set(xlim=(-view, view), ylim=(-view, view), aspect="equal", title="paths (faulty: orange)",
+           xlabel="x [m]", ylabel="y [m]")
+    ax = axes[1]
+    for i in np.flatnonzero(traj.present):
+        speed = np.where(traj.active[:, i], traj.X[:, i, 2], np.nan)
+        ax.plot(traj.t, speed, lw=2.5 if i in faulty else 0.8, color="tab:orange" if i in faulty else None)
+    ax.axhline(cfg.speed_limit, color="k", ls="--", label="M")
+    ax.set(xlabel="t [s]", ylabel="speed [m/s]", title="longitudinal speed", ylim=(0, cfg.speed_limit * 1.15))
+    ax.legend()
+    ax = axes[2]
+    near = np.where(traj.active, traj.nearest, np.nan)
+    for i in np.flatnonzero(traj.present):
+        ax.plot(traj.t, near[:, i], lw=0.8)
+    ax.axhline(cfg.delta, color="r", ls="--", label="delta")
+    ax.set(xlabel="t [s]", ylabel="distance to nearest vehicle [m]", title="safety (6)", yscale="log")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_episode_gif(traj: Trajectory, path: Path, fps: int = 10) -> None:
+    """Render every 1/fps seconds of the trajectory into an animated GIF."""
+    from tqdm import tqdm
+
+    from cavenv.rendering import render_frame, save_gif
+
+    cfg = traj.config
+    inter = Intersection(cfg.intersection)
+    every = max(1, int(round(1.0 / (fps * cfg.dt))))
+    faulty_idx = np.array([fc.vehicle for fc in cfg.faults], dtype=int)
+    onset = np.array([fc.onset for fc in cfg.faults])
+    frames = []
+    for k in tqdm(range(0, len(traj.t), every), desc="gif frames", unit="frame", leave=False):
+        faulty = np.zeros(traj.present.shape, dtype=bool)
+        faulty[faulty_idx[traj.t[k] >= onset]] = True
+        pose = np.concatenate([traj.xy[k], traj.heading[k][:, None]], axis=1)
+        frames.append(render_frame(inter, pose, traj.status[k], faulty, t=float(traj.t[k]),
+                                   vehicle_length=cfg.vehicle.length, vehicle_width=cfg.vehicle.width))
+    save_gif(frames, path, fps=fps)
+
+
+def run_example(config: Path | None = None, seed: int = 0, out_dir: Path = Path("out/run"),
+                gif: bool = False) -> dict:
+    """Run the example, print a summary table, write summary.json, trajectory.npz, episode.png."""
+    cfg = make_config(config if config is not None else PAPER_CONFIG)
+    traj = rollout(cfg, NominalController(), seed=seed)
+    summary = summarize(traj)
+    out_dir = Path(out_dir)
+    traj.save(out_dir / "trajectory.npz")
+    write_json(out_dir / "summary.json", {"config": cfg.to_dict(), "config_hash": cfg.config_hash(),
+                                          "summary": summary})
+    plot_episode(traj, out_dir / "episode.png")
+    if gif:
+        save_episode_gif(traj, out_dir / "episode.gif")
+    keys = ["controller", "vehicles", "exited", "collisions", "min_distance_m", "delta_violation_s",
+            "mean_speed_ratio", "J", "duration_s"]
+    print(markdown_table([summary], keys))
+    print(f"\nwrote {out_dir}/summary.json, trajectory.npz, episode.png" + (", episode.gif" if gif else ""))
+    return summary
