@@ -10,8 +10,8 @@ first-come-first-served reservation of the crossing box planned for it.  A fault
 >>> from cavenv import cavftc_v0
 >>> env = cavftc_v0.parallel_env()
 >>> obs, infos = env.reset(seed=0)
->>> len(env.agents)
-10
+>>> len(env.possible_agents), len(env.agents) > 0
+(10, True)
 >>> actions = {a: env.action_space(a).sample() * 0 for a in env.agents}
 >>> obs, rewards, terminations, truncations, infos = env.step(actions)
 >>> sorted(infos["cav_0"])[:3]
@@ -19,8 +19,9 @@ first-come-first-served reservation of the crossing box planned for it.  A fault
 
 Agents
     ``possible_agents`` = ``cav_0 .. cav_{n_max-1}``, numbered in the order they reach the
-    crossing box.  An agent joins when its vehicle enters the map (all at reset in ``batch``
-    demand; on arrival in ``poisson`` demand) and leaves when it passes the end of its exit
+    crossing box.  An agent joins when its vehicle enters the map (at reset in ``batch``
+    demand, except vehicles for which the approach has no room at t = 0: they enter behind the
+    others a little later; on arrival in ``poisson`` demand) and leaves when it passes the end of its exit
     road (terminated) or collides (terminated; the wreck stays on the road as an obstacle).
     If no agent is on the road while vehicles are still due, the env runs on until one enters.
 
@@ -58,7 +59,7 @@ Arguments
 Info
     ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
     ``delta_violation_s`` [s], ``collided``, ``exited``, ``speed`` [m/s], ``true_fault``
-    [m/s^2], ``x``, ``y`` [m].
+    [m/s^2], ``x``, ``y`` [m] (the broadcast position: offset by a ``sensor_bias`` fault).
 
 Version History
     * v0: initial release.
@@ -94,6 +95,7 @@ from .simulator import (
     SimParams,
     SimState,
     advance,
+    measured_states,
 )
 
 __all__ = ["env", "parallel_env", "raw_env", "CAVFTCEnv"]
@@ -282,7 +284,8 @@ class CAVFTCEnv(ParallelEnv):
     def _observations(self, extra: set[str] = frozenset()) -> dict:
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
-        build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
+        X = measured_states(self._batch, st, cfg.dt)[0]  # what the vehicles measure and broadcast
+        build_observations(X, st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
                            st.f_hat[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)

@@ -112,6 +112,8 @@ class DiagnosisConfig(_Validated):
                                 "(0, 2 (1 + observer_pole) / dt)", lo_open=True)
     threshold: float = _f(0.1, 0.0, 100.0, "m/s^2", "detection threshold h on |f_hat|", lo_open=True)
     hold: float = _f(0.1, 0.0, 100.0, "s", "|f_hat| > h must hold this long before a fault is declared")
+    f_max: float = _f(50.0, 0.0, 1e4, "m/s^2", "estimates are saturated at +-f_max (a car held by a "
+                      "'stop' fault has an unbounded equivalent fault)", lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,8 @@ class CAVConfig:
     delta: float = _f(1.8, 0.0, 50.0, "m", "safe distance between vehicle centres, (6)", lo_open=True)
     speed_limit: float = _f(30 * MPH, 1.0, 60.0, "m/s", "speed limit M, (8)")
     speed_tolerance: float = _f(0.05, 0.0, 10.0, "m/s", "speeding is p_dot > M + this")
-    max_delta_r: float = _f(5.0, 0.0, 1000.0, "m", "bound of the action |dr| per component", lo_open=True)
+    max_delta_r: float = _f(30.0, 0.0, 1000.0, "m", "bound on each component of the set-point increment "
+                            "|dr| (env actions and rollout controllers are clipped to it)", lo_open=True)
     n_neighbors: int = _f(4, 0, 64, "", "K nearest received vehicles in an observation")
     v2v_range: float = _f(150.0, 0.0, 1e5, "m", "V2V communication range")
     schedule_dt: float = _f(0.05, 0.005, 1.0, "s", "time grid on which the scheduler checks conflicts")
@@ -148,6 +151,14 @@ class CAVConfig:
     faults: tuple = field(default=(), metadata={"doc": "fault schedule: a tuple of FaultConfig"})
 
     def __post_init__(self) -> None:
+        for key, cls in _NESTED.items():  # nested groups may be given as mappings
+            value = getattr(self, key)
+            if isinstance(value, Mapping):
+                object.__setattr__(self, key, _build(cls, value, f"{key}."))
+        if isinstance(self.faults, (list, tuple)):  # fault entries may be given as mappings
+            object.__setattr__(self, "faults", tuple(
+                v if isinstance(v, FaultConfig) else _build(FaultConfig, v, f"faults[{k}].")
+                for k, v in enumerate(self.faults)))
         _validate(self, "")
         ratio = self.decision_dt / self.dt
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -155,14 +166,19 @@ class CAVConfig:
         if self.horizon < self.decision_dt:
             raise ValueError(f"horizon: {self.horizon} s is shorter than decision_dt = {self.decision_dt} s")
         d = self.demand
-        if d.n_min > d.n_max:
+        if d.mode == "batch" and d.n_min > d.n_max:
             raise ValueError(f"demand.n_min: {d.n_min} is larger than demand.n_max = {d.n_max}")
         probs = d.turn_probs
-        if len(probs) != 3 or any(not isinstance(p, (int, float)) or p < 0 for p in probs) \
+        if len(probs) != 3 or any(isinstance(p, bool) or not isinstance(p, (int, float)) or p < 0 for p in probs) \
                 or not math.isclose(sum(probs), 1.0, abs_tol=1e-9):
             raise ValueError(f"demand.turn_probs: {probs!r}; expected three non-negative numbers "
                              "(straight, left, right) summing to 1")
+        seen: dict[int, int] = {}
         for k, fc in enumerate(self.faults):
+            if fc.vehicle in seen:
+                raise ValueError(f"faults[{k}].vehicle: vehicle {fc.vehicle} already has a fault "
+                                 f"(faults[{seen[fc.vehicle]}]); one fault per vehicle")
+            seen[fc.vehicle] = k
             if fc.vehicle >= d.n_max:
                 raise ValueError(f"faults[{k}].vehicle: {fc.vehicle} but there are at most "
                                  f"demand.n_max = {d.n_max} vehicles (0 .. {d.n_max - 1})")
@@ -220,6 +236,8 @@ class CAVConfig:
         for key, value in changes.items():
             if dataclasses.is_dataclass(value):
                 value = json.loads(json.dumps(dataclasses.asdict(value)))
+            elif key in _NESTED and isinstance(value, Mapping) and isinstance(data.get(key), dict):
+                value = {**data[key], **value}  # a partial group changes only the keys given
             elif key == "faults":
                 value = [json.loads(json.dumps(dataclasses.asdict(v))) if dataclasses.is_dataclass(v) else v
                          for v in value]

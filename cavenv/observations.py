@@ -47,7 +47,7 @@ def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.
     """Finite (low, high) that every observation stays within, from the geometry and M."""
     P = 2.0 * route_length_max + 1000.0 + 10.0 * cfg.max_delta_r  # positions and distances [m]
     V = 10.0 * cfg.speed_limit + 100.0                          # speeds [m/s]
-    F = 1.0e3                                                   # fault estimates [m/s^2]
+    F = cfg.diagnosis.f_max                                     # fault estimates [m/s^2], saturated
     own_hi = np.array([P, P, V, V, P, P, P, P, cfg.horizon + cfg.decision_dt])
     own_lo = -own_hi
     own_lo[8] = 0.0

@@ -18,7 +18,7 @@ import numpy as np
 from .config import CAVConfig, make_config
 from .controller import Controller, ControllerInput
 from .schedule import Scenario, build_scenario
-from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints
+from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints, measured_states
 
 
 @dataclass(frozen=True)
@@ -85,15 +85,18 @@ class Trajectory:
         return cls(**kw)
 
 
-def check_delta_r(delta_r: np.ndarray, n: int, who: str) -> np.ndarray:
-    """Validate a (n, 2) set-point increment; NaN, infinities and wrong shapes raise."""
+def check_delta_r(delta_r: np.ndarray, n: int, who: str, bound: float) -> np.ndarray:
+    """Validate a (n, 2) set-point increment and clip it to +-bound [m] like the env does.
+
+    NaN, infinities and wrong shapes raise ``ValueError``.
+    """
     arr = np.asarray(delta_r, dtype=np.float64)
     if arr.shape != (n, 2):
         raise ValueError(f"{who}: expected set-point increments of shape ({n}, 2) [m], got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{who}: set-point increments must be finite, got NaN or inf at rows "
                          f"{sorted(set(np.argwhere(~np.isfinite(arr))[:, 0].tolist()))}")
-    return arr
+    return np.clip(arr, -bound, bound)
 
 
 def rollout(config: CAVConfig | dict | str | None = None, controller: Controller | None = None,
@@ -132,11 +135,12 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
             dr = zero
         else:
             view = ControllerInput(
-                t=state.k * cfg.dt, X=np.where((state.status[0] == DRIVING)[:, None], state.X[0], 0.0),
+                t=state.k * cfg.dt,
+                X=np.where((state.status[0] == DRIVING)[:, None], measured_states(batch, state, cfg.dt)[0], 0.0),
                 active=state.status[0] == DRIVING, r_nominal=current_setpoints(params, batch, state)[0],
                 f_hat=state.f_hat[0].copy(), detected=state.detected[0].copy(), route=sc.route, pred=sc.pred,
                 plan=sc.phases)
-            dr = check_delta_r(controller.act(view), N, f"{name}.act")
+            dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
         sl = slice(d * n_sub, (d + 1) * n_sub)
         X[sl], f[sl], status[sl], nearest[sl], pose[sl] = rec.X[:, 0], rec.f[:, 0], rec.status[:, 0], \

@@ -289,15 +289,21 @@ def _time_at(ph: np.ndarray, s_target: float) -> float:
 
 
 def nominal_setpoints(cfg: CAVConfig, sc: Scenario, t: np.ndarray) -> np.ndarray:
-    """Planned r* (len(t), n, 2) [m] at times t [s], coupling on from the predecessor's start.
+    """Planned r* (len(t), n, 2) [m] of a scenario at times t [s]; see :func:`plan_setpoints`."""
+    return plan_setpoints(cfg, sc.phases, sc.pred, sc.present, t)
 
-    The simulator evaluates the same law with the coupling that is actually on (both on the
-    road); the two differ only after a predecessor leaves.  Zeros before a vehicle starts.
+
+def plan_setpoints(cfg: CAVConfig, phases: np.ndarray, pred: np.ndarray, present: np.ndarray,
+                   t: np.ndarray) -> np.ndarray:
+    """Planned r* (len(t), n, 2) [m] at times t [s] from the reserved profiles ``phases``.
+
+    The coupling is taken as on from the predecessor's start; the simulator evaluates the same
+    law with the coupling that is actually on (both on the road), and the two differ only after
+    a predecessor leaves.  Zeros before a vehicle starts.
     """
     t = np.atleast_1d(np.asarray(t, dtype=float))
-    out = np.zeros((t.shape[0], sc.present.shape[0], 2))
-    _setpoints_into(t, sc.phases, sc.pred, sc.present, cfg.vehicle.kp, cfg.vehicle.kd,
-                    cfg.vehicle.kc, out)
+    out = np.zeros((t.shape[0], phases.shape[0], 2))
+    _setpoints_into(t, phases, pred, present, cfg.vehicle.kp, cfg.vehicle.kd, cfg.vehicle.kc, out)
     return out
 
 

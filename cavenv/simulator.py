@@ -4,13 +4,15 @@ One physics step of vehicle ``i`` on the road (exact ZOH, :mod:`cavenv.group_mod
 
 .. math::
 
-    r_i = r^*_i + \Delta r_i,\qquad
+    r_i = r^*_i(t_k + dt/2) + \Delta r_i,\qquad
     u^c_i = \rho_{ij} k_c (\dot p_j - \dot p_i),\qquad
     a^{cmd}_i = k_p (r_{p,i} - p_i) - k_d \dot p_i + u^c_i,
 
     X_i^+ = \Phi X_i + \Gamma_r r_i + \Gamma_u (f_i + u^c_i),
 
-with f_i the fault of (2) (:mod:`cavenv.faults`), then speeds are kept non-negative
+with f_i the fault of (2) (:mod:`cavenv.faults`); r* is sampled at the middle of the step, so
+that holding it over the step follows a ramp without lag (sampled at t_k the vehicle would
+settle M dt / 2 behind its plan).  Then speeds are kept non-negative
 (``p_dot < 0`` -> 0: the brakes hold the car, DESIGN.md note 3).  ``rho_ij = 1`` while the
 predecessor ``j`` is on the road.  Vehicles enter at their ``start_step`` (placed at the end
 of the step before, so a state at step k already holds every vehicle due by k), leave (status
@@ -35,7 +37,7 @@ from numba import njit, prange
 
 from .adaptive_observer import ObserverGains, design_observer, observer_correct, observer_predict
 from .config import CAVConfig
-from .faults import fault_accel, sensor_offset
+from .faults import SENSOR_BIAS, fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_pose
 from .group_model import DiscreteVehicle
 from .safety import rectangles_overlap
@@ -51,7 +53,7 @@ N_ACC = 10
 
 # Layout of the scalar parameter vector passed to the kernel.
 P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_DIAG_ON, P_GAMMA, P_THRESH, \
-    P_HOLD = range(15)
+    P_HOLD, P_FMAX = range(16)
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ class SimParams:
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
                             cfg.v2v_range, float(d.estimator == "adaptive_observer"), observer.gamma,
-                            d.threshold, d.hold])
+                            d.threshold, d.hold, d.f_max])
         return cls(cfg, Intersection(cfg.intersection), model, observer, scalars)
 
 
@@ -186,6 +188,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     diag_on, gamma, thresh, hold_time = par[P_DIAG_ON] > 0.0, par[P_GAMMA], par[P_THRESH], par[P_HOLD]
+    f_max = par[P_FMAX]
     for b in prange(B):
         acc[b, :, A_MIN_DIST] = np.inf
         r_p = np.zeros(N)
@@ -205,7 +208,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
                 j = pred[b, i]
                 if j >= 0 and status[b, j] != DRIVING:
                     j = -1
-                rn = setpoint_p(phases[b], i, j, t, kp, kd, kc)
+                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
                 r_p[i] = rn + dr[b, i, 0]
                 uc = kc * (X[b, j, 2] - X[b, i, 2]) if j >= 0 else 0.0
                 a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
@@ -244,7 +247,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
                     for c in range(4):
                         ymeas[c] = X[b, i, c]
                     ymeas[0] += off
-                    f_hat[b, i] = observer_correct(Fobs, gamma, x_pred[i], ymeas, f_hat[b, i])
+                    f_hat[b, i] = min(max(observer_correct(Fobs, gamma, x_pred[i], ymeas, f_hat[b, i]), -f_max), f_max)
                     for c in range(4):
                         X_hat[b, i, c] = x_pred[i, c]
                     if abs(f_hat[b, i]) > thresh:
@@ -308,9 +311,9 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
                     rstatus[m, b, i] = status[b, i]
                     rnear[m, b, i] = nearest[i]
                     rfhat[m, b, i] = f_hat[b, i]
-                    if status[b, i] == DRIVING or status[b, i] == CRASHED:
-                        for c in range(3):
-                            rpose[m, b, i, c] = pose[i, c]
+                    if status[b, i] != WAITING:  # where it is, or where it left the road
+                        x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                        rpose[m, b, i, 0], rpose[m, b, i, 1], rpose[m, b, i, 2] = x, y, h
 
 
 @njit(cache=True)
@@ -335,6 +338,16 @@ def _enter_all(k, present, start_step, phases, X, status, X_hat):
 
 _advance_serial = njit(cache=True)(_advance_impl)
 _advance_parallel = njit(cache=True, parallel=True)(_advance_impl)
+
+
+def measured_states(batch: BatchScenario, state: SimState, dt: float) -> np.ndarray:
+    """States (B, N, 4) as the vehicles measure and broadcast them (a ``sensor_bias`` offsets p)."""
+    f = batch.fault
+    t = state.k * dt
+    on = (f[..., 0] == SENSOR_BIAS) & (t >= f[..., 1])
+    X = state.X.copy()
+    X[..., 0] += np.where(on, f[..., 2], 0.0)
+    return X
 
 
 def current_setpoints(params: SimParams, batch: BatchScenario, state: SimState) -> np.ndarray:

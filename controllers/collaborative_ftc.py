@@ -1,0 +1,330 @@
+r"""The paper's collaborative fault-tolerant controller (16)-(17), in two variants.
+
+When vehicle i has declared a fault (its adaptive observer, :mod:`cavenv.adaptive_observer`),
+every healthy vehicle j tunes its longitudinal set-point
+
+.. math::
+
+    r_j = r^*_j + \Delta r_j,\qquad \Delta r_{p,j}(t) = \theta_{j,k}\, \hat f_i(t_k)\, \dot p_j(t_k)
+    \ \ (t_k \le t < t_{k+1}),\qquad \Delta r_i = 0,                          \tag{16, 17}
+
+a selector of (17a) that keeps the speed entry of :math:`X_j` (lane changes are not used
+at the intersection, so :math:`\Delta r_q = 0`; DESIGN.md note 6).  :math:`\theta_j` is
+piecewise constant over K sub-intervals of a receding window :math:`[t, t + T_w]` and is chosen
+by minimising the objective (12),
+
+.. math:: J = \int (\tilde x^T\tilde x + \vartheta\,\Delta r^T\Delta r)\,dt,\quad
+          \tilde x_j = M - \dot p_j,
+
+on the closed-form prediction of :mod:`controllers.prediction` (the exact discrete group model,
+Delta r held over each sub-interval as in Sec. V.C), then :math:`\theta_{j,k} =
+\Delta r_{j,k} / (\hat f_i \hat{\dot p}_j(t_k))` from the predicted speeds.  The law then
+runs on the live :math:`\hat f_i(t_k)` and :math:`\dot p_j(t_k)` sampled at the start of each
+sub-interval and held over it, the zero-order hold the prediction assumes.
+It re-optimises every ``reopt_interval`` seconds, and at once when :math:`\hat f_i` changes by
+more than ``reopt_change`` (relative) or the set of faulty vehicles changes.
+
+Variants:
+
+* ``paper``: the unconstrained least-squares minimiser of J; if its predicted trajectory
+  breaks (6) (distance > delta) or (8) (speed < M), theta = 0 (the paper's switch).
+* ``constrained``: J plus an exterior quadratic penalty on the predicted speeds above M and on
+  footprints coming closer than ``margin`` (each car covered by 3 circles; a pair may come as
+  close as the reservation planned it), minimised as a bounded nonlinear least squares within
+  the bounds on Delta r.  This keeps the safe distance, and the car bodies apart, where the
+  switch cannot.
+
+Several faulty vehicles: all are excluded from tuning (17b) and all their estimates enter the
+prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from cavenv.config import CAVConfig
+from cavenv.controller import ControllerInput
+from cavenv.geometry import Intersection
+from cavenv.schedule import profile_eval
+
+from .prediction import WindowPrediction, predict_window
+
+VARIANTS = ("paper", "constrained")
+
+
+class CollaborativeFTC:
+    """Collaborative FTC of (16)-(17) with theta optimised on (12) (module docstring).
+
+    :param variant: ``"paper"`` (theta = 0 when the constraints fail) or ``"constrained"``.
+    :param window: receding window T_w [s].
+    :param n_blocks: K sub-intervals with constant theta.
+    :param reopt_interval: re-optimise at least this often [s].
+    :param reopt_change: re-optimise when f_hat changes by more than this share.
+    :param margin: clearance [m] kept between the footprint covers of two cars.
+    :param speed_stride: every how many prediction samples the speed constraint is imposed.
+    :param penalty: weight [1/(m^2 s)] of the squared constraint violations (``constrained``).
+    """
+
+    def __init__(self, variant: str = "constrained", window: float = 10.0, n_blocks: int = 5,
+                 reopt_interval: float = 2.0, reopt_change: float = 0.25, margin: float = 1.0,
+                 speed_stride: int = 5, penalty: float = 1e3):
+        if variant not in VARIANTS:
+            raise ValueError(f"variant: {variant!r} is not one of {list(VARIANTS)}")
+        if window <= 0 or n_blocks < 1 or reopt_interval <= 0 or reopt_change <= 0 or margin < 0 \
+                or speed_stride < 1:
+            raise ValueError("window, reopt_interval, reopt_change must be > 0, n_blocks and speed_stride >= 1, "
+                             f"margin >= 0; got window={window}, n_blocks={n_blocks}, "
+                             f"reopt_interval={reopt_interval}, reopt_change={reopt_change}, margin={margin}, "
+                             f"speed_stride={speed_stride}")
+        self.variant = variant
+        self.name = "ftc" if variant == "constrained" else "ftc_paper"
+        self.window, self.n_blocks = window, n_blocks
+        self.reopt_interval, self.reopt_change = reopt_interval, reopt_change
+        self.margin, self.speed_stride = margin, speed_stride
+        self.penalty = penalty
+        self.cfg: CAVConfig | None = None
+        self.log: list[dict] = []
+
+    # ------------------------------------------------------------------ Controller API
+    def reset(self, config: CAVConfig, seed: int | None = None) -> None:
+        self.cfg = config
+        self._bound = config.max_delta_r
+        self.inter = Intersection(config.intersection)
+        self._theta: np.ndarray | None = None   # (K, N) gains of the current window
+        self._t_opt = -np.inf
+        self._f_opt = 0.0
+        self._faulty_opt: tuple = ()
+        self._block = -1
+        self._hold = np.zeros(config.max_vehicles)
+        self.log = []
+
+    def act(self, obs: ControllerInput) -> np.ndarray:
+        if self.cfg is None:
+            raise RuntimeError("CollaborativeFTC.act() before reset()")
+        N = obs.X.shape[0]
+        dr = np.zeros((N, 2))
+        faulty = obs.detected & obs.active
+        if not faulty.any():
+            self._theta = None
+            self._hold[:] = 0.0
+            return dr  # (17): no fault declared, no tuning: exactly zero
+        primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
+        f = float(obs.f_hat[primary])
+        key = tuple(np.flatnonzero(faulty))
+        stale = (self._theta is None or obs.t - self._t_opt >= self.reopt_interval - 1e-9
+                 or abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3) or key != self._faulty_opt)
+        if stale:
+            self._optimise(obs, faulty, f)
+            self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
+            self._block = -1
+        k = int((obs.t - self._t_opt + 1e-9) // (self.window / self.n_blocks))
+        if k != self._block:  # a new sub-interval: sample theta f_hat X_j and hold it (Sec. V.C)
+            self._block = k
+            self._hold[:] = 0.0
+            if k < self.n_blocks:
+                healthy = obs.active & ~faulty
+                self._hold[healthy] = self._theta[k, healthy] * f * obs.X[healthy, 2]
+        dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
+        return np.clip(dr, -self._bound, self._bound)
+
+    # ------------------------------------------------------------------ optimisation
+    def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float) -> None:
+        cfg = self.cfg
+        P = predict_window(cfg, obs.t, obs.X, obs.active, obs.pred, obs.plan, obs.f_hat, faulty,
+                           self.window, self.n_blocks)
+        theta = np.zeros((self.n_blocks, obs.X.shape[0]))
+        if len(P.tuned) == 0:
+            self._theta = theta
+            return
+        z_ls = self._least_squares(P)
+        if self.variant == "paper":
+            ok = self._constraints_hold(P, z_ls, obs.route)
+            z = z_ls if ok else np.zeros_like(z_ls)
+            info = {"switch_on": bool(ok)}
+        else:
+            z, info = self._constrained(P, obs, z_ls)
+        X = P.states(z)
+        per = (len(P.t) - 1) // self.n_blocks
+        Z = z.reshape(self.n_blocks, len(P.tuned))
+        for k in range(self.n_blocks):
+            speed = X[k * per, P.tuned, 2]
+            denom = f * speed
+            ok = np.abs(speed) > 0.5
+            theta[k, P.idx[P.tuned[ok]]] = Z[k, ok] / denom[ok]
+        self._theta = theta
+        self.log.append({"t": obs.t, "f_hat": f, "J_pred": self._J(P, z), "J_pred_zero": self._J(P, 0 * z), **info})
+
+    def _weights(self, P: WindowPrediction) -> tuple[float, float]:
+        h = self.cfg.decision_dt
+        per = (len(P.t) - 1) // self.n_blocks
+        return h, self.cfg.reward.setpoint_weight * h * per
+
+    def _J(self, P: WindowPrediction, z: np.ndarray) -> float:
+        """J of (12) over the window [m^2/s] for stacked increments z."""
+        h, w = self._weights(P)
+        v = P.states(z)[1:, :, 2]
+        return float(h * np.sum((self.cfg.speed_limit - v) ** 2) + w * np.sum(z ** 2))
+
+    def _J_grad(self, P: WindowPrediction, z: np.ndarray) -> tuple[float, np.ndarray]:
+        h, w = self._weights(P)
+        Gv = P.G[1:, :, 2, :]
+        e = self.cfg.speed_limit - (P.x_nom[1:, :, 2] + Gv @ z)
+        J = h * np.sum(e ** 2) + w * np.sum(z ** 2)
+        g = -2.0 * h * np.einsum("sn,snz->z", e, Gv) + 2.0 * w * z
+        return float(J), g
+
+    def _least_squares(self, P: WindowPrediction) -> np.ndarray:
+        """Unconstrained minimiser of J: the normal equations (h Gv^T Gv + w I) z = h Gv^T e0."""
+        h, w = self._weights(P)
+        Gv = P.G[1:, :, 2, :].reshape(-1, P.G.shape[-1])
+        e0 = (self.cfg.speed_limit - P.x_nom[1:, :, 2]).ravel()
+        z = np.linalg.solve(h * Gv.T @ Gv + w * np.eye(Gv.shape[1]), h * Gv.T @ e0)
+        return np.clip(z, -self._bound, self._bound)
+
+    def _poses(self, P: WindowPrediction, X: np.ndarray, route: np.ndarray) -> np.ndarray:
+        return self.inter.poses(np.broadcast_to(route[P.idx], X.shape[:2]), X[..., 0], X[..., 1])
+
+    def _constraints_hold(self, P: WindowPrediction, z: np.ndarray, route: np.ndarray) -> bool:
+        """The paper's check: (6) distance > delta for every pair, (8) speed < M (+ tolerance)."""
+        cfg = self.cfg
+        X = P.states(z)
+        if np.any(X[1:, P.tuned, 2] > cfg.speed_limit + cfg.speed_tolerance):
+            return False
+        xy = self._poses(P, X, route)[..., :2]
+        d = np.linalg.norm(xy[:, :, None] - xy[:, None, :], axis=-1)
+        n = len(P.idx)
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        return bool(np.all(d > cfg.delta))
+
+    def _circles(self):
+        """Offsets [m] along the heading and radius [m] of the 3 circles covering a footprint."""
+        v = self.cfg.vehicle
+        offsets = np.array([-v.length / 3.0, 0.0, v.length / 3.0])
+        return offsets, float(np.hypot(v.length / 6.0, v.width / 2.0))
+
+    def _circle_centres(self, pose: np.ndarray) -> np.ndarray:
+        """(..., 3 circles, 2) centres of the footprint cover of poses (..., 3)."""
+        off, _ = self._circles()
+        c, s_ = np.cos(pose[..., 2])[..., None], np.sin(pose[..., 2])[..., None]
+        return np.stack([pose[..., 0:1] + off * c, pose[..., 1:2] + off * s_], axis=-1)
+
+    def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
+        """Pair-samples to keep apart and their references (see :meth:`_constrained`).
+
+        Every pair of predicted vehicles at every sample after both started, except pairs side
+        by side in separate lanes (nearly parallel, lateral gap > width + 0.5 m: with
+        Delta r_q = 0 they cannot meet), and for each of the 3 x 3 circle pairs of their
+        footprint covers the reference ``min(2 r + margin, planned distance - 0.1 m)``.
+        """
+        cfg = self.cfg
+        n = len(P.idx)
+        plan_p = np.array([[profile_eval(obs.plan[g], t)[0] for g in P.idx] for t in P.t])
+        plan_pose = self.inter.poses(np.broadcast_to(obs.route[P.idx], plan_p.shape), plan_p)
+        ia, ib = np.triu_indices(n, 1)
+        ha, hb = plan_pose[:, ia, 2], plan_pose[:, ib, 2]
+        dx, dy = plan_pose[:, ib, 0] - plan_pose[:, ia, 0], plan_pose[:, ib, 1] - plan_pose[:, ia, 1]
+        lateral = np.abs(-np.sin(ha) * dx + np.cos(ha) * dy)
+        apart = (np.abs(np.sin(ha - hb)) < 0.2) & (lateral > cfg.vehicle.width + 0.5)
+        sel = P.t[:, None] >= np.maximum(obs.plan[P.idx[ia], 0, 0], obs.plan[P.idx[ib], 0, 0])[None]
+        sel &= ~apart
+        sel[0] = False
+        s_idx, p_idx = np.nonzero(sel)
+        cc = self._circle_centres(plan_pose)  # (S+1, n, 3, 2)
+        a, b = ia[p_idx], ib[p_idx]
+        d_plan = np.linalg.norm(cc[s_idx, a][:, :, None] - cc[s_idx, b][:, None, :], axis=-1)  # (M, 3, 3)
+        _, radius = self._circles()
+        ref = np.minimum(2.0 * radius + self.margin, d_plan - 0.1)
+        ca, cb = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+        M = len(s_idx)
+        rep = np.repeat(np.arange(M), 9)
+        return a[rep], b[rep], s_idx[rep], np.tile(ca.ravel(), M), np.tile(cb.ravel(), M), ref.reshape(-1)
+
+    def _constrained(self, P: WindowPrediction, obs: ControllerInput, z_ls: np.ndarray):
+        """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
+
+        ``d`` are the distances between the circles of the footprint covers (3 circles of radius
+        r per car) of every pair-sample of :meth:`_pair_references`: keeping every circle pair
+        ``2 r + margin`` apart keeps the car bodies apart, and so the centres more than delta.
+        An exterior quadratic penalty rather than hard constraints: it stays well posed when the
+        fault has already eaten into a gap that no set-point change can restore at once.  J and
+        the penalties are sums of squares, so the problem is solved as a bounded nonlinear least
+        squares (trust-region reflective, Gauss-Newton Jacobian), constraining the pair-samples
+        that come within 10 m (growing that set with what the solution brings near) and raising
+        the penalty until the predicted violations are below 5 cm.
+        """
+        cfg = self.cfg
+        a_all, b_all, s_all, ca_all, cb_all, ref_all = self._pair_references(P, obs)
+        off, _ = self._circles()
+        route = np.broadcast_to(obs.route[P.idx], P.x_nom.shape[:2])
+        h, w = self._weights(P)
+        Gp, Gv = P.G[:, :, 0, :], P.G[:, :, 2, :]
+        stride = np.arange(1, len(P.t), self.speed_stride)
+        Gs = Gv[stride][:, P.tuned].reshape(-1, Gv.shape[-1])
+        v_room = (cfg.speed_limit + cfg.speed_tolerance - P.x_nom[stride][:, P.tuned, 2]).ravel()
+        # J = |e0 - Jv z|^2 + w |z|^2 = |U z - c|^2 + const with U^T U = Jv^T Jv + w I: a small
+        # residual instead of one per predicted speed keeps the least-squares steps cheap
+        Jv = np.sqrt(h) * Gv[1:].reshape(-1, Gv.shape[-1])
+        e0 = np.sqrt(h) * (cfg.speed_limit - P.x_nom[1:, :, 2]).ravel()
+        nz = Gv.shape[-1]
+        Lc = np.linalg.cholesky(Jv.T @ Jv + w * np.eye(nz))
+        U, c = Lc.T, np.linalg.solve(Lc, Jv.T @ e0)
+        rho = [self.penalty]
+        sel = [np.zeros(len(ref_all), dtype=bool)]
+
+        def distances(z, mask):
+            pose = self.inter.poses(route, P.x_nom[:, :, 0] + Gp @ z)
+            cc = self._circle_centres(pose)
+            a, b, s, ca, cb = a_all[mask], b_all[mask], s_all[mask], ca_all[mask], cb_all[mask]
+            dx = cc[s, a, ca, 0] - cc[s, b, cb, 0]
+            dy = cc[s, a, ca, 1] - cc[s, b, cb, 1]
+            return np.hypot(dx, dy), dx, dy, pose
+
+        def residuals(z):
+            m_ = sel[0]
+            d, *_ = distances(z, m_)
+            return np.concatenate([U @ z - c, np.sqrt(rho[0]) * np.maximum(Gs @ z - v_room, 0.0),
+                                   np.sqrt(rho[0]) * np.maximum(ref_all[m_] - d, 0.0)])
+
+        def jacobian(z):
+            m_ = sel[0]
+            d, dx, dy, pose = distances(z, m_)
+            a, b, s = a_all[m_], b_all[m_], s_all[m_]
+            over = (Gs @ z - v_room) > 0.0
+            short = (ref_all[m_] - d) > 0.0
+            dd = np.maximum(d, 1e-9)
+            # circle centres move with p along the heading (curvature neglected: Gauss-Newton)
+            ta = (dx * np.cos(pose[s, a, 2]) + dy * np.sin(pose[s, a, 2])) / dd
+            tb = (dx * np.cos(pose[s, b, 2]) + dy * np.sin(pose[s, b, 2])) / dd
+            dd_dz = ta[:, None] * Gp[s, a] - tb[:, None] * Gp[s, b]
+            return np.vstack([U, np.sqrt(rho[0]) * Gs * over[:, None], -np.sqrt(rho[0]) * dd_dz * short[:, None]])
+
+        everything = np.ones(len(ref_all), dtype=bool)
+
+        def margins(z):
+            """Smallest speed room [m/s] and the margin of every circle pair-sample [m]."""
+            v = np.min(v_room - Gs @ z) if len(v_room) else np.inf
+            return v, distances(z, everything)[0] - ref_all
+
+        def worst(z):
+            v, d = margins(z)
+            return float(min(v, d.min(initial=np.inf)))
+
+        m = self._bound
+        z0 = np.zeros(nz)
+        z, res = z0, None
+        sel[0] = margins(z0)[1] < 10.0
+        for _ in range(5):
+            res = least_squares(residuals, z, jac=jacobian, bounds=(-m, m), method="trf", max_nfev=30)
+            z = res.x
+            v_margin, d_margin = margins(z)
+            grown = sel[0] | (d_margin < 10.0)
+            if min(v_margin, d_margin.min(initial=np.inf)) >= -0.05 and (grown == sel[0]).all():
+                break
+            if (grown == sel[0]).all():
+                rho[0] *= 10.0
+            sel[0] = grown
+        if worst(z) < min(worst(z0), 0.0) - 1e-6:
+            z = z0
+        return z, {"solver_status": int(res.status), "worst_margin": worst(z), "worst_margin_zero": worst(z0),
+                   "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}

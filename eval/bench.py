@@ -1,0 +1,717 @@
+"""``cavftc bench``: how fast the simulator is, next to plain numpy, highway-env and SUMO.
+
+One call of :func:`run_bench` measures, each for a fixed wall time after a warm-up
+(``time.perf_counter``; about 3 s per figure, 0.5 s with ``quick``):
+
+1. ``cavftc_v0.parallel_env`` env steps/s: 10 vehicles, ``decision_dt = dt = 0.01`` s, zero
+   actions, a new seed at every episode end (the first reset, which compiles, is excluded;
+   the later ones are included).
+2. Single-scenario ``rollout(seed=s)`` physics steps/s (default config: 10 physics steps per
+   controller call; each rollout draws its scenario), the same with pre-built scenarios, and
+   the bare kernel: one ``advance`` call of 10,000 physics steps on a batch of one.
+3. Batched vehicle-steps/s: 1024 scenarios x 10 vehicles (128 with ``quick``), ``advance``
+   with ``n_sub = 100`` over the first 2000 physics steps, again and again; vehicle-steps
+   count every vehicle slot, on the road or not.
+4. The plain numpy limit for the same batch: one (1024, 40) @ (40, 40) matmul plus all
+   pairwise distances of the 10 vehicles per step, and the ratio batched / numpy.
+5. highway-env ``intersection-multi-agent-v1`` env steps/s with random actions (``external``).
+6. SUMO through libsumo: 10 vehicles on a generated ring of 4 roads and 4 junctions at step
+   length 0.01 s, raw ``simulationStep`` and with ``vehicle.setSpeed`` for every vehicle at
+   every step (``external``).
+
+A failure of an external system (not installed, cannot start, crashes) is recorded as its
+message in the table and the JSON; it never stops the bench.  The result is printed as a
+Markdown table and written, with the machine's description, to a JSON file (atomically).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+SECONDS_FULL, SECONDS_QUICK = 3.0, 0.5
+WARMUP_FULL, WARMUP_QUICK = 0.5, 0.1
+BATCH_FULL, BATCH_QUICK = 1024, 128
+NUMPY_BATCH = 1024
+BATCH_NSUB = 100
+BATCH_STEPS = 2000
+KERNEL_STEPS = 10_000
+ENV_TARGET = 20_000.0
+SUMO_RAW_REFERENCE = 100_000.0
+BATCHED_TARGET = 20e6
+RATIO_TARGET = 0.5
+HIGHWAY_ENV_ID = "intersection-multi-agent-v1"
+SUMO_STEP_LENGTH = 0.01
+SUMO_VEHICLES = 10
+SUMO_RING = ("A0B0", "B0B1", "B1A1", "A1A0")  # counter-clockwise round the 2x2 grid
+SUMO_LAPS = 400  # ~320 km of route: far more than a full bench drives
+
+# keys of the results, in table order
+KEY_ENV = "cavftc_env_steps_per_s"
+KEY_ROLLOUT = "cavftc_rollout_physics_steps_per_s"
+KEY_ROLLOUT_PREBUILT = "cavftc_rollout_prebuilt_physics_steps_per_s"
+KEY_KERNEL = "cavftc_kernel_single_physics_steps_per_s"
+KEY_BATCHED = "cavftc_batched_vehicle_steps_per_s"
+KEY_NUMPY = "numpy_limit_vehicle_steps_per_s"
+KEY_RATIO = "batched_over_numpy"
+KEY_HIGHWAY = "highway_env_steps_per_s"
+KEY_SUMO_RAW = "sumo_raw_steps_per_s"
+KEY_SUMO_SET = "sumo_setspeed_steps_per_s"
+INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_NUMPY, KEY_RATIO)
+EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
+
+
+# ---------------------------------------------------------------------- helpers
+def _measure(step: Callable[[], int], seconds: float, warmup: float,
+             on_start: Callable[[], None] | None = None) -> tuple[int, float]:
+    """Call ``step`` (it returns the units it did) for ``warmup`` s, then for ``seconds`` s.
+
+    :returns: (units done, elapsed wall seconds, load) of the timed part, at least one call
+        each; load holds this process's CPU seconds and the CPUs other processes kept busy.
+    """
+    t0 = time.perf_counter()
+    step()
+    while time.perf_counter() - t0 < warmup:
+        step()
+    if on_start is not None:
+        on_start()
+    units = 0
+    c0, s0 = time.process_time(), _system_busy_seconds()
+    t0 = time.perf_counter()
+    while True:
+        units += step()
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds:
+            break
+    cpu, s1 = time.process_time() - c0, _system_busy_seconds()
+    others = None if s0 is None or s1 is None else max(0.0, (s1 - s0 - cpu) / elapsed)
+    return units, elapsed, {"cpu_seconds": cpu, "other_processes_cpus": others}
+
+
+def _system_busy_seconds() -> float | None:
+    """CPU seconds all processes have used since boot (Linux /proc/stat), or None."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+        if fields[0] != "cpu":
+            return None
+        ticks = [int(x) for x in fields[1:8]]  # user nice system idle iowait irq softirq
+        return (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+def _busy(load: dict, elapsed: float, threads: int = 1) -> str:
+    """A warning for the note when other processes competed or this one got too little CPU."""
+    warn = []
+    others = load.get("other_processes_cpus")
+    if others is not None and others > 0.2:
+        warn.append(f"other processes kept {others:.1f} CPUs busy")
+    share = load["cpu_seconds"] / max(elapsed, 1e-12)
+    if share < 0.85 * threads:
+        warn.append(f"this process got {share:.2f} of {threads} CPU(s)")
+    return f"; MACHINE BUSY: {', '.join(warn)}" if warn else ""
+
+
+def _row(system: str, value: float | None, unit: str, target: str = "—", note: str = "",
+         status: str = "ok", load: dict | None = None, threads: int = 1, **details) -> dict:
+    if load is not None:
+        details.update(load)
+        note += _busy(load, details["seconds"], threads)
+    return {"system": system, "value": None if value is None else float(value), "unit": unit, "target": target,
+            "target_met": None, "note": note, "status": status, "details": details}
+
+
+def _failed(system: str, unit: str, status: str, message: str) -> dict:
+    return _row(system, None, unit, status=status, note=message)
+
+
+def _error_text(exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}".strip()
+    if isinstance(exc, subprocess.CalledProcessError) and exc.stderr:
+        text += " | " + " ".join(str(exc.stderr).split())[-300:]
+    return text
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _fmt(value: float | None) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    if abs(value) >= 1e6:
+        return f"{value / 1e6:.1f} M"
+    if abs(value) >= 100:
+        return f"{value:,.0f}"
+    return f"{value:.3g}"
+
+
+def _cpu_model() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def _machine() -> dict:
+    import numba
+
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return {"cpu_count": os.cpu_count(), "cpus_usable": usable, "cpu_model": _cpu_model(),
+            "python": platform.python_version(), "python_implementation": platform.python_implementation(),
+            "numpy": np.__version__, "numba": numba.__version__, "numba_threads": numba.get_num_threads(),
+            "blas": _blas(), "platform": platform.platform(), "machine": platform.machine(),
+            "loadavg_start": _loadavg()}
+
+
+def _blas() -> str | None:
+    """numpy's BLAS (name and version), which runs the numpy-limit matmul."""
+    try:
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        return f"{blas.get('name')} {blas.get('version')}".strip()
+    except Exception:  # older numpy or an unusual build: not worth failing for
+        return None
+
+
+# ---------------------------------------------------------------------- 1. env
+def _bench_env(seconds: float, warmup: float) -> dict:
+    from cavenv.cavftc_v0 import parallel_env
+
+    env = parallel_env(decision_dt=0.01)
+    t0 = time.perf_counter()
+    env.reset(seed=0)
+    first_reset = time.perf_counter() - t0
+    n_vehicles = env.config.max_vehicles
+    seed, resets, reset_time = 0, 0, 0.0
+
+    def step() -> int:
+        nonlocal seed, resets, reset_time
+        env.step({a: (0.0, 0.0) for a in env.agents})
+        if not env.agents:
+            seed += 1
+            t = time.perf_counter()
+            env.reset(seed=seed)
+            reset_time += time.perf_counter() - t
+            resets += 1
+        return 1
+
+    def start() -> None:
+        nonlocal resets, reset_time
+        resets, reset_time = 0, 0.0
+
+    steps, elapsed, load = _measure(step, seconds, warmup, start)
+    env.close()
+    value = steps / elapsed
+    without = steps / max(elapsed - reset_time, 1e-12)
+    note = (f"N = {n_vehicles}, decision_dt = dt = 0.01 s, zero actions; {resets} resets with new seeds "
+            f"included ({1e3 * reset_time / max(resets, 1):.0f} ms each, "
+            f"{100 * reset_time / elapsed:.0f} % of the time; {_fmt(without)} steps/s without)")
+    return _row("cavftc_v0 parallel_env", value, "env steps/s", f">= {ENV_TARGET:,.0f}", note,
+                steps=steps, seconds=elapsed, resets=resets, reset_seconds=reset_time,
+                steps_per_s_without_resets=without, first_reset_seconds=first_reset, n_vehicles=n_vehicles,
+                load=load)
+
+
+# ---------------------------------------------------------------------- 2. rollout and kernel
+def _bench_rollout(seconds: float, warmup: float) -> tuple[dict, dict]:
+    from cavenv.config import CAVConfig
+    from cavenv.geometry import Intersection
+    from cavenv.rollout import rollout
+    from cavenv.schedule import build_scenario
+
+    cfg = CAVConfig()
+    seed = 0
+    calls = 0
+
+    def step() -> int:
+        nonlocal seed, calls
+        traj = rollout(seed=seed)
+        seed += 1
+        calls += 1
+        return len(traj.t)
+
+    def start() -> None:
+        nonlocal calls
+        calls = 0
+
+    steps, elapsed, load = _measure(step, seconds, warmup, start)
+    target = f">= SUMO raw stepping (~{SUMO_RAW_REFERENCE:,.0f})"
+    note = (f"rollout(seed=s) repeated, {calls} episodes of {steps / max(calls, 1):,.0f} physics steps on "
+            f"average (dt = {cfg.dt} s, {cfg.substeps} physics steps per controller call, everything "
+            "recorded); each call draws and schedules its scenario")
+    full = _row("cavftc rollout, batch of one", steps / elapsed, "physics steps/s", target, note,
+                steps=steps, seconds=elapsed, episodes=calls, substeps=cfg.substeps, load=load)
+
+    inter = Intersection(cfg.intersection)
+    n_pre = 8
+    scenarios = [build_scenario(cfg, inter, np.random.default_rng(s)) for s in range(n_pre)]
+    k = 0
+
+    def step_pre() -> int:
+        nonlocal k
+        traj = rollout(seed=k % n_pre, scenario=scenarios[k % n_pre])
+        k += 1
+        return len(traj.t)
+
+    steps, elapsed, load = _measure(step_pre, seconds, warmup)
+    note = f"as above with {n_pre} scenarios built beforehand (scheduling excluded)"
+    pre = _row("cavftc rollout, pre-built scenario", steps / elapsed, "physics steps/s", target, note,
+               steps=steps, seconds=elapsed, scenarios=n_pre, load=load)
+    return full, pre
+
+
+def _bench_kernel_single(seconds: float, warmup: float) -> dict:
+    from cavenv.config import CAVConfig
+    from cavenv.schedule import build_scenario
+    from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
+
+    cfg = CAVConfig()
+    params = SimParams.from_config(cfg)
+    sc = build_scenario(cfg, params.inter, np.random.default_rng(0))
+    batch = BatchScenario.stack([sc])
+    state0 = SimState.initial(batch)
+    dr = np.zeros((1, cfg.max_vehicles, 2))
+    n_sub = min(KERNEL_STEPS, cfg.n_steps)
+
+    def step() -> int:
+        advance(params, batch, state0, dr, n_sub)
+        return n_sub
+
+    steps, elapsed, load = _measure(step, seconds, warmup)
+    _, _, rec = advance(params, batch, state0, dr, n_sub, record=True)
+    driving = rec.status[:, 0] == DRIVING
+    share = float(driving[:, sc.present].mean()) if sc.present.any() else 0.0
+    busy = np.flatnonzero(driving.any(axis=1))
+    last = int(busy[-1]) + 1 if busy.size else 0
+    busy_rate = None
+    if last > 0:  # the same over the steps with vehicles on the road only (a shorter look)
+
+        def step_busy() -> int:
+            advance(params, batch, state0, dr, last)
+            return last
+
+        n_busy, t_busy, _ = _measure(step_busy, seconds / 3, warmup / 3)
+        busy_rate = n_busy / t_busy
+    note = (f"one advance() call of {n_sub:,} steps, batch of one (seed 0, {sc.n_present} vehicles); vehicles "
+            f"drive in only {100 * share:.0f} % of the vehicle-steps (the last leaves at step {last:,}), the "
+            f"rest are cheap idle steps; {_fmt(busy_rate)} steps/s over steps 0-{last:,} alone")
+    return _row("cavftc kernel, batch of one", steps / elapsed, "physics steps/s",
+                f">= SUMO raw stepping (~{SUMO_RAW_REFERENCE:,.0f})", note, steps=steps, seconds=elapsed,
+                n_sub=n_sub, driving_share=share, last_driving_step=last, steps_per_s_while_driving=busy_rate,
+                load=load)
+
+
+# ---------------------------------------------------------------------- 3. batched, 4. numpy limit
+def _build_batch(n: int):
+    from cavenv.config import CAVConfig
+    from cavenv.schedule import build_scenario
+    from cavenv.simulator import BatchScenario, SimParams
+
+    cfg = CAVConfig()
+    params = SimParams.from_config(cfg)
+    t0 = time.perf_counter()
+    scenarios = [build_scenario(cfg, params.inter, np.random.default_rng(s)) for s in range(n)]
+    return params, BatchScenario.stack(scenarios), time.perf_counter() - t0
+
+
+def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: float) -> dict:
+    from cavenv.simulator import DRIVING, SimState, advance
+
+    B, N = batch.present.shape
+    state0 = SimState.initial(batch)
+    dr = np.zeros((B, N, 2))
+    state = state0
+    driving = 0
+
+    def step() -> int:
+        nonlocal state, driving
+        driving += int(np.count_nonzero(state.status == DRIVING)) * BATCH_NSUB
+        state, _, _ = advance(params, batch, state, dr, BATCH_NSUB)
+        if state.k >= BATCH_STEPS:
+            state = state0
+        return B * N * BATCH_NSUB
+
+    def start() -> None:
+        nonlocal driving
+        driving = 0
+
+    vsteps, elapsed, load = _measure(step, seconds, warmup, start)
+    share = driving / max(vsteps, 1)
+    import numba
+
+    try:
+        layer = numba.threading_layer()
+    except ValueError:
+        layer = None
+    note = (f"{B} scenarios x {N} vehicle slots, advance(n_sub={BATCH_NSUB}) over physics steps "
+            f"0-{BATCH_STEPS} again and again; vehicle-steps count all slots ({100 * share:.0f} % driving); "
+            f"{numba.get_num_threads()} numba threads ({layer}); building the scenarios took {build_seconds:.1f} s")
+    return _row("cavftc batched kernel", vsteps / elapsed, "vehicle-steps/s",
+                f">= {BATCHED_TARGET / 1e6:.0f} M and >= {100 * RATIO_TARGET:.0f} % of numpy", note,
+                vehicle_steps=vsteps, physics_steps=vsteps // (B * N), seconds=elapsed, batch=B, vehicles=N,
+                n_sub=BATCH_NSUB, driving_share=share, build_seconds=build_seconds, threading_layer=layer,
+                numba_threads=numba.get_num_threads(), load=load, threads=numba.get_num_threads())
+
+
+def _bench_numpy(Phi: np.ndarray, n_vehicles: int, seconds: float, warmup: float) -> dict:
+    B, N = NUMPY_BATCH, n_vehicles
+    Ad = np.kron(np.eye(N), Phi)  # (4N, 4N): the vehicles' ZOH matrix, block-diagonal
+    AdT = np.ascontiguousarray(Ad.T)
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(B, 4 * N))
+    u = rng.normal(scale=0.01, size=(B, 4 * N))
+    Y = np.empty_like(X)
+    dx, dy, dist = np.empty((B, N, N)), np.empty((B, N, N)), np.empty((B, N, N))
+
+    def step() -> int:
+        nonlocal X, Y
+        np.matmul(X, AdT, out=Y)
+        Y += u
+        X, Y = Y, X
+        px, py = X[:, 0::4], X[:, 1::4]
+        np.subtract(px[:, :, None], px[:, None, :], out=dx)
+        np.subtract(py[:, :, None], py[:, None, :], out=dy)
+        np.multiply(dx, dx, out=dist)
+        np.multiply(dy, dy, out=dy)
+        np.add(dist, dy, out=dist)
+        np.sqrt(dist, out=dist)
+        return B * N
+
+    vsteps, elapsed, load = _measure(step, seconds, warmup)
+    ok = bool(np.isfinite(X).all() and np.isfinite(dist).all())
+    note = (f"{B} x ({4 * N},) float64 states: X @ Ad.T + u with a fixed {4 * N}x{4 * N} matrix, then all pairwise "
+            f"distances of the {N} positions (broadcast diff, sqrt), preallocated buffers; no logic, "
+            f"no collision test{'' if ok else '; WARNING: non-finite values'}")
+    return _row("plain numpy limit", vsteps / elapsed, "vehicle-steps/s", "— (reference)", note,
+                vehicle_steps=vsteps, physics_steps=vsteps // (B * N), seconds=elapsed, batch=B, vehicles=N,
+                finite=ok, load=load)
+
+
+# ---------------------------------------------------------------------- 5. highway-env
+def _bench_highway(seconds: float, warmup: float) -> dict:
+    system, unit = f"highway-env {HIGHWAY_ENV_ID}", "env steps/s"
+    try:
+        import gymnasium
+        import highway_env  # noqa: F401  (registers the env ids)
+    except ImportError as exc:
+        return _failed(system, unit, "not installed", f"not installed ({exc})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = gymnasium.make(HIGHWAY_ENV_ID)
+            try:
+                conf = env.unwrapped.config
+                agents = int(conf.get("controlled_vehicles", 1))
+                sub = int(conf["simulation_frequency"] // conf["policy_frequency"])
+                env.reset(seed=0)
+                env.action_space.seed(0)
+                resets = 0
+                vehicles = 0
+
+                def step() -> int:
+                    nonlocal resets, vehicles
+                    _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                    vehicles += len(env.unwrapped.road.vehicles)
+                    # the multi-agent wrapper returns one terminated flag per agent
+                    if bool(np.all(np.asarray(terminated))) or bool(np.any(np.asarray(truncated))):
+                        env.reset()
+                        resets += 1
+                    return 1
+
+                def start() -> None:
+                    nonlocal resets, vehicles
+                    resets, vehicles = 0, 0
+
+                steps, elapsed, load = _measure(step, seconds, warmup, start)
+            finally:
+                env.close()
+    except Exception as exc:  # an external system: report, never crash the bench
+        return _failed(system, unit, "error", _error_text(exc))
+    value = steps / elapsed
+    note = (f"{agents} controlled agents (the env id's config), random actions, {resets} resets included (episode "
+            f"ends when every agent is terminated, or at the {conf['duration']} s limit); "
+            f"{sub} physics sub-steps per env step ({conf['simulation_frequency']} Hz / "
+            f"{conf['policy_frequency']} Hz) = {_fmt(value * sub)} physics steps/s; "
+            f"{vehicles / max(steps, 1):.1f} vehicles on the road on average")
+    return _row(system, value, unit, "— (reference)", note, steps=steps, seconds=elapsed, resets=resets,
+                controlled_agents=agents, substeps=sub, physics_steps_per_s=value * sub,
+                mean_vehicles=vehicles / max(steps, 1), version=_version("highway-env"), load=load)
+
+
+# ---------------------------------------------------------------------- 6. SUMO
+def _sumo_tool(name: str) -> tuple[str | None, str | None]:
+    """Path of a SUMO binary and the SUMO_HOME it belongs to."""
+    homes = []
+    try:
+        import sumo
+
+        homes.append(sumo.SUMO_HOME)
+    except (ImportError, AttributeError):
+        pass
+    if os.environ.get("SUMO_HOME"):
+        homes.append(os.environ["SUMO_HOME"])
+    for home in homes:
+        for exe in (name, name + ".exe"):
+            path = os.path.join(home, "bin", exe)
+            if os.path.isfile(path) and os.access(path, os.X_OK):
+                return path, home
+    path = shutil.which(name)
+    return path, (homes[0] if homes else None)
+
+
+def _write_sumo_files(folder: str, sumo_home: str | None) -> tuple[str, str]:
+    netgenerate, home = _sumo_tool("netgenerate")
+    if netgenerate is None:
+        raise FileNotFoundError("netgenerate not found (eclipse-sumo package or SUMO_HOME/bin)")
+    net = os.path.join(folder, "ring.net.xml")
+    rou = os.path.join(folder, "ring.rou.xml")
+    env = dict(os.environ)
+    if home or sumo_home:
+        env["SUMO_HOME"] = home or sumo_home
+    subprocess.run([netgenerate, "--grid", "--grid.x-number", "2", "--grid.y-number", "2", "--grid.length", "200",
+                    "--default.lanenumber", "2", "--no-turnarounds", "-o", net],
+                   check=True, capture_output=True, text=True, env=env, timeout=120)
+    edges = " ".join(SUMO_RING * SUMO_LAPS)
+    lines = ['<routes>', '  <vType id="car" length="5" minGap="2.5" maxSpeed="13.9"/>',
+             f'  <route id="ring" edges="{edges}"/>']
+    for i in range(SUMO_VEHICLES):
+        lines.append(f'  <vehicle id="v{i}" type="car" route="ring" depart="0" departLane="{i % 2}" '
+                     f'departPos="{10 + 18 * (i // 2)}" departSpeed="0"/>')
+    lines.append('</routes>')
+    with open(rou, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return net, rou
+
+
+def _bench_sumo(seconds: float, warmup: float) -> tuple[dict, dict]:
+    unit = "steps/s"
+    raw_name = f"SUMO (libsumo), {SUMO_VEHICLES} vehicles, raw simulationStep"
+    set_name = f"SUMO (libsumo), {SUMO_VEHICLES} vehicles + setSpeed each step"
+    try:
+        import libsumo
+    except ImportError as exc:
+        msg = f"not installed ({exc})"
+        return _failed(raw_name, unit, "not installed", msg), _failed(set_name, unit, "not installed", msg)
+    try:
+        with tempfile.TemporaryDirectory(prefix="cavftc-bench-sumo-") as folder:
+            _, home = _sumo_tool("sumo")
+            net, rou = _write_sumo_files(folder, home)
+            libsumo.start(["sumo", "-n", net, "-r", rou, "--step-length", str(SUMO_STEP_LENGTH),
+                           "--no-step-log", "true", "--no-warnings", "true", "--xml-validation", "never",
+                           "--time-to-teleport", "-1"])
+            try:
+                for _ in range(100):  # insert the vehicles
+                    libsumo.simulationStep()
+                ids = list(libsumo.vehicle.getIDList())
+                if len(ids) != SUMO_VEHICLES:
+                    raise RuntimeError(f"{len(ids)} of {SUMO_VEHICLES} vehicles inserted")
+
+                def raw() -> int:
+                    libsumo.simulationStep()
+                    return 1
+
+                steps, elapsed, load = _measure(raw, seconds, warmup)
+                n_raw = libsumo.vehicle.getIDCount()
+                speeds = [8.0 + 0.5 * i for i in range(len(ids))]
+                set_speed = libsumo.vehicle.setSpeed
+
+                def with_speed() -> int:
+                    for vid, v in zip(ids, speeds, strict=True):
+                        set_speed(vid, v)
+                    libsumo.simulationStep()
+                    return 1
+
+                steps2, elapsed2, load2 = _measure(with_speed, seconds, warmup)
+                n_set = libsumo.vehicle.getIDCount()
+                sim_time = libsumo.simulation.getTime()
+            finally:
+                libsumo.close()
+    except Exception as exc:  # an external system: report, never crash the bench
+        msg = _error_text(exc)
+        return _failed(raw_name, unit, "error", msg), _failed(set_name, unit, "error", msg)
+    version = _version("libsumo") or _version("eclipse-sumo")
+    net_note = (f"step length {SUMO_STEP_LENGTH} s, ring of 4 x 200 m two-lane roads (netgenerate 2x2 grid, "
+                f"4 priority junctions), {{n}} of {SUMO_VEHICLES} vehicles on the road at the end")
+    raw_row = _row(raw_name, steps / elapsed, unit, "— (reference)", net_note.format(n=n_raw), steps=steps,
+                   seconds=elapsed, vehicles_at_end=n_raw, version=version, load=load)
+    set_row = _row(set_name, steps2 / elapsed2, unit, "— (reference)",
+                   "libsumo.vehicle.setSpeed for every vehicle before each step; " + net_note.format(n=n_set),
+                   steps=steps2, seconds=elapsed2, vehicles_at_end=n_set, sim_time_at_end=sim_time,
+                   version=version, load=load2)
+    return raw_row, set_row
+
+
+# ---------------------------------------------------------------------- targets, table, output
+def _judge(results: dict) -> None:
+    """Fill ``target_met`` (and say so in the target column) where a target applies."""
+
+    def value(key: str) -> float | None:
+        row = results.get(key)
+        return None if row is None else row["value"]
+
+    sumo = value(KEY_SUMO_RAW)
+    reference = sumo if sumo is not None else SUMO_RAW_REFERENCE
+    ratio = value(KEY_RATIO)
+    checks = {KEY_ENV: lambda v: v >= ENV_TARGET,
+              KEY_ROLLOUT: lambda v: v >= reference,
+              KEY_ROLLOUT_PREBUILT: lambda v: v >= reference,
+              KEY_KERNEL: lambda v: v >= reference,
+              KEY_BATCHED: lambda v: v >= BATCHED_TARGET and (ratio is None or ratio >= RATIO_TARGET),
+              KEY_RATIO: lambda v: v >= RATIO_TARGET}
+    for key, check in checks.items():
+        row = results.get(key)
+        if row is None or row["value"] is None:
+            continue
+        if key in (KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL) and sumo is not None:
+            row["target"] = f">= SUMO raw stepping ({_fmt(sumo)} measured here)"
+        row["target_met"] = bool(check(row["value"]))
+        row["target"] += " (met)" if row["target_met"] else " (NOT met)"
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def format_table(results: dict) -> str:
+    """The Markdown table: system | figure | unit | target | note."""
+    lines = ["| system | figure | unit | target | note |", "|---|---:|---|---|---|"]
+    for row in results.values():
+        figure = _fmt(row["value"]) if row["status"] == "ok" else row["status"]
+        lines.append("| " + " | ".join(_cell(c) for c in (row["system"], figure, row["unit"], row["target"],
+                                                           row["note"])) + " |")
+    return "\n".join(lines)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _json_safe(obj):
+    """Replace non-finite floats (not valid JSON) with None, recursively."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
+    """Measure everything once, print the Markdown table and write ``out`` (JSON).
+
+    :param out: the JSON file to write (parent folders are created; written atomically).
+    :param quick: ~0.5 s per figure and 128 batched scenarios instead of ~3 s and 1024.
+    :param external: also measure highway-env and SUMO (libsumo).
+    :returns: the data written to ``out``.
+    """
+    out = Path(out)
+    seconds = SECONDS_QUICK if quick else SECONDS_FULL
+    warmup = WARMUP_QUICK if quick else WARMUP_FULL
+    n_batch = BATCH_QUICK if quick else BATCH_FULL
+    started = time.perf_counter()
+    machine = _machine()
+    results: dict[str, dict] = {}
+    sections = ["env", "rollout", "kernel", "build", "numpy", "batched"] + (["highway-env", "sumo"] if external
+                                                                               else [])
+    built = None
+    bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
+    for name in bar:
+        bar.set_postfix_str(name if name != "build" else f"building {n_batch} scenarios")
+        if name == "env":
+            results[KEY_ENV] = _bench_env(seconds, warmup)
+        elif name == "rollout":
+            results[KEY_ROLLOUT], results[KEY_ROLLOUT_PREBUILT] = _bench_rollout(seconds, warmup)
+        elif name == "kernel":
+            results[KEY_KERNEL] = _bench_kernel_single(seconds, warmup)
+        elif name == "build":
+            built = _build_batch(n_batch)
+        elif name == "numpy":
+            params, batch, _ = built
+            results[KEY_NUMPY] = _bench_numpy(params.model.Phi, batch.present.shape[1], seconds, warmup)
+        elif name == "batched":
+            params, batch, build_seconds = built
+            results[KEY_BATCHED] = _bench_batched(params, batch, build_seconds, seconds, warmup)
+            built = None
+            ratio = results[KEY_BATCHED]["value"] / results[KEY_NUMPY]["value"]
+            note = (f"batched kernel ({n_batch} scenarios, full logic) over the plain numpy limit "
+                    f"({NUMPY_BATCH} scenarios)")
+            if any("MACHINE BUSY" in results[k]["note"] for k in (KEY_BATCHED, KEY_NUMPY)):
+                note += "; UNRELIABLE: the machine was busy during one of the two figures"
+            results[KEY_RATIO] = _row("batched / numpy limit", ratio, "ratio", f">= {RATIO_TARGET:g}", note)
+        elif name == "highway-env":
+            results[KEY_HIGHWAY] = _bench_highway(seconds, warmup)
+        elif name == "sumo":
+            results[KEY_SUMO_RAW], results[KEY_SUMO_SET] = _bench_sumo(seconds, warmup)
+    bar.close()
+    if not external:
+        for key, system, unit in ((KEY_HIGHWAY, f"highway-env {HIGHWAY_ENV_ID}", "env steps/s"),
+                                  (KEY_SUMO_RAW, "SUMO (libsumo), raw simulationStep", "steps/s"),
+                                  (KEY_SUMO_SET, "SUMO (libsumo) + setSpeed each step", "steps/s")):
+            results[key] = _failed(system, unit, "skipped", "skipped (--skip-external)")
+    _judge(results)
+    machine["loadavg_end"] = _loadavg()
+    data = _json_safe({
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "quick": quick, "external": external, "seconds_per_figure": seconds, "warmup_seconds": warmup,
+        "total_seconds": time.perf_counter() - started,
+        "machine": machine,
+        "figures": {key: row["value"] for key, row in results.items()},
+        "results": results,
+    })
+    print(format_table(results))
+    busy = [row["system"] for row in results.values() if "MACHINE BUSY" in row["note"]]
+    if busy:
+        print(f"\nWARNING: the machine was busy with other work during {len(busy)} of the figures "
+              f"({'; '.join(busy)}); those figures understate the speed.")
+    print(f"\n{machine['cpu_count']} CPUs ({machine['cpu_model']}), Python {machine['python']}, numpy "
+          f"{machine['numpy']}, numba {machine['numba']}, {machine['platform']}; "
+          f"{seconds:g} s per figure; written to {out}")
+    _write_json(out, data)
+    return data

@@ -1,0 +1,274 @@
+"""Tests of cavenv.rollout and cavenv.metrics: Trajectory layout and files, determinism,
+the controller interface, and summarize() with hand-computed answers."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+import numpy as np
+import pytest
+from conftest import single_vehicle
+
+from cavenv import Controller, Trajectory, rollout, summarize
+from cavenv.config import CAVConfig
+from cavenv.simulator import CRASHED, DRIVING, EXITED, WAITING, SimParams, current_setpoints
+from controllers.nominal import NominalController
+
+CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1, "n_max": 8}, "horizon": 8.0,
+                           "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})
+SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
+                "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "J", "duration_s"}
+
+
+@pytest.fixture(scope="module")
+def traj() -> Trajectory:
+    return rollout(CFG, None, seed=3, stop_when_done=False)
+
+
+def test_shapes(traj):
+    T, N = CFG.n_steps, CFG.max_vehicles
+    assert traj.t.shape == (T,)
+    np.testing.assert_allclose(traj.t, (np.arange(T) + 1) * CFG.dt)
+    assert traj.X.shape == (T, N, 4)
+    assert traj.r.shape == traj.r_nominal.shape == traj.xy.shape == (T, N, 2)
+    for name in ("f", "f_hat", "heading", "active", "status", "nearest"):
+        assert getattr(traj, name).shape == (T, N), name
+    assert traj.route.shape == traj.present.shape == (N,)
+    assert traj.active.dtype == bool
+    np.testing.assert_array_equal(traj.active, traj.status == DRIVING)
+    assert traj.config == CFG
+    assert traj.seed == 3 and traj.controller == "nominal"
+
+
+def test_contents_are_consistent(traj):
+    # vehicles absent from the scenario never move; waiting vehicles have zero state
+    assert np.all(traj.status[:, ~traj.present] == WAITING)
+    waiting = traj.status == WAITING
+    assert np.all(traj.X[waiting] == 0.0)
+    # nominal controller: applied set-point equals r* on the road
+    np.testing.assert_array_equal(traj.r[traj.active], traj.r_nominal[traj.active])
+    np.testing.assert_array_equal(traj.r_nominal[..., 1], 0.0)
+    # the fault of vehicle 0 and its estimate
+    on = (traj.t - CFG.dt >= 2.0 - 1e-9) & traj.active[:, 0]
+    np.testing.assert_allclose(traj.f[on, 0], -0.5)
+    assert abs(traj.f_hat[on, 0][-1] + 0.5) < 0.01
+    # nearest is inf only when alone on the road
+    alone = traj.active.sum(axis=1) <= 1
+    assert np.all(np.isinf(traj.nearest[alone][traj.active[alone]]))
+
+
+def _entry_rows(traj):
+    """(T, N) True at the row where a vehicle has just entered (waiting before, driving now);
+    row 0 is left out (vehicles due at t = 0 are on the road before the first step)."""
+    prev = np.vstack([traj.status[:1], traj.status[:-1]])
+    return (prev == WAITING) & (traj.status == DRIVING)
+
+
+def test_xy_heading_match_geometry(traj):
+    params = SimParams.from_config(CFG)
+    act = traj.active & ~_entry_rows(traj)
+    pose = params.inter.poses(np.broadcast_to(traj.route, act.shape), traj.X[..., 0], traj.X[..., 1])
+    np.testing.assert_allclose(traj.xy[act], pose[act][:, :2], atol=1e-12)
+    np.testing.assert_allclose(traj.heading[act], pose[act][:, 2], atol=1e-12)
+
+
+def test_xy_at_the_entry_step(traj):
+    params = SimParams.from_config(CFG)
+    entry = _entry_rows(traj)
+    assert entry.any()
+    pose = params.inter.poses(np.broadcast_to(traj.route, entry.shape), traj.X[..., 0], traj.X[..., 1])
+    np.testing.assert_allclose(traj.xy[entry], pose[entry][:, :2], atol=1e-12)
+
+
+def test_save_load_round_trip(traj, tmp_path):
+    path = traj.save(tmp_path / "sub" / "ep")  # the .npz suffix is added, folders created
+    assert path.suffix == ".npz" and path.exists()
+    back = Trajectory.load(path)
+    for f in fields(Trajectory):
+        a, b = getattr(traj, f.name), getattr(back, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype, f.name
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        else:
+            assert a == b and type(a) is type(b), f.name
+    assert back.config == traj.config
+    assert back.config.config_hash() == CFG.config_hash()
+    assert summarize(back) == summarize(traj)
+    assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no temporary files left
+
+
+def test_load_rejects_other_files(tmp_path):
+    p = tmp_path / "other.npz"
+    np.savez(p, a=np.zeros(3))
+    with pytest.raises(ValueError, match="missing"):
+        Trajectory.load(p)
+
+
+def test_same_seed_identical_and_seeds_differ(traj):
+    again = rollout(CFG, None, seed=3, stop_when_done=False)
+    for f in fields(Trajectory):
+        a, b = getattr(traj, f.name), getattr(again, f.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        else:
+            assert a == b
+    other = rollout(CFG, None, seed=4, stop_when_done=False)
+    assert not np.array_equal(other.X, traj.X)
+
+
+def test_config_forms(tmp_path):
+    import yaml
+
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(CFG.to_dict()))
+    a = rollout(CFG, None, 1)
+    b = rollout(CFG.to_dict(), None, 1)
+    c = rollout(p, None, 1)
+    np.testing.assert_array_equal(a.X, b.X)
+    np.testing.assert_array_equal(a.X, c.X)
+    assert json.loads(a.config_json) == CFG.to_dict()
+
+
+def test_stop_when_done_ends_when_everyone_has_left(alone_cfg):
+    _, sc = single_vehicle(alone_cfg)
+    tr = rollout(alone_cfg, None, 0, scenario=sc)
+    assert tr.status[-1, 0] == EXITED
+    assert tr.t[-1] < alone_cfg.horizon
+    assert round(tr.t[-1] / alone_cfg.decision_dt, 9) % 1 == 0  # ends on a decision step
+    full = rollout(alone_cfg, None, 0, scenario=sc, stop_when_done=False)
+    assert len(full.t) == alone_cfg.n_steps
+    np.testing.assert_array_equal(full.X[:len(tr.t)], tr.X)
+
+
+# ---------------------------------------------------------------------- controllers
+class Recorder:
+    """Applies a constant lateral offset and records what it was shown."""
+
+    name = "recorder"
+
+    def __init__(self, dq=0.5):
+        self.dq = dq
+        self.inputs = []
+        self.resets = []
+
+    def reset(self, config, seed=None):
+        self.resets.append((config, seed))
+
+    def act(self, obs):
+        self.inputs.append(obs)
+        out = np.zeros((obs.X.shape[0], 2))
+        out[:, 1] = self.dq
+        return out
+
+
+def test_controller_interface_and_inputs():
+    ctrl = Recorder()
+    assert isinstance(ctrl, Controller) and isinstance(NominalController(), Controller)
+    tr = rollout(CFG, ctrl, seed=2, stop_when_done=False)
+    assert ctrl.resets == [(CFG, 2)]
+    assert len(ctrl.inputs) == CFG.n_steps // CFG.substeps
+    assert tr.controller == "recorder"
+    N = CFG.max_vehicles
+    for d, view in enumerate(ctrl.inputs):
+        assert view.t == pytest.approx(d * CFG.decision_dt)
+        assert view.X.shape == (N, 4) and view.r_nominal.shape == (N, 2) and view.f_hat.shape == (N,)
+        assert view.plan.shape[0] == N and view.detected.shape == (N,)
+        k = d * CFG.substeps - 1  # trajectory row of the state at time t
+        if k >= 0:
+            active = tr.status[k] == DRIVING
+            np.testing.assert_array_equal(view.active, active)
+            np.testing.assert_array_equal(view.X[active], tr.X[k][active])
+            assert np.all(view.X[~active] == 0.0)  # nothing is received from cars off the road
+            np.testing.assert_array_equal(view.f_hat, tr.f_hat[k])
+    # the lateral offset was applied: r_q = 0.5 (from the first step driven) and q settles to 0.5
+    np.testing.assert_allclose(tr.r[tr.active & ~_entry_rows(tr)][:, 1], 0.5)
+    np.testing.assert_array_equal(tr.r[_entry_rows(tr)], 0.0)  # nothing was applied before entering
+    for i in np.flatnonzero(tr.active[-1]):
+        k0 = int(np.flatnonzero(tr.active[:, i])[0])
+        if tr.t[-1] - tr.t[k0] >= 6.0:  # settled: critically damped with a 1 s time constant
+            assert abs(tr.X[-1, i, 1] - 0.5) < 0.02
+
+
+def test_controller_r_nominal_matches_current_setpoints():
+    ctrl = Recorder(dq=0.0)
+    rollout(CFG, ctrl, seed=2, stop_when_done=False)
+    from cavenv.schedule import build_scenario
+    from cavenv.simulator import BatchScenario, SimState, advance
+
+    params = SimParams.from_config(CFG)
+    sc = build_scenario(CFG, params.inter, np.random.default_rng(2))
+    batch = BatchScenario.stack([sc])
+    st = SimState.initial(batch)
+    for view in ctrl.inputs[:30]:
+        np.testing.assert_array_equal(view.r_nominal, current_setpoints(params, batch, st)[0])
+        np.testing.assert_array_equal(view.plan, sc.phases)
+        st, _, _ = advance(params, batch, st, np.zeros((1, CFG.max_vehicles, 2)), CFG.substeps)
+
+
+def test_nominal_controller_equals_no_controller(traj):
+    tr = rollout(CFG, NominalController(), seed=3, stop_when_done=False)
+    np.testing.assert_array_equal(tr.X, traj.X)
+    np.testing.assert_array_equal(tr.r, traj.r)
+    assert tr.controller == "nominal"
+
+
+def test_sensor_bias_is_in_the_broadcast_state():
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 6.0,
+                               "faults": [{"vehicle": 0, "onset": 1.0, "kind": "sensor_bias", "magnitude": 0.3}]})
+    _, sc = single_vehicle(cfg)
+    ctrl = Recorder(dq=0.0)
+    tr = rollout(cfg, ctrl, 0, scenario=sc, stop_when_done=False)
+    view = ctrl.inputs[40]  # t = 4 s
+    k = 40 * cfg.substeps - 1
+    assert view.X[0, 0] - tr.X[k, 0, 0] == pytest.approx(0.3, abs=1e-9)
+
+
+# ---------------------------------------------------------------------- summarize
+def _hand_made():
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 3}, "dt": 0.5, "decision_dt": 0.5,
+                               "horizon": 2.0, "speed_limit": 10.0, "delta": 2.0})
+    T, N = 4, 3
+    X = np.zeros((T, N, 4))
+    X[..., 2] = [[10.0, 8.0, 0.0], [10.2, 6.0, 0.0], [9.0, 0.0, 0.0], [9.0, 0.0, 0.0]]
+    status = np.array([[1, 1, 0], [1, 1, 0], [1, 3, 0], [2, 3, 0]], dtype=np.int8)
+    nearest = np.array([[5.0, 5.0, 0.0], [1.0, 1.0, 0.0], [np.inf, 0.5, 0.0], [np.inf, np.inf, 0.0]])
+    r_nom = np.zeros((T, N, 2))
+    r = r_nom.copy()
+    r[0, 0] = [1.0, 2.0]  # |dr|^2 = 5 while active
+    r[2, 1] = [3.0, 0.0]  # vehicle 1 crashed there: not counted
+    zeros = np.zeros((T, N))
+    return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros,
+                           xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
+                           nearest=nearest, route=np.zeros(N, dtype=np.int64),
+                           present=np.array([True, True, False]), config_json=json.dumps(cfg.to_dict()),
+                           seed=7, controller="hand")
+
+
+def test_summarize_known_answers():
+    cfg, tr = _hand_made()
+    m = summarize(tr)
+    assert set(m) == SUMMARY_KEYS
+    assert m["controller"] == "hand" and m["seed"] == 7
+    assert m["vehicles"] == 2
+    assert m["exited"] == 1 and m["collisions"] == 1
+    assert m["min_distance_m"] == 1.0  # 0.5 is after vehicle 1 crashed
+    assert m["delta_violation_steps"] == 2  # both vehicles at row 1
+    assert m["delta_violation_s"] == 0.5  # one time step with a violation
+    speeds = np.array([10.0, 8.0, 10.2, 6.0, 9.0])
+    assert m["mean_speed_ratio"] == pytest.approx(speeds.mean() / 10.0)
+    assert m["speeding_s"] == 0.5  # 10.2 > 10 + 0.05 once
+    J = (np.sum((10.0 - speeds) ** 2) + cfg.reward.setpoint_weight * 5.0) * 0.5
+    assert m["J"] == pytest.approx(J)
+    assert m["duration_s"] == 2.0
+    json.dumps(m)  # ready for JSON
+
+
+def test_summarize_of_a_real_rollout(traj):
+    m = summarize(traj)
+    assert set(m) == SUMMARY_KEYS
+    assert m["vehicles"] == int(traj.present.sum())
+    assert m["collisions"] == int(np.sum(traj.status[-1] == CRASHED))
+    assert m["duration_s"] == pytest.approx(CFG.horizon)
+    assert 0.0 < m["mean_speed_ratio"] <= 1.0 + CFG.speed_tolerance / CFG.speed_limit
+    assert m["J"] >= 0.0 and np.isfinite(m["J"])
