@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from .adaptive_observer import ObserverGains, design_observer, observer_correct, observer_predict
+from .adaptive_observer import ObserverGains, design_observer, observer_correct
 from .config import CAVConfig
 from .faults import SENSOR_BIAS, fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_pose
@@ -53,7 +53,7 @@ N_ACC = 10
 
 # Layout of the scalar parameter vector passed to the kernel.
 P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_DIAG_ON, P_GAMMA, P_THRESH, \
-    P_HOLD, P_FMAX = range(16)
+    P_HOLD, P_FMAX, P_LAMBDA = range(17)
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class SimParams:
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
                             cfg.v2v_range, float(d.estimator == "adaptive_observer"), observer.gamma,
-                            d.threshold, d.hold, d.f_max])
+                            d.threshold, d.hold, d.f_max, d.observer_pole])
         return cls(cfg, Intersection(cfg.intersection), model, observer, scalars)
 
 
@@ -169,7 +169,7 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
         buffers = _EMPTY_RECORD
     kernel = _advance_parallel if B >= 32 else _advance_serial
     m, ob = params.model, params.observer
-    kernel(n_sub, state.k, params.scalars, m.Phi, m.Gamma_r, m.Gamma_u, ob.L, ob.F, params.inter.table,
+    kernel(n_sub, state.k, params.scalars, m.Phi, m.Gamma_r, m.Gamma_u, ob.F, params.inter.table,
            batch.route, batch.phases, batch.start_step, batch.pred, batch.fault, batch.present,
            np.ascontiguousarray(delta_r, dtype=np.float64), X, status, X_hat, f_hat, alarm, detected_at, acc,
            record, *buffers)
@@ -181,14 +181,14 @@ _EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)
                  np.zeros((0, 0, 0)))
 
 
-def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases, start_step, pred, fault,
+def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                   present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
                   rX, rf, rr, rpose, rstatus, rnear, rfhat):
     B, N = X.shape[0], X.shape[1]
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     diag_on, gamma, thresh, hold_time = par[P_DIAG_ON] > 0.0, par[P_GAMMA], par[P_THRESH], par[P_HOLD]
-    f_max = par[P_FMAX]
+    f_max, lam = par[P_FMAX], par[P_LAMBDA]
     for b in prange(B):
         acc[b, :, A_MIN_DIST] = np.inf
         r_p = np.zeros(N)
@@ -198,6 +198,8 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
         pose = np.zeros((N, 3))
         ymeas = np.zeros(4)
         x_pred = np.zeros((N, 4))
+        base = np.zeros((N, 4))
+        nearest = np.zeros(N)
         for m in range(n_sub):
             k = k0 + m
             t = k * dt
@@ -214,30 +216,33 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
                 a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
                 f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
                                          fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
-                u[i] = f + uc
                 acc[b, i, A_FAULT] = f
                 acc[b, i, A_RNOM] = rn
-                if diag_on:  # the on-board observer predicts from the measured state y_k
+                rq = dr[b, i, 1]
+                for c in range(4):  # the fault-free exact-ZOH step, shared by plant and observer
+                    base[i, c] = (Phi[c, 0] * X[b, i, 0] + Phi[c, 1] * X[b, i, 1] + Phi[c, 2] * X[b, i, 2]
+                                  + Phi[c, 3] * X[b, i, 3] + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * uc)
+                u[i] = f
+                if diag_on:
+                    # observer prediction from the measured y_k = X + off e_1 (adaptive_observer):
+                    # Phi x_hat + L (y - x_hat) + ... = Phi y - lam (y - x_hat) + Gr r + Gu (f_hat + u_c)
                     off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
                     for c in range(4):
-                        ymeas[c] = X[b, i, c]
-                    ymeas[0] += off
-                    observer_predict(Phi, Gr, Gu, Lobs, X_hat[b, i], ymeas, r_p[i], dr[b, i, 1], f_hat[b, i], uc,
-                                     x_pred[i])
+                        y_c = X[b, i, c] + (off if c == 0 else 0.0)
+                        x_pred[i, c] = (base[i, c] + Phi[c, 0] * off + Gu[c] * f_hat[b, i]
+                                        - lam * (y_c - X_hat[b, i, c]))
             # 2. exact ZOH update
             for i in range(N):
                 moved[i] = status[b, i] == DRIVING
                 if not moved[i]:
                     continue
-                x0, x1, x2, x3 = X[b, i, 0], X[b, i, 1], X[b, i, 2], X[b, i, 3]
+                x0 = X[b, i, 0]
                 if hold[i]:  # a stopped car ("stop" fault) stays where it is
                     X[b, i, 2] = 0.0
                     X[b, i, 3] = 0.0
                 else:
-                    rq = dr[b, i, 1]
                     for c in range(4):
-                        X[b, i, c] = (Phi[c, 0] * x0 + Phi[c, 1] * x1 + Phi[c, 2] * x2 + Phi[c, 3] * x3
-                                      + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * u[i])
+                        X[b, i, c] = base[i, c] + Gu[c] * u[i]
                     if X[b, i, 2] < 0.0:
                         X[b, i, 2] = 0.0
                         if X[b, i, 0] < x0:
@@ -264,7 +269,7 @@ def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Lobs, Fobs, table, route, phases,
                 if status[b, i] == DRIVING or status[b, i] == CRASHED:
                     x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
                     pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
-            nearest = np.full(N, np.inf)
+            nearest[:] = np.inf
             for i in range(N):
                 si = status[b, i]
                 if si != DRIVING and si != CRASHED:
