@@ -82,32 +82,53 @@ def make_phases(out: np.ndarray, t0: float, s0: float, vmax: float, vc: float, t
 @njit(cache=True)
 def _first_feasible(t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, vcs, ths, bs,
                     grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin):
-    """Index (m, k) of the first candidate (vcs[m], ths[m], bs[k]) without conflict, or (-1, -1)."""
+    """Index (m, k) of the first candidate (vcs[m], ths[m], bs[k]) without conflict, or (-1, -1).
+
+    Conflicts of successive candidates tend to sit at the same time, so the grid points around
+    the last conflict found are checked first (same answer, fewer checks).
+    """
     ph = np.empty((N_PHASES, 4))
     dmin2 = dmin * dmin
+    g_first = int(math.ceil(t0 / grid_dt - 1e-9))
+    hint = -1
     for m in range(vcs.shape[0]):
         for kb in range(bs.shape[0]):
             if not make_phases(ph, t0, s0, vmax, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box):
                 break
-            ok = True
-            g = int(math.ceil(t0 / grid_dt - 1e-9))
-            while g < n_grid and ok:
-                s, _, _ = profile_eval(ph, g * grid_dt)
-                if s >= l_tot:
-                    break
-                x, y, h = route_pose(table, route, s, 0.0)
-                for j in range(n_comm):
-                    if g < comm_on[j, 0] or g >= comm_on[j, 1]:
-                        continue
-                    dx, dy = comm[j, g, 0] - x, comm[j, g, 1] - y
-                    if dx * dx + dy * dy < dmin2 or rectangles_overlap(
-                            x, y, h, comm[j, g, 0], comm[j, g, 1], comm[j, g, 2], hl, hw):
-                        ok = False
+            bad = -1
+            if hint >= 0:
+                for g in range(max(g_first, hint - 10), min(n_grid, hint + 11)):
+                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
+                        bad = g
                         break
-                g += 1
-            if ok:
+            if bad < 0:
+                for g in range(g_first, n_grid):
+                    if profile_eval(ph, g * grid_dt)[0] >= l_tot:
+                        break
+                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
+                        bad = g
+                        break
+            if bad < 0:
                 return m, kb
+            hint = bad
     return -1, -1
+
+
+@njit(cache=True, inline="always")
+def _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
+    """Does the candidate ``ph`` meet a reserved vehicle at grid point g?"""
+    s, _, _ = profile_eval(ph, g * grid_dt)
+    if s >= l_tot:
+        return False
+    x, y, h = route_pose(table, route, s, 0.0)
+    for j in range(n_comm):
+        if g < comm_on[j, 0] or g >= comm_on[j, 1]:
+            continue
+        dx, dy = comm[j, g, 0] - x, comm[j, g, 1] - y
+        if dx * dx + dy * dy < dmin2 or rectangles_overlap(x, y, h, comm[j, g, 0], comm[j, g, 1], comm[j, g, 2],
+                                                           hl, hw):
+            return True
+    return False
 
 
 @njit(cache=True)
