@@ -95,7 +95,6 @@ from .simulator import (
     SimParams,
     SimState,
     advance,
-    measured_states,
 )
 
 __all__ = ["env", "parallel_env", "raw_env", "CAVFTCEnv"]
@@ -170,7 +169,7 @@ class CAVFTCEnv(ParallelEnv):
             raise RuntimeError("step() before reset(): call env.reset(seed=...) first")
         dr = self._actions_to_array(actions)
         cfg = self.config
-        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps)
+        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps, inplace=True)
         acc = acc[0]
         w = cfg.reward
         rewards, terms, truncs, accs = {}, {}, {}, {}
@@ -279,13 +278,12 @@ class CAVFTCEnv(ParallelEnv):
             status = self._state.status[0]
             if (status == DRIVING).any() or not ((status == WAITING) & self.scenario.present).any():
                 return
-            self._state, _, _ = advance(self.params, self._batch, self._state, zero, cfg.substeps)
+            self._state, _, _ = advance(self.params, self._batch, self._state, zero, cfg.substeps, inplace=True)
 
     def _observations(self, extra: set[str] = frozenset()) -> dict:
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
-        X = measured_states(self._batch, st, cfg.dt)[0]  # what the vehicles measure and broadcast
-        build_observations(X, st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
+        build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred, sc.fault,
                            st.f_hat[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)

@@ -30,6 +30,7 @@ import numpy as np
 from numba import njit
 
 from .config import CAVConfig
+from .faults import sensor_offset
 from .geometry import C_LIN, C_LTOT, route_pose
 from .schedule import setpoint_p
 
@@ -59,11 +60,18 @@ def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.
 
 
 @njit(cache=True)
-def build_observations(X, status, route, table, phases, pred, f_hat, t, kp, kd, kc,
+def build_observations(X_true, status, route, table, phases, pred, fault, f_hat, t, kp, kd, kc,
                        n_neighbors, v2v_range, out, pose):
     """Fill ``out`` (N, obs_dim) for one scenario (rows of vehicles not yet entered are zero) and
-    ``pose`` (N, 3) with the plane poses of the vehicles on the road."""
-    N = X.shape[0]
+    ``pose`` (N, 3) with the plane poses the vehicles broadcast.
+
+    Everything is built from the states as measured and broadcast: a ``sensor_bias`` fault
+    offsets p (``fault`` is the scenario's (N, 4) fault table).
+    """
+    N = X_true.shape[0]
+    X = X_true.copy()
+    for i in range(N):
+        X[i, 0] += sensor_offset(fault[i, 0], fault[i, 1], fault[i, 2], t)
     out[:] = 0.0
     pose[:] = 0.0
     vel = np.zeros((N, 2))

@@ -146,18 +146,18 @@ class Recording:
 
 
 def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray,
-            n_sub: int, record: bool = False) -> tuple[SimState, np.ndarray, Recording | None]:
+            n_sub: int, record: bool = False, inplace: bool = False) -> tuple[SimState, np.ndarray, Recording | None]:
     """Advance ``n_sub`` physics steps with the set-point increments held; a pure function.
 
     :param delta_r: (B, N, 2) [m] set-point increments, held over the ``n_sub`` steps.
+    :param inplace: reuse the arrays of ``state`` for the new state (saves the copies when the
+        caller owns the state and drops the old one, as the env does).
     :returns: the new state, the accumulator (B, N, N_ACC) of this call, and the per-step
         recording when ``record`` is true.
     """
     B, N = batch.present.shape
-    X = state.X.copy()
-    status = state.status.copy()
-    X_hat, f_hat, alarm, detected_at = (state.X_hat.copy(), state.f_hat.copy(), state.alarm.copy(),
-                                        state.detected_at.copy())
+    arrays = (state.X, state.status, state.X_hat, state.f_hat, state.alarm, state.detected_at)
+    X, status, X_hat, f_hat, alarm, detected_at = arrays if inplace else (a.copy() for a in arrays)
     acc = np.zeros((B, N, N_ACC))
     if record:
         rec = Recording(np.zeros((n_sub, B, N, 4)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)),
