@@ -31,6 +31,8 @@ class ControllerInput:
     :param pred: (N,) coupled same-lane predecessor, -1 for none.
     :param plan: (N, P, 4) the reserved speed profiles (the reservation every vehicle shares,
         :mod:`cavenv.schedule`), from which r* at future times follows.
+    :param f_true: (N,) [m/s^2] the true faults, given only to controllers that declare
+        ``privileged = True`` (oracle baselines); None otherwise.
     """
 
     t: float
@@ -42,6 +44,7 @@ class ControllerInput:
     route: np.ndarray
     pred: np.ndarray
     plan: np.ndarray
+    f_true: np.ndarray | None = None
 
 
 @runtime_checkable

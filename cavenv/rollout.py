@@ -129,6 +129,8 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     nearest = np.zeros((T, N))
     fh = np.zeros((T, N))
     zero = np.zeros((N, 2))
+    privileged = bool(getattr(controller, "privileged", False))
+    f_now = np.zeros(N)  # true fault of the last physics step, for privileged controllers
     end = T
     for d in range(n_dec):
         if controller is None:
@@ -139,7 +141,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
                 X=np.where((state.status[0] == DRIVING)[:, None], measured_states(batch, state, cfg.dt)[0], 0.0),
                 active=state.status[0] == DRIVING, r_nominal=current_setpoints(params, batch, state)[0],
                 f_hat=state.f_hat[0].copy(), detected=state.detected[0].copy(), route=sc.route, pred=sc.pred,
-                plan=sc.phases)
+                plan=sc.phases, f_true=f_now.copy() if privileged else None)
             dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
         sl = slice(d * n_sub, (d + 1) * n_sub)
@@ -147,6 +149,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
             rec.nearest[:, 0], rec.pose[:, 0]
         rn[sl, :, 0] = rec.r_nominal_p[:, 0]
         fh[sl] = rec.f_hat[:, 0]
+        f_now = rec.f[-1, 0]
         moved = rec.r_nominal_p[:, 0] != 0.0  # r*_p > 0 on the road (it leads p), 0 off it
         r[sl] = rn[sl] + np.where(moved[..., None], dr[None], 0.0)
         if stop_when_done and not np.any((state.status[0] <= DRIVING) & sc.present):

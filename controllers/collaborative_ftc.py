@@ -104,7 +104,10 @@ class CollaborativeFTC:
             raise RuntimeError("CollaborativeFTC.act() before reset()")
         N = obs.X.shape[0]
         dr = np.zeros((N, 2))
-        faulty = obs.detected & obs.active
+        # a declared fault stays declared, also after the faulty vehicle has left: the healthy
+        # vehicles it displaced keep their tuning (re-optimised without it) instead of jumping
+        # back to a stale r*
+        faulty = obs.detected.copy()
         if not faulty.any():
             self._theta = None
             self._hold[:] = 0.0
@@ -215,7 +218,8 @@ class CollaborativeFTC:
         Every pair of predicted vehicles at every sample after both started, except pairs side
         by side in separate lanes (nearly parallel, lateral gap > width + 0.5 m: with
         Delta r_q = 0 they cannot meet), and for each of the 3 x 3 circle pairs of their
-        footprint covers the reference ``min(2 r + margin, planned distance - 0.1 m)``.
+        footprint covers the reference ``min(2 r + margin, planned distance - 0.1 m)``; of these
+        the 2 circle pairs closest in the plan are kept.
         """
         cfg = self.cfg
         n = len(P.idx)
@@ -235,10 +239,13 @@ class CollaborativeFTC:
         d_plan = np.linalg.norm(cc[s_idx, a][:, :, None] - cc[s_idx, b][:, None, :], axis=-1)  # (M, 3, 3)
         _, radius = self._circles()
         ref = np.minimum(2.0 * radius + self.margin, d_plan - 0.1)
-        ca, cb = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+        # of the 3 x 3 circle pairs keep the 2 closest in the plan (the ones that can touch first)
         M = len(s_idx)
-        rep = np.repeat(np.arange(M), 9)
-        return a[rep], b[rep], s_idx[rep], np.tile(ca.ravel(), M), np.tile(cb.ravel(), M), ref.reshape(-1)
+        flat_ref = ref.reshape(M, 9)
+        keep = np.argsort(d_plan.reshape(M, 9), axis=1)[:, :2]
+        rows = np.repeat(np.arange(M), 2)
+        k = keep.ravel()
+        return a[rows], b[rows], s_idx[rows], k // 3, k % 3, flat_ref[rows, k]
 
     def _constrained(self, P: WindowPrediction, obs: ControllerInput, z_ls: np.ndarray):
         """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
@@ -250,7 +257,7 @@ class CollaborativeFTC:
         fault has already eaten into a gap that no set-point change can restore at once.  J and
         the penalties are sums of squares, so the problem is solved as a bounded nonlinear least
         squares (trust-region reflective, Gauss-Newton Jacobian), constraining the pair-samples
-        that come within 10 m (growing that set with what the solution brings near) and raising
+        that come within 5 m (growing that set with what the solution brings near) and raising
         the penalty until the predicted violations are below 5 cm.
         """
         cfg = self.cfg
@@ -313,12 +320,12 @@ class CollaborativeFTC:
         m = self._bound
         z0 = np.zeros(nz)
         z, res = z0, None
-        sel[0] = margins(z0)[1] < 10.0
+        sel[0] = margins(z0)[1] < 5.0
         for _ in range(5):
             res = least_squares(residuals, z, jac=jacobian, bounds=(-m, m), method="trf", max_nfev=30)
             z = res.x
             v_margin, d_margin = margins(z)
-            grown = sel[0] | (d_margin < 10.0)
+            grown = sel[0] | (d_margin < 5.0)
             if min(v_margin, d_margin.min(initial=np.inf)) >= -0.05 and (grown == sel[0]).all():
                 break
             if (grown == sel[0]).all():
