@@ -1,6 +1,7 @@
 """Safety, throughput and objective metrics of a :class:`~cavenv.rollout.Trajectory`.
 
-All metrics are over vehicles while they drive.  ``J`` is the objective of (12),
+All metrics are over vehicles while they drive.  ``max_decel_mps2`` is the hardest braking
+[m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``).  ``J`` is the objective of (12),
 :math:`\\int (\\tilde x^T \\tilde x + \\vartheta \\Delta r^T \\Delta r) dt` with
 :math:`\\tilde x_i = M - \\dot p_i`, in [m^2/s]; ``mean_speed_ratio`` is the mean of
 :math:`\\dot p_i / M`.
@@ -25,6 +26,8 @@ def summarize(traj: Trajectory) -> dict:
     viol = act & (traj.nearest < cfg.delta)
     final = traj.status[-1] if len(traj.t) else np.zeros_like(traj.present, dtype=np.int8)
     n = int(traj.present.sum())
+    accel = np.diff(speed, axis=0) / dt
+    moving = act[1:] & act[:-1]
     J = float(np.sum(np.where(act, (M - speed) ** 2 + cfg.reward.setpoint_weight * np.sum(dr ** 2, -1), 0.0)) * dt)
     return {
         "controller": traj.controller,
@@ -37,6 +40,7 @@ def summarize(traj: Trajectory) -> dict:
         "delta_violation_s": float(viol.any(axis=1).sum() * dt),
         "mean_speed_ratio": float(speed[act].mean() / M) if act.any() else 0.0,
         "speeding_s": float(np.sum(act & (speed > M + cfg.speed_tolerance)) * dt),
+        "max_decel_mps2": float(-accel[moving].min()) if moving.any() else 0.0,
         "J": J,
         "duration_s": float(traj.t[-1]) if len(traj.t) else 0.0,
     }

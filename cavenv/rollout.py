@@ -29,7 +29,8 @@ class Trajectory:
     set-points and ``r_nominal`` r* [m]; ``f`` true fault and ``f_hat`` its estimate
     [m/s^2]; ``xy`` plane position [m] and ``heading`` [rad]; ``active`` driving;
     ``status`` (0 waiting, 1 driving, 2 exited, 3 crashed); ``nearest`` distance to the
-    nearest other vehicle on the road [m] (inf when alone).
+    nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each
+    vehicle declared a fault (inf: never).
     """
 
     t: np.ndarray
@@ -43,6 +44,7 @@ class Trajectory:
     active: np.ndarray
     status: np.ndarray
     nearest: np.ndarray
+    detected_at: np.ndarray
     route: np.ndarray
     present: np.ndarray
     config_json: str
@@ -158,7 +160,8 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     t = (np.arange(end) + 1) * cfg.dt
     return Trajectory(t=t, X=X[:end], r=r[:end], r_nominal=rn[:end], f=f[:end], f_hat=fh[:end],
                       xy=pose[:end, :, :2], heading=pose[:end, :, 2], active=status[:end] == DRIVING,
-                      status=status[:end], nearest=nearest[:end], route=sc.route.copy(),
+                      status=status[:end], nearest=nearest[:end], detected_at=state.detected_at[0].copy(),
+                      route=sc.route.copy(),
                       present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),
                       controller=name)
 

@@ -91,6 +91,7 @@ class CollaborativeFTC:
         self.cfg = config
         self._bound = config.max_delta_r
         self.inter = Intersection(config.intersection)
+        self._can_meet = routes_can_meet(self.inter, config.vehicle.width + 0.5)
         self._theta: np.ndarray | None = None   # (K, N) gains of the current window
         self._t_opt = -np.inf
         self._f_opt = 0.0
@@ -215,37 +216,31 @@ class CollaborativeFTC:
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
-        Every pair of predicted vehicles at every sample after both started, except pairs side
-        by side in separate lanes (nearly parallel, lateral gap > width + 0.5 m: with
-        Delta r_q = 0 they cannot meet), and for each of the 3 x 3 circle pairs of their
-        footprint covers the reference ``min(2 r + margin, planned distance - 0.1 m)``; of these
-        the 2 circle pairs closest in the plan are kept.
+        Every pair of predicted vehicles at every sample after both started, except pairs whose
+        routes never come within a car width + 0.5 m of each other (parallel lanes: with
+        Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
+        footprint covers the reference ``max(min(2 r + margin, planned distance - 0.1 m), 2 r + 0.1 m)``.
         """
-        cfg = self.cfg
         n = len(P.idx)
         plan_p = np.array([[profile_eval(obs.plan[g], t)[0] for g in P.idx] for t in P.t])
         plan_pose = self.inter.poses(np.broadcast_to(obs.route[P.idx], plan_p.shape), plan_p)
         ia, ib = np.triu_indices(n, 1)
-        ha, hb = plan_pose[:, ia, 2], plan_pose[:, ib, 2]
-        dx, dy = plan_pose[:, ib, 0] - plan_pose[:, ia, 0], plan_pose[:, ib, 1] - plan_pose[:, ia, 1]
-        lateral = np.abs(-np.sin(ha) * dx + np.cos(ha) * dy)
-        apart = (np.abs(np.sin(ha - hb)) < 0.2) & (lateral > cfg.vehicle.width + 0.5)
+        ra, rb = obs.route[P.idx[ia]], obs.route[P.idx[ib]]
         sel = P.t[:, None] >= np.maximum(obs.plan[P.idx[ia], 0, 0], obs.plan[P.idx[ib], 0, 0])[None]
-        sel &= ~apart
+        sel &= self._can_meet[ra, rb][None]
         sel[0] = False
         s_idx, p_idx = np.nonzero(sel)
         cc = self._circle_centres(plan_pose)  # (S+1, n, 3, 2)
         a, b = ia[p_idx], ib[p_idx]
         d_plan = np.linalg.norm(cc[s_idx, a][:, :, None] - cc[s_idx, b][:, None, :], axis=-1)  # (M, 3, 3)
         _, radius = self._circles()
-        ref = np.minimum(2.0 * radius + self.margin, d_plan - 0.1)
-        # of the 3 x 3 circle pairs keep the 2 closest in the plan (the ones that can touch first)
+        # a pass the plan made closer than the margin stays allowed, but never closer than the
+        # circles touching (+ 0.1 m): that keeps the car bodies apart in any relative pose
+        ref = np.maximum(np.minimum(2.0 * radius + self.margin, d_plan - 0.1), 2.0 * radius + 0.1)
         M = len(s_idx)
-        flat_ref = ref.reshape(M, 9)
-        keep = np.argsort(d_plan.reshape(M, 9), axis=1)[:, :2]
-        rows = np.repeat(np.arange(M), 2)
-        k = keep.ravel()
-        return a[rows], b[rows], s_idx[rows], k // 3, k % 3, flat_ref[rows, k]
+        rows = np.repeat(np.arange(M), 9)
+        k = np.tile(np.arange(9), M)
+        return a[rows], b[rows], s_idx[rows], k // 3, k % 3, ref.reshape(M, 9)[rows, k]
 
     def _constrained(self, P: WindowPrediction, obs: ControllerInput, z_ls: np.ndarray):
         """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
@@ -335,3 +330,24 @@ class CollaborativeFTC:
             z = z0
         return z, {"solver_status": int(res.status), "worst_margin": worst(z), "worst_margin_zero": worst(z0),
                    "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}
+
+
+def routes_can_meet(inter: Intersection, clearance: float, step: float = 1.0) -> np.ndarray:
+    """(R, R) bool: do the centre lines of two routes come within ``clearance`` [m]?
+
+    Vehicles on routes that never do cannot touch whatever their timing (lateral offsets stay
+    0 under this controller), so their pairs need no distance constraint.
+    """
+    from cavenv.geometry import C_LTOT
+
+    pts = []
+    for r in range(len(inter.routes)):
+        p = np.arange(0.0, inter.table[r, C_LTOT] + step, step)
+        pts.append(inter.poses(np.full(p.shape, r), p)[:, :2])
+    R = len(pts)
+    out = np.zeros((R, R), dtype=bool)
+    for a in range(R):
+        for b in range(a, R):
+            d = np.sqrt(((pts[a][:, None, :] - pts[b][None, :, :]) ** 2).sum(-1)).min()
+            out[a, b] = out[b, a] = d < clearance
+    return out

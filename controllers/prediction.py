@@ -14,7 +14,8 @@ zero-order-hold approximation of (12), Sec. V.C), S placing the longitudinal inc
 tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K blocks of n_tuned).
 ``x_nom`` and the sensitivity ``G`` (S+1, 4n, K n_tuned) are computed by one recursion each,
 a matrix product per sample: no per-candidate simulation inside the optimiser.  The fault
-estimates are held constant over the window; the coupling graph is the one at t_0.
+estimates are held constant over the window; the coupling graph is the one at t_0 (also in
+the feedforward of r*).
 """
 
 from __future__ import annotations
@@ -72,7 +73,10 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     tuned = np.array([k for k, g in enumerate(idx) if not faulty[g]], dtype=int)
     m = len(tuned)
     t = t0 + h * np.arange(S + 1)
-    rstar = plan_setpoints(cfg, plan, pred, active if present is None else present, t)[:, idx]  # (S+1, n, 2)
+    # r* sampled at the middle of each sample interval, as the simulator does (no ramp lag), with
+    # the coupling feedforward only where the coupling is on now (the predecessor is driving)
+    pred_now = np.where((pred >= 0) & active[np.maximum(pred, 0)], pred, -1)
+    rstar = plan_setpoints(cfg, plan, pred_now, active if present is None else present, t + 0.5 * h)[:, idx]
     f_in = np.where(faulty[idx], f_hat[idx], 0.0)
     x = np.empty((S + 1, 4 * n))
     x[0] = X[idx].ravel()

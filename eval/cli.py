@@ -1,4 +1,4 @@
-"""The ``cavftc`` command line: ``cavftc run``, ``cavftc bench``."""
+"""The ``cavftc`` command line: ``cavftc run``, ``cavftc reproduce``, ``cavftc bench``."""
 
 from __future__ import annotations
 
@@ -18,6 +18,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("out/run"), help="output folder (default out/run)")
     run.add_argument("--gif", action="store_true", help="also save the episode as an animated GIF")
 
+    rep = sub.add_parser("reproduce", help="the paper's example with and without FTC: figures 5-8 and a summary")
+    rep.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output folder (default out/reproduce)")
+    rep.add_argument("--config", type=Path, default=None, help="YAML config (default configs/reproduce.yaml)")
+    rep.add_argument("--seed", type=int, default=None, help="scenario seed (default 688)")
+
     bench = sub.add_parser("bench", help="measure simulator speed and compare with other simulators")
     bench.add_argument("--out", type=Path, default=Path("out/bench.json"), help="JSON output (default out/bench.json)")
     bench.add_argument("--quick", action="store_true", help="shorter measurements (for tests)")
@@ -32,6 +37,11 @@ def main(argv: list[str] | None = None) -> int:
             from .run_example import run_example
 
             run_example(config=args.config, seed=args.seed, out_dir=args.out, gif=args.gif)
+        elif args.command == "reproduce":
+            from .reproduce import REPRODUCE_SEED, run_reproduce
+
+            run_reproduce(out_dir=args.out, config=args.config,
+                          seed=REPRODUCE_SEED if args.seed is None else args.seed)
         elif args.command == "bench":
             from .bench import run_bench
 

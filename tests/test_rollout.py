@@ -18,7 +18,8 @@ from controllers.nominal import NominalController
 CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1, "n_max": 8}, "horizon": 8.0,
                            "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})
 SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
-                "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "J", "duration_s"}
+                "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "max_decel_mps2", "J",
+                "duration_s"}
 
 
 @pytest.fixture(scope="module")
@@ -240,7 +241,7 @@ def _hand_made():
     zeros = np.zeros((T, N))
     return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros,
                            xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
-                           nearest=nearest, route=np.zeros(N, dtype=np.int64),
+                           nearest=nearest, detected_at=np.full(N, np.inf), route=np.zeros(N, dtype=np.int64),
                            present=np.array([True, True, False]), config_json=json.dumps(cfg.to_dict()),
                            seed=7, controller="hand")
 
@@ -258,6 +259,7 @@ def test_summarize_known_answers():
     speeds = np.array([10.0, 8.0, 10.2, 6.0, 9.0])
     assert m["mean_speed_ratio"] == pytest.approx(speeds.mean() / 10.0)
     assert m["speeding_s"] == 0.5  # 10.2 > 10 + 0.05 once
+    assert m["max_decel_mps2"] == pytest.approx(4.0)  # vehicle 1: 8 -> 6 m/s in 0.5 s
     J = (np.sum((10.0 - speeds) ** 2) + cfg.reward.setpoint_weight * 5.0) * 0.5
     assert m["J"] == pytest.approx(J)
     assert m["duration_s"] == 2.0

@@ -1,0 +1,196 @@
+"""The collaborative FTC (16)-(17), its prediction, and the baselines, end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cavenv import CAVConfig, make_config, rollout, summarize
+from cavenv.group_model import group_discrete
+from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
+from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
+from controllers.collaborative_ftc import CollaborativeFTC
+from controllers.nominal import NominalController
+from controllers.prediction import predict_window
+from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
+
+REPRO = make_config(REPRODUCE_CONFIG)
+N_FAULTS = 50
+
+
+def random_faults(n: int, seed: int = 0) -> list[tuple[CAVConfig, int]]:
+    """n random small bias faults (vehicle, onset, magnitude) on random scenarios of the
+    reproduction's plant (slow vehicle loop)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        fault = {"vehicle": int(rng.integers(0, 10)), "onset": float(rng.uniform(2.0, 10.0)), "kind": "bias",
+                 "magnitude": float(rng.uniform(-1.0, -0.3))}
+        out.append((REPRO.replace(faults=[fault]), int(rng.integers(0, 1000))))
+    return out
+
+
+@pytest.fixture(scope="module")
+def fault_runs():
+    """Summaries of nominal, fixed-theta and constrained-FTC runs over the random faults."""
+    runs = []
+    for cfg, seed in random_faults(N_FAULTS):
+        runs.append({name: summarize(rollout(cfg, c, seed))
+                     for name, c in (("nominal", NominalController()), ("fixed", FixedTheta()),
+                                     ("ftc", CollaborativeFTC()))})
+    return runs
+
+
+@pytest.fixture(scope="module")
+def reproduce_runs():
+    return {c.name: rollout(REPRO, c, REPRODUCE_SEED) for c in
+            (NominalController(), CollaborativeFTC("paper"), CollaborativeFTC(), FixedTheta(), LocalAccommodation(),
+             OracleFTC())}
+
+
+# ---------------------------------------------------------------------- the headline results
+def test_reproduce_scenario_fault_breaks_safety_without_ftc_and_not_with_it(reproduce_runs):
+    nominal, ftc = summarize(reproduce_runs["nominal"]), summarize(reproduce_runs["ftc"])
+    assert nominal["collisions"] > 0
+    assert ftc["collisions"] == 0 and ftc["delta_violation_steps"] == 0
+    assert ftc["min_distance_m"] > REPRO.delta
+
+
+def test_random_small_faults_ftc_is_safe_where_nominal_is_not(fault_runs):
+    unsafe = [r for r in fault_runs if r["nominal"]["collisions"] or r["nominal"]["delta_violation_steps"]]
+    assert len(unsafe) >= 3  # the sample does contain faults that break safety without FTC
+    for r in unsafe:
+        assert r["ftc"]["collisions"] == 0 and r["ftc"]["delta_violation_steps"] == 0, r
+    # and FTC never makes a safe run unsafe
+    assert all(r["ftc"]["collisions"] == 0 and r["ftc"]["delta_violation_steps"] == 0 for r in fault_runs)
+
+
+def test_optimised_theta_beats_fixed_theta_on_J(fault_runs, reproduce_runs):
+    assert summarize(reproduce_runs["ftc"])["J"] < summarize(reproduce_runs["fixed_theta"])["J"]
+    J_ftc = np.array([r["ftc"]["J"] for r in fault_runs])
+    J_fixed = np.array([r["fixed"]["J"] for r in fault_runs])
+    assert J_ftc.sum() < J_fixed.sum()
+    assert np.mean(J_ftc < J_fixed) >= 0.8
+
+
+def test_delta_r_is_exactly_zero_before_the_fault_is_declared(reproduce_runs):
+    for name, tr in reproduce_runs.items():
+        i = REPRO.faults[0].vehicle
+        before = tr.t <= (REPRO.faults[0].onset if name == "oracle_ftc" else tr.detected_at[i])
+        dr = tr.r - tr.r_nominal
+        assert np.all(dr[before] == 0.0), name
+
+
+def test_faulty_vehicle_is_not_tuned(reproduce_runs):
+    i = REPRO.faults[0].vehicle
+    for name in ("ftc", "ftc_paper", "fixed_theta", "oracle_ftc"):
+        tr = reproduce_runs[name]
+        assert np.all(tr.r[:, i] == tr.r_nominal[:, i]), name  # (17b)
+
+
+def test_paper_variant_switches_off_when_its_constraints_fail(reproduce_runs):
+    c = CollaborativeFTC("paper")
+    rollout(REPRO, c, REPRODUCE_SEED)
+    assert c.log and all("switch_on" in entry for entry in c.log)
+    tr = reproduce_runs["ftc_paper"]
+    if not any(entry["switch_on"] for entry in c.log):
+        assert np.all(tr.r == tr.r_nominal)
+
+
+def test_local_accommodation_cancels_the_fault():
+    cfg = REPRO.replace(demand={"n_min": 1, "n_max": 1}, horizon=25.0,
+                        faults=[{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.9}])
+    free = rollout(cfg.replace(faults=[]), None, 0, stop_when_done=False)
+    tr = rollout(cfg, LocalAccommodation(), 0, stop_when_done=False)
+    late = (tr.t > 18.0) & tr.active[:, 0]
+    np.testing.assert_allclose(tr.X[late, 0, 0], free.X[late, 0, 0], atol=0.02)  # the lag f/kp is gone
+
+
+def test_two_simultaneous_faults_are_handled():
+    cfg = REPRO.replace(faults=[{"vehicle": 2, "onset": 4.0, "kind": "bias", "magnitude": -0.6},
+                                {"vehicle": 5, "onset": 4.0, "kind": "bias", "magnitude": -0.8}])
+    tr = rollout(cfg, CollaborativeFTC(), 3)
+    assert np.isfinite(tr.detected_at[[2, 5]]).all()
+    assert np.all(tr.r[:, [2, 5]] == tr.r_nominal[:, [2, 5]])  # neither faulty vehicle is tuned
+    assert summarize(tr)["collisions"] == 0
+
+
+# ---------------------------------------------------------------------- the prediction
+def _state_at(cfg, seed, k):
+    params = SimParams.from_config(cfg)
+    from cavenv.schedule import build_scenario
+
+    sc = build_scenario(cfg, params.inter, np.random.default_rng(seed))
+    batch = BatchScenario.stack([sc])
+    st = SimState.initial(batch)
+    st, _, _ = advance(params, batch, st, np.zeros((1, cfg.max_vehicles, 2)), k)
+    return params, sc, batch, st
+
+
+def test_prediction_matches_the_simulator_over_a_short_window():
+    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}]})
+    params, sc, batch, st = _state_at(cfg, 0, 300)
+    active = st.status[0] == DRIVING
+    faulty = np.zeros(cfg.max_vehicles, dtype=bool)
+    faulty[1] = True
+    P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.full(10, -0.5), faulty,
+                       2.0, 2)
+    sim = st
+    for s in range(1, len(P.t)):
+        sim, _, _ = advance(params, batch, sim, np.zeros((1, 10, 2)), cfg.substeps)
+        # exact ZOH at decision_dt vs the 0.01 s plant, r* sampled at mid-interval in both: a few
+        # cm and cm/s over 2 s (a planned acceleration switch inside a 0.1 s interval costs most)
+        np.testing.assert_allclose(P.x_nom[s, :, 0], sim.X[0, P.idx, 0], atol=0.05)
+        np.testing.assert_allclose(P.x_nom[s, :, 2], sim.X[0, P.idx, 2], atol=0.1)
+
+
+def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
+    cfg = CAVConfig()
+    params, sc, batch, st = _state_at(cfg, 1, 200)
+    active = st.status[0] == DRIVING
+    P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10),
+                       np.zeros(10, dtype=bool), 4.0, 4)
+    z = np.zeros(P.G.shape[-1])
+    z[len(P.tuned) + 2] = 1.0  # a unit increment for the third tuned vehicle in block 1
+    # recompute by hand with the group model: x_{s+1} = Ad x_s + Bd (r* + S dz)
+    Ad, Bd, _ = group_discrete(cfg.vehicle, np.array([list(P.idx).index(p) if p in P.idx else -1
+                                                       for p in sc.pred[P.idx]]), cfg.decision_dt)
+    per = (len(P.t) - 1) // 4
+    x = np.zeros(4 * len(P.idx))
+    for s in range(len(P.t) - 1):
+        u = np.zeros(2 * len(P.idx))
+        if s // per == 1:
+            u[2 * P.tuned[2]] = 1.0
+        x = Ad @ x + Bd @ u
+        np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-12)
+
+
+# ---------------------------------------------------------------------- bad input
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="variant"):
+        CollaborativeFTC("greedy")
+    with pytest.raises(ValueError, match="window"):
+        CollaborativeFTC(window=0.0)
+    with pytest.raises(ValueError, match="theta"):
+        FixedTheta(float("nan"))
+    with pytest.raises(RuntimeError, match="before reset"):
+        CollaborativeFTC().act(None)
+
+
+def test_oracle_needs_the_true_fault():
+    from dataclasses import replace
+
+    c = OracleFTC()
+    c.reset(REPRO)
+    tr_input = _controller_input_example()
+    with pytest.raises(ValueError, match="true fault"):
+        c.act(replace(tr_input, f_true=None))
+
+
+def _controller_input_example():
+    from cavenv.controller import ControllerInput
+
+    n = REPRO.max_vehicles
+    return ControllerInput(t=0.0, X=np.zeros((n, 4)), active=np.zeros(n, dtype=bool), r_nominal=np.zeros((n, 2)),
+                           f_hat=np.zeros(n), detected=np.zeros(n, dtype=bool), route=np.zeros(n, dtype=np.int64),
+                           pred=np.full(n, -1), plan=np.zeros((n, 7, 4)))
