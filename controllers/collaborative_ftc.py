@@ -40,12 +40,14 @@ prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
 
 from __future__ import annotations
 
-import numpy as np
-from scipy.optimize import least_squares
+import functools
 
-from cavenv.config import CAVConfig
+import numpy as np
+from numba import njit
+
+from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.controller import ControllerInput
-from cavenv.geometry import Intersection
+from cavenv.geometry import C_LTOT, Intersection, route_pose
 from cavenv.schedule import profile_eval
 
 from .prediction import WindowPrediction, predict_window
@@ -91,7 +93,7 @@ class CollaborativeFTC:
         self.cfg = config
         self._bound = config.max_delta_r
         self.inter = Intersection(config.intersection)
-        self._can_meet = routes_can_meet(self.inter, config.vehicle.width + 0.5)
+        self._can_meet = routes_can_meet(config.intersection, config.vehicle.width + 0.5)
         self._theta: np.ndarray | None = None   # (K, N) gains of the current window
         self._t_opt = -np.inf
         self._f_opt = 0.0
@@ -141,13 +143,13 @@ class CollaborativeFTC:
         if len(P.tuned) == 0:
             self._theta = theta
             return
-        z_ls = self._least_squares(P)
         if self.variant == "paper":
+            z_ls = self._least_squares(P)
             ok = self._constraints_hold(P, z_ls, obs.route)
             z = z_ls if ok else np.zeros_like(z_ls)
             info = {"switch_on": bool(ok)}
         else:
-            z, info = self._constrained(P, obs, z_ls)
+            z, info = self._constrained(P, obs)
         X = P.states(z)
         per = (len(P.t) - 1) // self.n_blocks
         Z = z.reshape(self.n_blocks, len(P.tuned))
@@ -242,7 +244,7 @@ class CollaborativeFTC:
         k = np.tile(np.arange(9), M)
         return a[rows], b[rows], s_idx[rows], k // 3, k % 3, ref.reshape(M, 9)[rows, k]
 
-    def _constrained(self, P: WindowPrediction, obs: ControllerInput, z_ls: np.ndarray):
+    def _constrained(self, P: WindowPrediction, obs: ControllerInput):
         """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
 
         ``d`` are the distances between the circles of the footprint covers (3 circles of radius
@@ -251,14 +253,12 @@ class CollaborativeFTC:
         An exterior quadratic penalty rather than hard constraints: it stays well posed when the
         fault has already eaten into a gap that no set-point change can restore at once.  J and
         the penalties are sums of squares, so the problem is solved as a bounded nonlinear least
-        squares (trust-region reflective, Gauss-Newton Jacobian), constraining the pair-samples
+        squares (:func:`_gauss_newton`), constraining the pair-samples
         that come within 5 m (growing that set with what the solution brings near) and raising
         the penalty until the predicted violations are below 5 cm.
         """
         cfg = self.cfg
         a_all, b_all, s_all, ca_all, cb_all, ref_all = self._pair_references(P, obs)
-        off, _ = self._circles()
-        route = np.broadcast_to(obs.route[P.idx], P.x_nom.shape[:2])
         h, w = self._weights(P)
         Gp, Gv = P.G[:, :, 0, :], P.G[:, :, 2, :]
         stride = np.arange(1, len(P.t), self.speed_stride)
@@ -274,13 +274,16 @@ class CollaborativeFTC:
         rho = [self.penalty]
         sel = [np.zeros(len(ref_all), dtype=bool)]
 
+        route_idx = np.ascontiguousarray(obs.route[P.idx])
+        table = self.inter.table
+        offsets, _ = self._circles()
+        p_nom = np.ascontiguousarray(P.x_nom[:, :, 0])
+
         def distances(z, mask):
-            pose = self.inter.poses(route, P.x_nom[:, :, 0] + Gp @ z)
-            cc = self._circle_centres(pose)
-            a, b, s, ca, cb = a_all[mask], b_all[mask], s_all[mask], ca_all[mask], cb_all[mask]
-            dx = cc[s, a, ca, 0] - cc[s, b, cb, 0]
-            dy = cc[s, a, ca, 1] - cc[s, b, cb, 1]
-            return np.hypot(dx, dy), dx, dy, pose
+            """Circle-pair distances [m] of the masked entries, their offsets and both headings."""
+            p = p_nom + Gp @ z
+            return _circle_gaps(table, route_idx, p, offsets, a_all[mask], b_all[mask], s_all[mask], ca_all[mask],
+                                cb_all[mask])
 
         def residuals(z):
             m_ = sel[0]
@@ -290,14 +293,14 @@ class CollaborativeFTC:
 
         def jacobian(z):
             m_ = sel[0]
-            d, dx, dy, pose = distances(z, m_)
+            d, dx, dy, ha, hb = distances(z, m_)
             a, b, s = a_all[m_], b_all[m_], s_all[m_]
             over = (Gs @ z - v_room) > 0.0
             short = (ref_all[m_] - d) > 0.0
             dd = np.maximum(d, 1e-9)
             # circle centres move with p along the heading (curvature neglected: Gauss-Newton)
-            ta = (dx * np.cos(pose[s, a, 2]) + dy * np.sin(pose[s, a, 2])) / dd
-            tb = (dx * np.cos(pose[s, b, 2]) + dy * np.sin(pose[s, b, 2])) / dd
+            ta = (dx * np.cos(ha) + dy * np.sin(ha)) / dd
+            tb = (dx * np.cos(hb) + dy * np.sin(hb)) / dd
             dd_dz = ta[:, None] * Gp[s, a] - tb[:, None] * Gp[s, b]
             return np.vstack([U, np.sqrt(rho[0]) * Gs * over[:, None], -np.sqrt(rho[0]) * dd_dz * short[:, None]])
 
@@ -314,11 +317,10 @@ class CollaborativeFTC:
 
         m = self._bound
         z0 = np.zeros(nz)
-        z, res = z0, None
+        z, status = z0, 0
         sel[0] = margins(z0)[1] < 5.0
         for _ in range(5):
-            res = least_squares(residuals, z, jac=jacobian, bounds=(-m, m), method="trf", max_nfev=30)
-            z = res.x
+            z, status = _gauss_newton(residuals, jacobian, z, -m, m)
             v_margin, d_margin = margins(z)
             grown = sel[0] | (d_margin < 5.0)
             if min(v_margin, d_margin.min(initial=np.inf)) >= -0.05 and (grown == sel[0]).all():
@@ -328,18 +330,18 @@ class CollaborativeFTC:
             sel[0] = grown
         if worst(z) < min(worst(z0), 0.0) - 1e-6:
             z = z0
-        return z, {"solver_status": int(res.status), "worst_margin": worst(z), "worst_margin_zero": worst(z0),
+        return z, {"solver_status": status, "worst_margin": worst(z), "worst_margin_zero": worst(z0),
                    "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}
 
 
-def routes_can_meet(inter: Intersection, clearance: float, step: float = 1.0) -> np.ndarray:
+@functools.lru_cache(maxsize=16)
+def routes_can_meet(intersection: IntersectionConfig, clearance: float, step: float = 1.0) -> np.ndarray:
     """(R, R) bool: do the centre lines of two routes come within ``clearance`` [m]?
 
     Vehicles on routes that never do cannot touch whatever their timing (lateral offsets stay
-    0 under this controller), so their pairs need no distance constraint.
+    0 under this controller), so their pairs need no distance constraint.  Cached per geometry.
     """
-    from cavenv.geometry import C_LTOT
-
+    inter = Intersection(intersection)
     pts = []
     for r in range(len(inter.routes)):
         p = np.arange(0.0, inter.table[r, C_LTOT] + step, step)
@@ -350,4 +352,67 @@ def routes_can_meet(inter: Intersection, clearance: float, step: float = 1.0) ->
         for b in range(a, R):
             d = np.sqrt(((pts[a][:, None, :] - pts[b][None, :, :]) ** 2).sum(-1)).min()
             out[a, b] = out[b, a] = d < clearance
+    out.setflags(write=False)
     return out
+
+
+def _gauss_newton(residuals, jacobian, z: np.ndarray, lo: float, hi: float, iters: int = 40) -> tuple[np.ndarray, int]:
+    """Projected Levenberg-Marquardt for min |residuals(z)|^2 with lo <= z <= hi.
+
+    Steps solve (J^T J + mu (diag(J^T J) + I)) dz = -J^T r on the normal equations (the
+    unknowns are few, the residuals many) and are clipped to the bounds; a step is taken only
+    if it lowers the cost, else mu grows.  Returns (z, status): 1 converged, 2 stalled, 0 the
+    iteration limit.
+    """
+    r = residuals(z)
+    cost = float(r @ r)
+    mu = 1e-3
+    for _ in range(iters):
+        J = jacobian(z)
+        H, g = J.T @ J, J.T @ r
+        while True:
+            dz = np.linalg.solve(H + mu * (np.diag(np.diag(H)) + np.eye(len(z))), -g)
+            z_new = np.clip(z + dz, lo, hi)
+            r_new = residuals(z_new)
+            c_new = float(r_new @ r_new)
+            if c_new < cost:
+                break
+            mu *= 4.0
+            if mu > 1e10:
+                return z, 2
+        converged = cost - c_new <= 1e-9 * cost or np.max(np.abs(z_new - z)) < 1e-6
+        z, r, cost = z_new, r_new, c_new
+        mu = max(mu / 3.0, 1e-9)
+        if converged:
+            return z, 1
+    return z, 0
+
+
+@njit(cache=True)
+def _circle_gaps(table, route, p, offsets, a, b, s, ca, cb):
+    """Distances between circle ``ca`` of vehicle a and circle ``cb`` of vehicle b at sample s.
+
+    ``p`` (S+1, n) predicted positions [m] along the routes ``route`` (n,).  Returns the
+    distances, their x and y components (a minus b) and the two headings [rad].
+    """
+    S1, n = p.shape
+    pose = np.empty((S1, n, 3))
+    need = np.zeros((S1, n), dtype=np.bool_)
+    for k in range(a.shape[0]):
+        need[s[k], a[k]] = True
+        need[s[k], b[k]] = True
+    for t in range(S1):
+        for v in range(n):
+            if need[t, v]:
+                x, y, h = route_pose(table, route[v], p[t, v], 0.0)
+                pose[t, v, 0], pose[t, v, 1], pose[t, v, 2] = x, y, h
+    m = a.shape[0]
+    d, dx, dy, ha, hb = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for k in range(m):
+        pa, pb = pose[s[k], a[k]], pose[s[k], b[k]]
+        oa, ob = offsets[ca[k]], offsets[cb[k]]
+        dx[k] = pa[0] + oa * np.cos(pa[2]) - pb[0] - ob * np.cos(pb[2])
+        dy[k] = pa[1] + oa * np.sin(pa[2]) - pb[1] - ob * np.sin(pb[2])
+        d[k] = np.sqrt(dx[k] * dx[k] + dy[k] * dy[k])
+        ha[k], hb[k] = pa[2], pb[2]
+    return d, dx, dy, ha, hb

@@ -18,6 +18,9 @@ One call of :func:`run_bench` measures, each for a fixed wall time after a warm-
 6. SUMO through libsumo: 10 vehicles on a generated ring of 4 roads and 4 junctions at step
    length 0.01 s, raw ``simulationStep`` and with ``vehicle.setSpeed`` for every vehicle at
    every step (``external``).
+7. The reproduce computation: the paper's example (``cavftc reproduce``) with the nominal
+   controller and with the collaborative FTC, 10,000 physics steps each, without imports and
+   plotting (best of 3 after a warm-up run).
 
 A failure of an external system (not installed, cannot start, crashes) is recorded as its
 message in the table and the JSON; it never stops the bench.  The result is printed as a
@@ -72,7 +75,10 @@ KEY_RATIO = "batched_over_numpy"
 KEY_HIGHWAY = "highway_env_steps_per_s"
 KEY_SUMO_RAW = "sumo_raw_steps_per_s"
 KEY_SUMO_SET = "sumo_setspeed_steps_per_s"
-INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_NUMPY, KEY_RATIO)
+KEY_REPRODUCE = "reproduce_seconds"
+REPRODUCE_TARGET = 2.0
+INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_NUMPY, KEY_RATIO,
+                 KEY_REPRODUCE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
 
 
@@ -575,6 +581,30 @@ def _bench_sumo(seconds: float, warmup: float) -> tuple[dict, dict]:
 
 
 # ---------------------------------------------------------------------- targets, table, output
+def _bench_reproduce(repeats: int) -> dict:
+    """Seconds for the reproduce computation: nominal and FTC rollouts of the paper's example."""
+    from cavenv import make_config, rollout
+    from controllers.collaborative_ftc import CollaborativeFTC
+
+    from .reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
+
+    cfg = make_config(REPRODUCE_CONFIG)
+
+    def once() -> float:
+        t0 = time.perf_counter()
+        rollout(cfg, None, REPRODUCE_SEED, stop_when_done=False)
+        rollout(cfg, CollaborativeFTC(), REPRODUCE_SEED, stop_when_done=False)
+        return time.perf_counter() - t0
+
+    once()  # compiles and warms caches
+    runs = [once() for _ in range(repeats)]
+    every = ", ".join(f"{r:.2f}" for r in runs)
+    note = (f"configs/reproduce.yaml, seed {REPRODUCE_SEED}: nominal + collaborative FTC, {cfg.n_steps:,} physics "
+            f"steps each, without imports and plotting; best of {repeats} (all: {every} s)")
+    return _row("reproduce computation (nominal + FTC)", min(runs), "s", f"<= {REPRODUCE_TARGET:g}", note,
+                seconds=sum(runs), runs=runs)
+
+
 def _judge(results: dict) -> None:
     """Fill ``target_met`` (and say so in the target column) where a target applies."""
 
@@ -590,7 +620,8 @@ def _judge(results: dict) -> None:
               KEY_ROLLOUT_PREBUILT: lambda v: v >= reference,
               KEY_KERNEL: lambda v: v >= reference,
               KEY_BATCHED: lambda v: v >= BATCHED_TARGET and (ratio is None or ratio >= RATIO_TARGET),
-              KEY_RATIO: lambda v: v >= RATIO_TARGET}
+              KEY_RATIO: lambda v: v >= RATIO_TARGET,
+              KEY_REPRODUCE: lambda v: v <= REPRODUCE_TARGET}
     for key, check in checks.items():
         row = results.get(key)
         if row is None or row["value"] is None:
@@ -658,8 +689,8 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     started = time.perf_counter()
     machine = _machine()
     results: dict[str, dict] = {}
-    sections = ["env", "rollout", "kernel", "build", "numpy", "batched"] + (["highway-env", "sumo"] if external
-                                                                               else [])
+    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "reproduce"] + (
+        ["highway-env", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
     for name in bar:
@@ -685,6 +716,8 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
             if any("MACHINE BUSY" in results[k]["note"] for k in (KEY_BATCHED, KEY_NUMPY)):
                 note += "; UNRELIABLE: the machine was busy during one of the two figures"
             results[KEY_RATIO] = _row("batched / numpy limit", ratio, "ratio", f">= {RATIO_TARGET:g}", note)
+        elif name == "reproduce":
+            results[KEY_REPRODUCE] = _bench_reproduce(1 if quick else 3)
         elif name == "highway-env":
             results[KEY_HIGHWAY] = _bench_highway(seconds, warmup)
         elif name == "sumo":
