@@ -40,13 +40,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .atomic_io import atomic_write
 from .simulator import CRASHED, DRIVING
 
 if TYPE_CHECKING:
@@ -353,19 +353,7 @@ def save_gif(frames: Any, path: str | os.PathLike, fps: float = 10) -> Path:
             raise ValueError(f"save_gif: frame {k} has shape {a.shape} but frame 0 has {shape}; "
                              "all frames must have the same shape")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(a) for a in arrays]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
-                           duration=max(10, round(1000.0 / fps)), loop=0)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, lambda fh: images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
+                                                 duration=max(10, round(1000.0 / fps)), loop=0))
     return path

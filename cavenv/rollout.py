@@ -8,13 +8,12 @@ physics step in a :class:`Trajectory`.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from .atomic_io import atomic_write
 from .config import CAVConfig, make_config
 from .controller import Controller, ControllerInput
 from .schedule import Scenario, build_scenario
@@ -60,17 +59,8 @@ class Trajectory:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
         data = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **data)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(path, lambda fh: np.savez_compressed(fh, **data))
         return path
 
     @classmethod

@@ -21,8 +21,9 @@ Delta r held over each sub-interval as in Sec. V.C), then :math:`\theta_{j,k} =
 \Delta r_{j,k} / (\hat f_i \hat{\dot p}_j(t_k))` from the predicted speeds.  The law then
 runs on the live :math:`\hat f_i(t_k)` and :math:`\dot p_j(t_k)` sampled at the start of each
 sub-interval and held over it, the zero-order hold the prediction assumes.
-It re-optimises every ``reopt_interval`` seconds, and at once when :math:`\hat f_i` changes by
-more than ``reopt_change`` (relative) or the set of faulty vehicles changes.
+It re-optimises every ``reopt_interval`` seconds, when :math:`\hat f_i` has changed by more
+than ``reopt_change`` (relative; at most every 0.5 s, while the estimate converges) and at once
+when the set of faulty vehicles changes.
 
 Variants:
 
@@ -118,8 +119,9 @@ class CollaborativeFTC:
         primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
         f = float(obs.f_hat[primary])
         key = tuple(np.flatnonzero(faulty))
-        stale = (self._theta is None or obs.t - self._t_opt >= self.reopt_interval - 1e-9
-                 or abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3) or key != self._faulty_opt)
+        since = obs.t - self._t_opt
+        changed = abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3) and since >= 0.5 - 1e-9
+        stale = (self._theta is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
         if stale:
             self._optimise(obs, faulty, f)
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key

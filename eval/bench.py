@@ -29,7 +29,6 @@ Markdown table and written, with the machine's description, to a JSON file (atom
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
@@ -46,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from cavenv.atomic_io import write_json
 
 SECONDS_FULL, SECONDS_QUICK = 3.0, 0.5
 WARMUP_FULL, WARMUP_QUICK = 0.5, 0.1
@@ -646,19 +647,6 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _json_safe(obj):
     """Replace non-finite floats (not valid JSON) with None, recursively."""
     if isinstance(obj, dict):
@@ -746,5 +734,5 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     print(f"\n{machine['cpu_count']} CPUs ({machine['cpu_model']}), Python {machine['python']}, numpy "
           f"{machine['numpy']}, numba {machine['numba']}, {machine['platform']}; "
           f"{seconds:g} s per figure; written to {out}")
-    _write_json(out, data)
+    write_json(out, data, allow_nan=False)
     return data

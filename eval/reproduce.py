@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,13 +24,14 @@ import numpy as np
 from tqdm import tqdm
 
 from cavenv import make_config, rollout, summarize
+from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig
 from cavenv.rollout import Trajectory
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.nominal import NominalController
 
-from .run_example import markdown_table, write_json
+from .run_example import markdown_table
 
 REPRODUCE_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "reproduce.yaml"
 REPRODUCE_SEED = 688
@@ -111,25 +110,18 @@ def run_reproduce(out_dir: Path = Path("out/reproduce"), config: Path | None = N
     summary = {"config": cfg.to_dict(), "config_hash": cfg.config_hash(), "seed": seed, "faulty_vehicle": i,
                "second_vehicle": j, "controllers": rows,
                "reproduce_compute_s": seconds["nominal"] + seconds["ftc"]}
-    write_json(out_dir / "summary.json", summary)
+    write_json(out_dir / "summary.json", summary, default=float)
     table = markdown_table(rows, TABLE_KEYS)
-    _write_text(out_dir / "summary.md", table + "\n")
+    write_text(out_dir / "summary.md", table + "\n")
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
-    _write_text(out_dir / "summary.csv", buf.getvalue())
+    write_text(out_dir / "summary.csv", buf.getvalue())
     print(table)
     print(f"\nfaulty CAV {i}, second CAV {j}; nominal + FTC computed in "
           f"{summary['reproduce_compute_s']:.2f} s; wrote {out_dir}/fig5..fig8, summary.json/.md/.csv, traj_*.npz")
     return summary
-
-
-def _write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def plot_figures(trajs: dict[str, Trajectory], cfg: CAVConfig, i: int, j: int, out_dir: Path) -> None:

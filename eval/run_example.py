@@ -2,28 +2,17 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from cavenv import make_config, rollout, summarize
+from cavenv.atomic_io import write_json
 from cavenv.geometry import Intersection
 from cavenv.rollout import Trajectory
 from controllers.nominal import NominalController
 
 PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
-
-
-def write_json(path: Path, data: dict) -> None:
-    """Write JSON atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2, default=float)
-    os.replace(tmp, path)
 
 
 def markdown_table(rows: list[dict], keys: list[str]) -> str:
@@ -109,7 +98,7 @@ def run_example(config: Path | None = None, seed: int = 0, out_dir: Path = Path(
     out_dir = Path(out_dir)
     traj.save(out_dir / "trajectory.npz")
     write_json(out_dir / "summary.json", {"config": cfg.to_dict(), "config_hash": cfg.config_hash(),
-                                          "summary": summary})
+                                          "summary": summary}, default=float)
     plot_episode(traj, out_dir / "episode.png")
     if gif:
         save_episode_gif(traj, out_dir / "episode.gif")
