@@ -181,144 +181,167 @@ _EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)
                  np.zeros((0, 0, 0)))
 
 
-def _advance_impl(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
-                  present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                  rX, rf, rr, rpose, rstatus, rnear, rfhat):
-    B, N = X.shape[0], X.shape[1]
+@njit(cache=True)
+def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
+                      present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                      rX, rf, rr, rpose, rstatus, rnear, rfhat):
+    """Advance scenario b of the batch by n_sub physics steps (the module docstring), in place."""
+    N = X.shape[1]
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     diag_on, gamma, thresh, hold_time = par[P_DIAG_ON] > 0.0, par[P_GAMMA], par[P_THRESH], par[P_HOLD]
     f_max, lam = par[P_FMAX], par[P_LAMBDA]
-    for b in prange(B):
-        acc[b, :, A_MIN_DIST] = np.inf
-        r_p = np.zeros(N)
-        u = np.zeros(N)
-        hold = np.zeros(N, dtype=np.bool_)
-        moved = np.zeros(N, dtype=np.bool_)
-        pose = np.zeros((N, 3))
-        ymeas = np.zeros(4)
-        x_pred = np.zeros((N, 4))
-        base = np.zeros((N, 4))
-        nearest = np.zeros(N)
-        for m in range(n_sub):
-            k = k0 + m
-            t = k * dt
-            # 1. inputs from the states at t (coupling sampled and held)
-            for i in range(N):
-                if status[b, i] != DRIVING:
-                    continue
-                j = pred[b, i]
-                if j >= 0 and status[b, j] != DRIVING:
-                    j = -1
-                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
-                r_p[i] = rn + dr[b, i, 0]
-                uc = kc * (X[b, j, 2] - X[b, i, 2]) if j >= 0 else 0.0
-                a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
-                f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
-                                         fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
-                acc[b, i, A_FAULT] = f
-                acc[b, i, A_RNOM] = rn
-                rq = dr[b, i, 1]
-                for c in range(4):  # the fault-free exact-ZOH step, shared by plant and observer
-                    base[i, c] = (Phi[c, 0] * X[b, i, 0] + Phi[c, 1] * X[b, i, 1] + Phi[c, 2] * X[b, i, 2]
-                                  + Phi[c, 3] * X[b, i, 3] + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * uc)
-                u[i] = f
-                if diag_on:
-                    # observer prediction from the measured y_k = X + off e_1 (adaptive_observer):
-                    # Phi x_hat + L (y - x_hat) + ... = Phi y - lam (y - x_hat) + Gr r + Gu (f_hat + u_c)
-                    off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
-                    for c in range(4):
-                        y_c = X[b, i, c] + (off if c == 0 else 0.0)
-                        x_pred[i, c] = (base[i, c] + Phi[c, 0] * off + Gu[c] * f_hat[b, i]
-                                        - lam * (y_c - X_hat[b, i, c]))
-            # 2. exact ZOH update
-            for i in range(N):
-                moved[i] = status[b, i] == DRIVING
-                if not moved[i]:
-                    continue
-                x0 = X[b, i, 0]
-                if hold[i]:  # a stopped car ("stop" fault) stays where it is
+    acc[b, :, A_MIN_DIST] = np.inf
+    r_p = np.zeros(N)
+    u = np.zeros(N)
+    hold = np.zeros(N, dtype=np.bool_)
+    moved = np.zeros(N, dtype=np.bool_)
+    pose = np.zeros((N, 3))
+    ymeas = np.zeros(4)
+    x_pred = np.zeros((N, 4))
+    base = np.zeros((N, 4))
+    nearest = np.zeros(N)
+    for m in range(n_sub):
+        k = k0 + m
+        t = k * dt
+        # 1. inputs from the states at t (coupling sampled and held)
+        for i in range(N):
+            if status[b, i] != DRIVING:
+                continue
+            j = pred[b, i]
+            if j >= 0 and status[b, j] != DRIVING:
+                j = -1
+            rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
+            r_p[i] = rn + dr[b, i, 0]
+            uc = kc * (X[b, j, 2] - X[b, i, 2]) if j >= 0 else 0.0
+            a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
+            f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
+                                     fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
+            acc[b, i, A_FAULT] = f
+            acc[b, i, A_RNOM] = rn
+            rq = dr[b, i, 1]
+            for c in range(4):  # the fault-free exact-ZOH step, shared by plant and observer
+                base[i, c] = (Phi[c, 0] * X[b, i, 0] + Phi[c, 1] * X[b, i, 1] + Phi[c, 2] * X[b, i, 2]
+                              + Phi[c, 3] * X[b, i, 3] + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * uc)
+            u[i] = f
+            if diag_on:
+                # observer prediction from the measured y_k = X + off e_1 (adaptive_observer):
+                # Phi x_hat + L (y - x_hat) + ... = Phi y - lam (y - x_hat) + Gr r + Gu (f_hat + u_c)
+                off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
+                for c in range(4):
+                    y_c = X[b, i, c] + (off if c == 0 else 0.0)
+                    x_pred[i, c] = (base[i, c] + Phi[c, 0] * off + Gu[c] * f_hat[b, i]
+                                    - lam * (y_c - X_hat[b, i, c]))
+        # 2. exact ZOH update
+        for i in range(N):
+            moved[i] = status[b, i] == DRIVING
+            if not moved[i]:
+                continue
+            x0 = X[b, i, 0]
+            if hold[i]:  # a stopped car ("stop" fault) stays where it is
+                X[b, i, 2] = 0.0
+                X[b, i, 3] = 0.0
+            else:
+                for c in range(4):
+                    X[b, i, c] = base[i, c] + Gu[c] * u[i]
+                if X[b, i, 2] < 0.0:
                     X[b, i, 2] = 0.0
-                    X[b, i, 3] = 0.0
+                    if X[b, i, 0] < x0:
+                        X[b, i, 0] = x0
+            if diag_on:  # ... and adapts f_hat on the innovation of y_{k+1}
+                off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t + dt)
+                for c in range(4):
+                    ymeas[c] = X[b, i, c]
+                ymeas[0] += off
+                f_hat[b, i] = min(max(observer_correct(Fobs, gamma, x_pred[i], ymeas, f_hat[b, i]), -f_max), f_max)
+                for c in range(4):
+                    X_hat[b, i, c] = x_pred[i, c]
+                if abs(f_hat[b, i]) > thresh:
+                    alarm[b, i] += dt
+                    if alarm[b, i] >= hold_time - 1e-9 and not np.isfinite(detected_at[b, i]):
+                        detected_at[b, i] = t + dt
                 else:
-                    for c in range(4):
-                        X[b, i, c] = base[i, c] + Gu[c] * u[i]
-                    if X[b, i, 2] < 0.0:
-                        X[b, i, 2] = 0.0
-                        if X[b, i, 0] < x0:
-                            X[b, i, 0] = x0
-                if diag_on:  # ... and adapts f_hat on the innovation of y_{k+1}
-                    off = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t + dt)
-                    for c in range(4):
-                        ymeas[c] = X[b, i, c]
-                    ymeas[0] += off
-                    f_hat[b, i] = min(max(observer_correct(Fobs, gamma, x_pred[i], ymeas, f_hat[b, i]), -f_max), f_max)
-                    for c in range(4):
-                        X_hat[b, i, c] = x_pred[i, c]
-                    if abs(f_hat[b, i]) > thresh:
-                        alarm[b, i] += dt
-                        if alarm[b, i] >= hold_time - 1e-9 and not np.isfinite(detected_at[b, i]):
-                            detected_at[b, i] = t + dt
-                    else:
-                        alarm[b, i] = 0.0
-                if X[b, i, 0] >= table[route[b, i], C_LTOT]:
-                    status[b, i] = EXITED
-                    acc[b, i, A_EXITED_NOW] = 1.0
-            # 3. pairwise safety among vehicles on the road
-            for i in range(N):
-                if status[b, i] == DRIVING or status[b, i] == CRASHED:
-                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                    pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
-            nearest[:] = np.inf
-            for i in range(N):
-                si = status[b, i]
-                if si != DRIVING and si != CRASHED:
+                    alarm[b, i] = 0.0
+            if X[b, i, 0] >= table[route[b, i], C_LTOT]:
+                status[b, i] = EXITED
+                acc[b, i, A_EXITED_NOW] = 1.0
+        # 3. pairwise safety among vehicles on the road
+        for i in range(N):
+            if status[b, i] == DRIVING or status[b, i] == CRASHED:
+                x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
+        nearest[:] = np.inf
+        for i in range(N):
+            si = status[b, i]
+            if si != DRIVING and si != CRASHED:
+                continue
+            for j in range(i + 1, N):
+                sj = status[b, j]
+                if sj != DRIVING and sj != CRASHED:
                     continue
-                for j in range(i + 1, N):
-                    sj = status[b, j]
-                    if sj != DRIVING and sj != CRASHED:
-                        continue
-                    dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
-                    d = np.sqrt(dx * dx + dy * dy)
-                    if d < nearest[i]:
-                        nearest[i] = d
-                    if d < nearest[j]:
-                        nearest[j] = d
-                    if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
-                                          pose[j, 2], hl, hw):
-                        for v in (i, j):
-                            if status[b, v] == DRIVING:
-                                status[b, v] = CRASHED
-                                acc[b, v, A_CRASHED_NOW] = 1.0
-                            X[b, v, 2] = 0.0
-                            X[b, v, 3] = 0.0
-            # 4. integrals for the reward, (12)
+                dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                if d < nearest[i]:
+                    nearest[i] = d
+                if d < nearest[j]:
+                    nearest[j] = d
+                if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
+                                      pose[j, 2], hl, hw):
+                    for v in (i, j):
+                        if status[b, v] == DRIVING:
+                            status[b, v] = CRASHED
+                            acc[b, v, A_CRASHED_NOW] = 1.0
+                        X[b, v, 2] = 0.0
+                        X[b, v, 3] = 0.0
+        # 4. integrals for the reward, (12)
+        for i in range(N):
+            if moved[i]:
+                e = (M - X[b, i, 2]) / M
+                acc[b, i, A_SPEED_ERR] += e * e * dt
+                acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
+                if nearest[i] < delta:
+                    acc[b, i, A_DELTA_TIME] += dt
+                if X[b, i, 2] > M + tol:
+                    acc[b, i, A_SPEEDING_TIME] += dt
+                if nearest[i] < acc[b, i, A_MIN_DIST]:
+                    acc[b, i, A_MIN_DIST] = nearest[i]
+                acc[b, i, A_NEAREST] = nearest[i]
+        # 5. vehicles whose time has come enter at the start of their route
+        _enter(b, k + 1, present, start_step, phases, X, status, X_hat)
+        if record:
             for i in range(N):
-                if moved[i]:
-                    e = (M - X[b, i, 2]) / M
-                    acc[b, i, A_SPEED_ERR] += e * e * dt
-                    acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
-                    if nearest[i] < delta:
-                        acc[b, i, A_DELTA_TIME] += dt
-                    if X[b, i, 2] > M + tol:
-                        acc[b, i, A_SPEEDING_TIME] += dt
-                    if nearest[i] < acc[b, i, A_MIN_DIST]:
-                        acc[b, i, A_MIN_DIST] = nearest[i]
-                    acc[b, i, A_NEAREST] = nearest[i]
-            # 5. vehicles whose time has come enter at the start of their route
-            _enter(b, k + 1, present, start_step, phases, X, status, X_hat)
-            if record:
-                for i in range(N):
-                    for c in range(4):
-                        rX[m, b, i, c] = X[b, i, c]
-                    rf[m, b, i] = acc[b, i, A_FAULT] if moved[i] else 0.0
-                    rr[m, b, i] = acc[b, i, A_RNOM] if moved[i] else 0.0
-                    rstatus[m, b, i] = status[b, i]
-                    rnear[m, b, i] = nearest[i]
-                    rfhat[m, b, i] = f_hat[b, i]
-                    if status[b, i] != WAITING:  # where it is, or where it left the road
-                        x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                        rpose[m, b, i, 0], rpose[m, b, i, 1], rpose[m, b, i, 2] = x, y, h
+                for c in range(4):
+                    rX[m, b, i, c] = X[b, i, c]
+                rf[m, b, i] = acc[b, i, A_FAULT] if moved[i] else 0.0
+                rr[m, b, i] = acc[b, i, A_RNOM] if moved[i] else 0.0
+                rstatus[m, b, i] = status[b, i]
+                rnear[m, b, i] = nearest[i]
+                rfhat[m, b, i] = f_hat[b, i]
+                if status[b, i] != WAITING:  # where it is, or where it left the road
+                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                    rpose[m, b, i, 0], rpose[m, b, i, 1], rpose[m, b, i, 2] = x, y, h
+
+
+@njit(cache=True)
+def _advance_serial(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
+                    present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                    rX, rf, rr, rpose, rstatus, rnear, rfhat):
+    for b in range(X.shape[0]):
+        _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
+                          present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                          rX, rf, rr, rpose, rstatus, rnear, rfhat)
+
+
+# A separate function, not the same one compiled twice: numba's cache keys entries by function,
+# and two dispatchers of one function would load each other's (serial / parallel) machine code.
+@njit(cache=True, parallel=True)
+def _advance_parallel(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
+                      present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                      rX, rf, rr, rpose, rstatus, rnear, rfhat):
+    for b in prange(X.shape[0]):
+        _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
+                          present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
+                          rX, rf, rr, rpose, rstatus, rnear, rfhat)
 
 
 @njit(cache=True)
@@ -341,8 +364,6 @@ def _enter_all(k, present, start_step, phases, X, status, X_hat):
         _enter(b, k, present, start_step, phases, X, status, X_hat)
 
 
-_advance_serial = njit(cache=True)(_advance_impl)
-_advance_parallel = njit(cache=True, parallel=True)(_advance_impl)
 
 
 def measured_states(batch: BatchScenario, state: SimState, dt: float) -> np.ndarray:
