@@ -26,8 +26,9 @@ Lyapunov equation :math:`(\Phi - L_d)^T P (\Phi - L_d) - P = (\lambda^2 - 1) I <
 constant fault the pair :math:`(z, \tilde f)`, :math:`z = F e`, evolves with the matrix
 :math:`\begin{bmatrix}\lambda & 1\\ -\gamma\lambda & 1-\gamma\end{bmatrix}`, whose
 characteristic polynomial :math:`s^2 - (1 + \lambda - \gamma)s + \lambda` is Schur stable
-(Jury) **if and only if** :math:`0 \le \lambda < 1` and :math:`0 < \gamma < 2(1 + \lambda)`,
-i.e. :math:`0 < \Gamma_f < 2(1+\lambda)/dt`.  With the defaults (:math:`\lambda = 0`,
+(Jury) **if and only if** :math:`-1 < \lambda < 1` and :math:`0 < \gamma < 2(1 + \lambda)`,
+i.e. :math:`0 < \Gamma_f < 2(1+\lambda)/dt`; poles are taken in :math:`[0, 1)` here (no
+oscillating state estimate).  With the defaults (:math:`\lambda = 0`,
 :math:`\Gamma_f = 2.5\ s^{-1}`, dt = 0.01 s) :math:`\tilde f_{k} = (1-\gamma)^k \tilde f_0`:
 f_hat settles within 5 % of a step fault in :math:`\ln 0.05/\ln(1-\gamma) \approx 119` steps
 = 1.19 s.

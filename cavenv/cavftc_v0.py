@@ -32,9 +32,10 @@ Action space
     ``ValueError`` and leave the env unchanged.  A live agent without an action gets 0.
 
 Observation space
-    ``Box(low, high, (9 + 6 K,), float32)``, see :mod:`cavenv.observations` for the table
-    (own state, nominal set-point offset, distances to box and exit, time, and the K nearest
-    received vehicles in the ego frame with their broadcast fault estimates and a mask).
+    ``Box(low, high, (11 + 7 K,), float32)``, see :mod:`cavenv.observations` for the table
+    (own state, nominal set-point offset, distances to box and exit, time, own fault estimate
+    and detection flag, and the K nearest received vehicles in the ego frame with their
+    broadcast fault estimates, detection flags and a mask).
 
 Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8):
@@ -161,7 +162,7 @@ class CAVFTCEnv(ParallelEnv):
         self._finished = set()
         self._run_until_someone_drives()
         self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
-        obs = self._observations()
+        obs = self._observations(self.agents)
         return obs, self._infos(dict.fromkeys(self.agents))
 
     def step(self, actions: dict):
@@ -187,17 +188,19 @@ class CAVFTCEnv(ParallelEnv):
         leaving = {a for a in self.agents if terms[a] or truncs[a]}
         self._finished |= leaving
         staying = [a for a in self.agents if a not in leaving]
+        obs = self._observations(self.agents)  # now, also the last ones of the agents leaving
+        infos = self._infos(accs)
         if not truncate and not staying:
             self._run_until_someone_drives()
         status = self._state.status[0]
         joined = [] if truncate else [a for a, i in self._index.items() if status[i] == DRIVING
                                       and a not in self._finished and a not in rewards]
+        if joined:  # after a run-on, their first observations are of the later time they enter
+            obs.update(self._observations(joined))
+            infos.update(self._infos(dict.fromkeys(joined)))
         for a in joined:
             rewards[a], terms[a], truncs[a] = 0.0, False, False
-            accs[a] = None
         self.agents = sorted(staying + joined, key=self._index.__getitem__)
-        obs = self._observations(extra=leaving)
-        infos = self._infos(accs)
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
@@ -280,14 +283,15 @@ class CAVFTCEnv(ParallelEnv):
                 return
             self._state, _, _ = advance(self.params, self._batch, self._state, zero, cfg.substeps, inplace=True)
 
-    def _observations(self, extra: set[str] = frozenset()) -> dict:
+    def _observations(self, agents: list[str]) -> dict:
+        """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
         build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred, sc.fault,
-                           st.f_hat[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
+                           st.f_hat[0], st.detected[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
-        return {a: buf[self._index[a]] for a in (*self.agents, *sorted(extra))}
+        return {a: buf[self._index[a]] for a in agents}
 
     def _infos(self, accs: dict) -> dict:
         """Per-agent info dicts; ``accs`` maps agent -> accumulator row as a list (None: joined).

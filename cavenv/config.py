@@ -165,6 +165,9 @@ class CAVConfig:
             raise ValueError(f"decision_dt: {self.decision_dt} s is not a multiple of dt = {self.dt} s")
         if self.horizon < self.decision_dt:
             raise ValueError(f"horizon: {self.horizon} s is shorter than decision_dt = {self.decision_dt} s")
+        steps = self.horizon / self.decision_dt
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+            raise ValueError(f"horizon: {self.horizon} s is not a multiple of decision_dt = {self.decision_dt} s")
         d = self.demand
         if d.mode == "batch" and d.n_min > d.n_max:
             raise ValueError(f"demand.n_min: {d.n_min} is larger than demand.n_max = {d.n_max}")

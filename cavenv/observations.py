@@ -1,6 +1,6 @@
 """Per-agent observation vectors, built for all vehicles at once by a compiled kernel.
 
-Layout of one agent's observation (``obs_dim = 9 + 6 K``, K = ``n_neighbors``):
+Layout of one agent's observation (``obs_dim = 11 + 7 K``, K = ``n_neighbors``):
 
 =====  ===============  ======  =======================================================
 index  name             unit    meaning
@@ -14,9 +14,12 @@ index  name             unit    meaning
 6      to_box           m       distance to the crossing box entry (negative once past)
 7      to_exit          m       distance left to the end of the route
 8      t                s       time since the start of the episode
-9+6k   dx, dy           m       k-th nearest received vehicle, in the ego frame (x ahead, y left)
+9      f_hat            m/s^2   own fault estimate (the vehicle's adaptive observer)
+10     detected         -       1 once the vehicle has declared its own fault
+11+7k  dx, dy           m       k-th nearest received vehicle, in the ego frame (x ahead, y left)
        dvx, dvy         m/s     its velocity relative to ego, in the ego frame
-       f_hat            m/s^2   the fault estimate it broadcasts (0 until diagnosis runs)
+       f_hat            m/s^2   the fault estimate it broadcasts
+       detected         -       1 if it has declared a fault
        mask             -       1 if slot k holds a vehicle, else 0 (then the slot is all 0)
 =====  ===============  ======  =======================================================
 
@@ -34,8 +37,8 @@ from .faults import sensor_offset
 from .geometry import C_LIN, C_LTOT, route_pose
 from .schedule import setpoint_p
 
-OWN_DIM = 9
-NEIGHBOUR_DIM = 6
+OWN_DIM = 11
+NEIGHBOUR_DIM = 7
 _DRIVING, _CRASHED = 1, 3
 
 
@@ -46,21 +49,23 @@ def obs_dim(cfg: CAVConfig) -> int:
 
 def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Finite (low, high) that every observation stays within, from the geometry and M."""
-    P = 2.0 * route_length_max + 1000.0 + 10.0 * cfg.max_delta_r  # positions and distances [m]
+    # positions and distances [m]; r* - p = (a + k_d v)/k_p + Delta r can be large for a slow loop
+    P = 2.0 * route_length_max + 1000.0 + 10.0 * cfg.max_delta_r \
+        + (cfg.vehicle.kd * 10.0 * cfg.speed_limit + 20.0) / cfg.vehicle.kp
     V = 10.0 * cfg.speed_limit + 100.0                          # speeds [m/s]
     F = cfg.diagnosis.f_max                                     # fault estimates [m/s^2], saturated
-    own_hi = np.array([P, P, V, V, P, P, P, P, cfg.horizon + cfg.decision_dt])
+    own_hi = np.array([P, P, V, V, P, P, P, P, cfg.horizon + cfg.decision_dt, F, 1.0])
     own_lo = -own_hi
-    own_lo[8] = 0.0
-    nb_hi = np.array([P, P, 2 * V, 2 * V, F, 1.0])
-    nb_lo = np.array([-P, -P, -2 * V, -2 * V, -F, 0.0])
+    own_lo[8] = own_lo[10] = 0.0
+    nb_hi = np.array([P, P, 2 * V, 2 * V, F, 1.0, 1.0])
+    nb_lo = np.array([-P, -P, -2 * V, -2 * V, -F, 0.0, 0.0])
     hi = np.concatenate([own_hi, np.tile(nb_hi, cfg.n_neighbors)]).astype(np.float32)
     lo = np.concatenate([own_lo, np.tile(nb_lo, cfg.n_neighbors)]).astype(np.float32)
     return lo, hi
 
 
 @njit(cache=True)
-def build_observations(X_true, status, route, table, phases, pred, fault, f_hat, t, kp, kd, kc,
+def build_observations(X_true, status, route, table, phases, pred, fault, f_hat, detected, t, kp, kd, kc,
                        n_neighbors, v2v_range, out, pose):
     """Fill ``out`` (N, obs_dim) for one scenario (rows of vehicles not yet entered are zero) and
     ``pose`` (N, 3) with the plane poses the vehicles broadcast.
@@ -99,6 +104,8 @@ def build_observations(X_true, status, route, table, phases, pred, fault, f_hat,
         row[6] = table[route[i], C_LIN] - X[i, 0]
         row[7] = table[route[i], C_LTOT] - X[i, 0]
         row[8] = t
+        row[9] = f_hat[i]
+        row[10] = 1.0 if detected[i] else 0.0
         for j in range(N):
             dist[j] = np.inf
             if j != i and on_road[j]:
@@ -120,4 +127,5 @@ def build_observations(X_true, status, route, table, phases, pred, fault, f_hat,
             row[base + 2] = c * dvx + s * dvy
             row[base + 3] = -s * dvx + c * dvy
             row[base + 4] = f_hat[j]
-            row[base + 5] = 1.0
+            row[base + 5] = 1.0 if detected[j] else 0.0
+            row[base + 6] = 1.0

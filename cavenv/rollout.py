@@ -24,8 +24,13 @@ from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, cur
 class Trajectory:
     """Every physics step of one episode; arrays are (T, N, ...) over time and vehicles.
 
-    ``t`` [s] is the time *after* each step.  ``X`` states [m, m, m/s, m/s]; ``r`` applied
-    set-points and ``r_nominal`` r* [m]; ``f`` true fault and ``f_hat`` its estimate
+    Row k describes physics step k, from t_k = k dt to t_{k+1}: ``t[k]`` = t_{k+1} [s] and the
+    states ``X``, ``xy``, ``heading``, ``status``, ``nearest``, ``f_hat`` are those at
+    t_{k+1}; the inputs applied during the step, ``r`` and ``r_nominal`` (r* sampled at
+    t_k + dt/2) and the fault ``f`` (evaluated at t_k), belong to the step itself.
+
+    ``X`` states [m, m, m/s, m/s]; ``r`` applied set-points and ``r_nominal`` r* [m]; ``f``
+    true fault and ``f_hat`` its estimate
     [m/s^2]; ``xy`` plane position [m] and ``heading`` [rad]; ``active`` driving;
     ``status`` (0 waiting, 1 driving, 2 exited, 3 crashed); ``nearest`` distance to the
     nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each

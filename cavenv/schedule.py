@@ -12,9 +12,9 @@ v_box = min(M, sqrt(a_lat R)) (R the turn radius; M when straight), then acceler
 M.  Stored as phases ``(t_k, s_k, v_k, a_k)``.
 
 **Reservation.**  Vehicles are taken first come, first served in order of their free-flow
-arrival at the box.  For each, candidate dips are tried in order of increasing delay
-(v_c falling from v_box to 0, then a standstill T_h growing; for each, the stopping point
-``b`` moving back for queues); the first whose planned footprint, inflated by
+arrival at the box.  For each, candidate dips are tried in a fixed order, deeper and longer
+ones later (v_c falling from v_box to 0 in 0.2 m/s steps, then a standstill T_h growing in
+0.1 s steps; for each, the stopping point ``b`` moving back for queues); the first whose planned footprint, inflated by
 ``schedule_margin``, never touches a planned footprint of an earlier vehicle and keeps centres
 more than delta + margin apart on a ``schedule_dt`` grid is reserved.  A vehicle for which no
 dip works enters the map later (insertion waits, as SUMO's insertion backlog).
@@ -32,6 +32,7 @@ which includes the lead (k_d/k_p) v of DESIGN.md note 1 and cancels the coupling
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,6 +112,8 @@ def _first_feasible(t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, v
             if bad < 0:
                 return m, kb
             hint = bad
+            if vcs[m] >= vmax and ths[m] == 0.0:
+                break  # no dip at all: every stopping point b gives the same profile
     return -1, -1
 
 
@@ -262,7 +265,10 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
         while True:
             m, kb = _first_feasible(t_try, s_try, M, vbox, acc, l_in, l_box, l_tot, r, table,
                                     vcs, ths, bs, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin)
-            if m >= 0 or t_try >= cfg.horizon:
+            if t_try >= cfg.horizon:  # cannot enter within the horizon: the slot stays empty
+                m = -1
+                break
+            if m >= 0:
                 break
             wait += 1.0  # no dip fits: enter the map later, at its start
             t_try, s_try = t0 + s0 / M + wait, 0.0
@@ -287,6 +293,9 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     fault = np.zeros((n_max, 4))
     fault[:, 0] = FAULT_NONE
     for fc in cfg.faults:
+        if not present[fc.vehicle]:
+            warnings.warn(f"faults: vehicle {fc.vehicle} is not in this episode ({int(present.sum())} vehicles); "
+                          "its fault does not happen", stacklevel=2)
         fault[fc.vehicle] = (FAULT_KINDS.index(fc.kind), fc.onset, fc.magnitude, fc.duration)
     arrays = dict(present=present, route=route, entry_lane=entry_lane, phases=phases,
                   start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late)

@@ -364,8 +364,6 @@ def _enter_all(k, present, start_step, phases, X, status, X_hat):
         _enter(b, k, present, start_step, phases, X, status, X_hat)
 
 
-
-
 def measured_states(batch: BatchScenario, state: SimState, dt: float) -> np.ndarray:
     """States (B, N, 4) as the vehicles measure and broadcast them (a ``sensor_bias`` offsets p)."""
     f = batch.fault

@@ -81,9 +81,17 @@ class OracleFTC(CollaborativeFTC):
         super().__init__(**kwargs)
         self.name = "oracle_ftc"
 
+    def reset(self, config: CAVConfig, seed: int | None = None) -> None:
+        super().reset(config, seed)
+        self._faulty = np.zeros(config.max_vehicles, dtype=bool)
+        self._f_last = np.zeros(config.max_vehicles)
+
     def act(self, obs: ControllerInput) -> np.ndarray:
         if obs.f_true is None:
             raise ValueError("OracleFTC needs the true fault: run it with cavenv.rollout, which passes f_true "
                              "to controllers with privileged = True")
-        faulty = obs.f_true != 0.0
-        return super().act(replace(obs, f_hat=obs.f_true.copy(), detected=faulty))
+        # latched from the onset like a declared fault (f reads 0 once the car has left the road)
+        on = obs.f_true != 0.0
+        self._faulty |= on
+        self._f_last = np.where(on, obs.f_true, self._f_last)
+        return super().act(replace(obs, f_hat=self._f_last.copy(), detected=self._faulty.copy()))

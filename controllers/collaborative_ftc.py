@@ -22,7 +22,8 @@ Delta r held over each sub-interval as in Sec. V.C), then :math:`\theta_{j,k} =
 runs on the live :math:`\hat f_i(t_k)` and :math:`\dot p_j(t_k)` sampled at the start of each
 sub-interval and held over it, the zero-order hold the prediction assumes.
 It re-optimises every ``reopt_interval`` seconds, when :math:`\hat f_i` has changed by more
-than ``reopt_change`` (relative; at most every 0.5 s, while the estimate converges) and at once
+than ``reopt_change`` (relative; at most every ``reopt_min_interval``, 0.5 s, while the estimate
+converges) and at once
 when the set of faulty vehicles changes.
 
 Variants:
@@ -63,7 +64,8 @@ class CollaborativeFTC:
     :param window: receding window T_w [s].
     :param n_blocks: K sub-intervals with constant theta.
     :param reopt_interval: re-optimise at least this often [s].
-    :param reopt_change: re-optimise when f_hat changes by more than this share.
+    :param reopt_change: re-optimise when f_hat changes by more than this share,
+    :param reopt_min_interval: but not more often than this [s].
     :param margin: clearance [m] kept between the footprint covers of two cars.
     :param speed_stride: every how many prediction samples the speed constraint is imposed.
     :param penalty: weight [1/(m^2 s)] of the squared constraint violations (``constrained``).
@@ -71,11 +73,11 @@ class CollaborativeFTC:
 
     def __init__(self, variant: str = "constrained", window: float = 10.0, n_blocks: int = 5,
                  reopt_interval: float = 2.0, reopt_change: float = 0.25, margin: float = 1.0,
-                 speed_stride: int = 5, penalty: float = 1e3):
+                 speed_stride: int = 5, penalty: float = 1e3, reopt_min_interval: float = 0.5):
         if variant not in VARIANTS:
             raise ValueError(f"variant: {variant!r} is not one of {list(VARIANTS)}")
         if window <= 0 or n_blocks < 1 or reopt_interval <= 0 or reopt_change <= 0 or margin < 0 \
-                or speed_stride < 1:
+                or speed_stride < 1 or reopt_min_interval < 0:
             raise ValueError("window, reopt_interval, reopt_change must be > 0, n_blocks and speed_stride >= 1, "
                              f"margin >= 0; got window={window}, n_blocks={n_blocks}, "
                              f"reopt_interval={reopt_interval}, reopt_change={reopt_change}, margin={margin}, "
@@ -84,6 +86,7 @@ class CollaborativeFTC:
         self.name = "ftc" if variant == "constrained" else "ftc_paper"
         self.window, self.n_blocks = window, n_blocks
         self.reopt_interval, self.reopt_change = reopt_interval, reopt_change
+        self.reopt_min_interval = reopt_min_interval
         self.margin, self.speed_stride = margin, speed_stride
         self.penalty = penalty
         self.cfg: CAVConfig | None = None
@@ -100,6 +103,7 @@ class CollaborativeFTC:
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
         self._block = -1
+        self._block_dt = self.window / self.n_blocks
         self._hold = np.zeros(config.max_vehicles)
         self.log = []
 
@@ -120,13 +124,14 @@ class CollaborativeFTC:
         f = float(obs.f_hat[primary])
         key = tuple(np.flatnonzero(faulty))
         since = obs.t - self._t_opt
-        changed = abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3) and since >= 0.5 - 1e-9
+        changed = (abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3)
+                   and since >= self.reopt_min_interval - 1e-9)
         stale = (self._theta is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
         if stale:
             self._optimise(obs, faulty, f)
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
             self._block = -1
-        k = int((obs.t - self._t_opt + 1e-9) // (self.window / self.n_blocks))
+        k = int((obs.t - self._t_opt + 1e-9) // self._block_dt)
         if k != self._block:  # a new sub-interval: sample theta f_hat X_j and hold it (Sec. V.C)
             self._block = k
             self._hold[:] = 0.0
@@ -141,6 +146,7 @@ class CollaborativeFTC:
         cfg = self.cfg
         P = predict_window(cfg, obs.t, obs.X, obs.active, obs.pred, obs.plan, obs.f_hat, faulty,
                            self.window, self.n_blocks)
+        self._block_dt = P.block_dt
         theta = np.zeros((self.n_blocks, obs.X.shape[0]))
         if len(P.tuned) == 0:
             self._theta = theta
@@ -220,7 +226,7 @@ class CollaborativeFTC:
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
-        Every pair of predicted vehicles at every sample after both started, except pairs whose
+        Every pair of predicted (driving) vehicles at every sample, except pairs whose
         routes never come within a car width + 0.5 m of each other (parallel lanes: with
         Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
         footprint covers the reference ``max(min(2 r + margin, planned distance - 0.1 m), 2 r + 0.1 m)``.
@@ -230,8 +236,7 @@ class CollaborativeFTC:
         plan_pose = self.inter.poses(np.broadcast_to(obs.route[P.idx], plan_p.shape), plan_p)
         ia, ib = np.triu_indices(n, 1)
         ra, rb = obs.route[P.idx[ia]], obs.route[P.idx[ib]]
-        sel = P.t[:, None] >= np.maximum(obs.plan[P.idx[ia], 0, 0], obs.plan[P.idx[ib], 0, 0])[None]
-        sel &= self._can_meet[ra, rb][None]
+        sel = np.broadcast_to(self._can_meet[ra, rb][None], (len(P.t), len(ia))).copy()
         sel[0] = False
         s_idx, p_idx = np.nonzero(sel)
         cc = self._circle_centres(plan_pose)  # (S+1, n, 3, 2)
@@ -255,7 +260,7 @@ class CollaborativeFTC:
         An exterior quadratic penalty rather than hard constraints: it stays well posed when the
         fault has already eaten into a gap that no set-point change can restore at once.  J and
         the penalties are sums of squares, so the problem is solved as a bounded nonlinear least
-        squares (:func:`_gauss_newton`), constraining the pair-samples
+        squares (:func:`_levenberg_marquardt`), constraining the pair-samples
         that come within 5 m (growing that set with what the solution brings near) and raising
         the penalty until the predicted violations are below 5 cm.
         """
@@ -322,7 +327,7 @@ class CollaborativeFTC:
         z, status = z0, 0
         sel[0] = margins(z0)[1] < 5.0
         for _ in range(5):
-            z, status = _gauss_newton(residuals, jacobian, z, -m, m)
+            z, status = _levenberg_marquardt(residuals, jacobian, z, -m, m)
             v_margin, d_margin = margins(z)
             grown = sel[0] | (d_margin < 5.0)
             if min(v_margin, d_margin.min(initial=np.inf)) >= -0.05 and (grown == sel[0]).all():
@@ -358,7 +363,8 @@ def routes_can_meet(intersection: IntersectionConfig, clearance: float, step: fl
     return out
 
 
-def _gauss_newton(residuals, jacobian, z: np.ndarray, lo: float, hi: float, iters: int = 40) -> tuple[np.ndarray, int]:
+def _levenberg_marquardt(residuals, jacobian, z: np.ndarray, lo: float, hi: float,
+                         iters: int = 40) -> tuple[np.ndarray, int]:
     """Projected Levenberg-Marquardt for min |residuals(z)|^2 with lo <= z <= hi.
 
     Steps solve (J^T J + mu (diag(J^T J) + I)) dz = -J^T r on the normal equations (the

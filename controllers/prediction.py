@@ -10,10 +10,14 @@ Over the window :math:`[t_0, t_0 + S h]` sampled every h = ``decision_dt`` the g
           = x^{nom}_s + G_s z,
 
 with :math:`\Delta r` piecewise constant over K equal sub-intervals (the paper's
-zero-order-hold approximation of (12), Sec. V.C), S placing the longitudinal increments of the
+zero-order-hold approximation of (12), Sec. V.C; S h is ``horizon`` rounded down to a multiple
+of K samples), S placing the longitudinal increments of the
 tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K blocks of n_tuned).
 ``x_nom`` and the sensitivity ``G`` (S+1, 4n, K n_tuned) are computed by one recursion each,
-a matrix product per sample: no per-candidate simulation inside the optimiser.  The fault
+a matrix product per sample: no per-candidate simulation inside the optimiser.  The model is
+the plant's (exact ZOH of (4)) sampled at ``decision_dt`` instead of ``dt``, with r* and the
+coupling held over each 0.1 s sample: over 2 s it stays within 5 cm and 0.1 m/s of the plant
+(tested).  The fault
 estimates are held constant over the window; the coupling graph is the one at t_0 (also in
 the feedforward of r*).
 """
@@ -40,6 +44,7 @@ class WindowPrediction:
     G: np.ndarray        # (S+1, n, 4, K*m) sensitivity of x to z
     block: np.ndarray    # (S+1,) sub-interval index of each sample (the one starting there)
     K: int
+    block_dt: float      # length of one sub-interval [s]
 
     def states(self, z: np.ndarray) -> np.ndarray:
         """Predicted states (S+1, n, 4) for stacked increments z (K*m,)."""
@@ -92,4 +97,5 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
         G[s + 1] = Ad @ G[s]
         k = block[s]
         G[s + 1][:, k * m:(k + 1) * m] += Bp
-    return WindowPrediction(idx, tuned, t, x.reshape(S + 1, n, 4), G.reshape(S + 1, n, 4, K * m), block, K)
+    return WindowPrediction(idx, tuned, t, x.reshape(S + 1, n, 4), G.reshape(S + 1, n, 4, K * m), block, K,
+                            per * h)

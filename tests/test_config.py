@@ -77,7 +77,12 @@ def test_substeps_and_n_steps():
     assert cfg.substeps == 10
     assert cfg.n_steps == 600
     # 0.3 / 0.1 is 2.9999999999999996 in floating point: still a multiple
-    assert CAVConfig(dt=0.1, decision_dt=0.3).substeps == 3
+    assert CAVConfig(dt=0.1, decision_dt=0.3, horizon=99.9).substeps == 3
+
+
+def test_horizon_must_be_a_multiple_of_decision_dt():
+    with pytest.raises(ValueError, match="^horizon: 0.15 s is not a multiple of decision_dt"):
+        CAVConfig(horizon=0.15)
 
 
 # ---------------------------------------------------------------------- round trips

@@ -29,10 +29,11 @@ def env_configs(draw, faults=True):
     kp = draw(st.floats(0.2, 10.0))
     # kd keeps the loop stable (any kd > 0) and bounded in its response: 0.3 .. 3 times critical
     kd = draw(st.floats(0.3, 3.0)) * 2.0 * math.sqrt(kp)
+    # the horizon is a multiple of decision_dt, at least 0.5 s
     data = {
         "dt": dt,
         "decision_dt": round(sub * dt, 10),
-        "horizon": draw(st.floats(2.0, 6.0)),
+        "horizon": round(draw(st.integers(0, 60).map(lambda k: k + math.ceil(0.5 / (sub * dt)))) * sub * dt, 10),
         "speed_limit": draw(st.floats(5.0, 20.0)),
         "n_neighbors": draw(st.integers(0, 6)),
         "max_delta_r": draw(st.floats(0.5, 10.0)),
@@ -45,8 +46,6 @@ def env_configs(draw, faults=True):
         "demand": {"mode": draw(st.sampled_from(["batch", "poisson"])), "n_min": 1, "n_max": n,
                    "rate": draw(st.floats(0.05, 2.0))},
     }
-    if data["horizon"] < data["decision_dt"]:
-        data["horizon"] = data["decision_dt"]
     if faults and draw(st.booleans()):
         kind = draw(st.sampled_from(["bias", "ramp", "loss_of_effectiveness", "sensor_bias"]))
         mag = draw(st.floats(0.0, 1.0)) if kind == "loss_of_effectiveness" else draw(st.floats(-3.0, 3.0))
