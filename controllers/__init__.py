@@ -1,0 +1,2 @@
+"""Decision laws behind the :class:`cavenv.controller.Controller` interface: the nominal
+controller, the paper's collaborative FTC and the baselines."""

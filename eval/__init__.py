@@ -1,0 +1,1 @@
+"""Evaluation: the ``cavftc`` command line, the paper's example, the reproduction, benchmarks."""
