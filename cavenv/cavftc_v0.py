@@ -15,7 +15,7 @@ first-come-first-served reservation of the crossing box planned for it.  A fault
 >>> actions = {a: env.action_space(a).sample() * 0 for a in env.agents}
 >>> obs, rewards, terminations, truncations, infos = env.step(actions)
 >>> sorted(infos["cav_0"])[:3]
-['collided', 'delta_violation_s', 'exited']
+['collided', 'delta_violation_s', 'energy_J']
 
 Agents
     ``possible_agents`` = ``cav_0 .. cav_{n_max-1}``, numbered in the order they reach the
@@ -41,7 +41,9 @@ Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8):
     ``-(w_v * int ((M - p_dot)/M)^2 dt + vartheta * int |Delta r|^2 dt
     + c_delta * (seconds closer than delta) + c_speed * (seconds above M + tol)
-    + c_collision * [collided])``, weights in config ``reward``.
+    + c_collision * [collided] + w_E * E)``, weights in config ``reward``; E [kJ] is the battery
+    energy of (23)-(24) over the step, so ``reward.energy_weight`` > 0 gives the objective (26)
+    (default 0: (12) alone).
 
 Starting state
     Drawn from the seed: the number of vehicles (``demand.n_min .. n_max``), their routes and
@@ -60,7 +62,8 @@ Arguments
 Info
     ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
     ``delta_violation_s`` [s], ``collided``, ``exited``, ``speed`` [m/s], ``true_fault``
-    [m/s^2], ``x``, ``y`` [m] (the broadcast position: offset by a ``sensor_bias`` fault).
+    [m/s^2], ``energy_J`` [J] battery energy over the step, ``x``, ``y`` [m] (the broadcast
+    position: offset by a ``sensor_bias`` fault).
 
 Version History
     * v0: initial release.
@@ -83,6 +86,7 @@ from .simulator import (
     A_CRASHED_NOW,
     A_DELTA_TIME,
     A_DR2,
+    A_ENERGY,
     A_EXITED_NOW,
     A_FAULT,
     A_MIN_DIST,
@@ -180,7 +184,7 @@ class CAVFTCEnv(ParallelEnv):
             r = rows[self._index[a]]
             rewards[a] = -(w.speed_weight * r[A_SPEED_ERR] + w.setpoint_weight * r[A_DR2]
                            + w.delta_penalty * r[A_DELTA_TIME] + w.speeding_penalty * r[A_SPEEDING_TIME]
-                           + w.collision_penalty * r[A_CRASHED_NOW])
+                           + w.collision_penalty * r[A_CRASHED_NOW] + w.energy_weight * 1e-3 * r[A_ENERGY])
             done = r[A_EXITED_NOW] > 0 or r[A_CRASHED_NOW] > 0
             terms[a] = done
             truncs[a] = truncate and not done
@@ -306,11 +310,12 @@ class CAVFTCEnv(ParallelEnv):
             if acc is None:
                 out[a] = {"nearest_distance": float("inf"), "min_distance": float("inf"), "delta_violation_s": 0.0,
                           "collided": False, "exited": False, "speed": X[i][2], "true_fault": 0.0,
-                          "x": pose[i][0], "y": pose[i][1]}
+                          "energy_J": 0.0, "x": pose[i][0], "y": pose[i][1]}
                 continue
             out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
                       "delta_violation_s": acc[A_DELTA_TIME], "collided": status[i] == CRASHED,
                       "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2], "true_fault": acc[A_FAULT],
+                      "energy_J": acc[A_ENERGY],
                       "x": pose[i][0], "y": pose[i][1]}
         return out
 

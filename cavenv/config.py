@@ -117,6 +117,26 @@ class DiagnosisConfig(_Validated):
 
 
 @dataclass(frozen=True)
+class EnergyConfig(_Validated):
+    """Power and energy (23)-(25) of each vehicle (Flow's EV power model, DESIGN.md).
+
+    Wheel power P = M v a + 1/2 rho C_D H v^3 + M g dh/dt + C_r M g v (24), with flat roads
+    (dh/dt = 0); the battery supplies P / eta when P > 0 and recovers eta_regen |P| when P < 0
+    (0 without regeneration).
+    """
+
+    mass: float = _f(1663.0, 1.0, 1e5, "kg", "vehicle mass M_i")
+    frontal_area: float = _f(2.4, 0.0, 50.0, "m^2", "projected area H")
+    drag_coefficient: float = _f(0.24, 0.0, 5.0, "", "air resistance coefficient C_D")
+    rolling_resistance: float = _f(0.007, 0.0, 1.0, "", "rolling resistance coefficient d_i")
+    air_density: float = _f(1.225, 0.0, 10.0, "kg/m^3", "air density sigma")
+    gravity: float = _f(9.807, 0.0, 100.0, "m/s^2", "gravity g")
+    drivetrain_efficiency: float = _f(0.9, 0.0, 1.0, "", "battery-to-wheel efficiency eta (assumed)", lo_open=True)
+    regeneration: bool = _f(True, doc="recover braking energy")
+    regeneration_efficiency: float = _f(0.6, 0.0, 1.0, "", "share of negative wheel power recovered (assumed)")
+
+
+@dataclass(frozen=True)
 class RewardConfig(_Validated):
     """Weights of the per-agent reward built from J of (12) plus safety penalties."""
 
@@ -125,6 +145,7 @@ class RewardConfig(_Validated):
     delta_penalty: float = _f(10.0, 0.0, 1e6, "1/s", "penalty per second closer than delta to another vehicle")
     collision_penalty: float = _f(100.0, 0.0, 1e6, "", "one-off penalty when the footprint hits another")
     speeding_penalty: float = _f(1.0, 0.0, 1e6, "1/s", "penalty per second faster than M + speed_tolerance")
+    energy_weight: float = _f(0.0, 0.0, 1e6, "1/kJ", "weight of the battery energy of (26) (0: reward of (12))")
 
 
 @dataclass(frozen=True)
@@ -147,6 +168,7 @@ class CAVConfig:
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)
     demand: DemandConfig = field(default_factory=DemandConfig)
     diagnosis: DiagnosisConfig = field(default_factory=DiagnosisConfig)
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     faults: tuple = field(default=(), metadata={"doc": "fault schedule: a tuple of FaultConfig"})
 
@@ -271,7 +293,7 @@ def make_config(config: CAVConfig | Mapping[str, Any] | str | Path | None = None
 
 # ---------------------------------------------------------------------- internals
 _NESTED = {"vehicle": VehicleConfig, "intersection": IntersectionConfig,
-           "demand": DemandConfig, "diagnosis": DiagnosisConfig, "reward": RewardConfig}
+           "demand": DemandConfig, "diagnosis": DiagnosisConfig, "energy": EnergyConfig, "reward": RewardConfig}
 
 
 def _build(cls: type, data: Any, path: str) -> Any:

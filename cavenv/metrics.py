@@ -1,6 +1,7 @@
 """Safety, throughput and objective metrics of a :class:`~cavenv.rollout.Trajectory`.
 
-All metrics are over vehicles while they drive.  ``max_decel_mps2`` is the hardest braking
+All metrics are over vehicles while they drive.  ``energy_kJ`` is the total battery energy (25)
+of all vehicles and ``energy_kJ_per_km`` that over the distance they drove.  ``max_decel_mps2`` is the hardest braking
 [m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``).  ``J`` is the objective of (12),
 :math:`\\int (\\tilde x^T \\tilde x + \\vartheta \\Delta r^T \\Delta r) dt` with
 :math:`\\tilde x_i = M - \\dot p_i`, in [m^2/s]; ``mean_speed_ratio`` is the mean of
@@ -42,5 +43,8 @@ def summarize(traj: Trajectory) -> dict:
         "speeding_s": float(np.sum(act & (speed > M + cfg.speed_tolerance)) * dt),
         "max_decel_mps2": float(-accel[moving].min()) if moving.any() else 0.0,
         "J": J,
+        "energy_kJ": float(traj.power.sum() * dt / 1e3),
+        "energy_kJ_per_km": float(traj.power.sum() * dt / 1e3 / max(np.sum(np.where(act, speed, 0.0)) * dt / 1e3,
+                                                                  1e-9)),
         "duration_s": float(traj.t[-1]) if len(traj.t) else 0.0,
     }

@@ -30,7 +30,7 @@ class Trajectory:
     t_k + dt/2) and the fault ``f`` (evaluated at t_k), belong to the step itself.
 
     ``X`` states [m, m, m/s, m/s]; ``r`` applied set-points and ``r_nominal`` r* [m]; ``f``
-    true fault and ``f_hat`` its estimate
+    true fault and ``f_hat`` its estimate; ``power`` [W] the battery power of (24) over the step
     [m/s^2]; ``xy`` plane position [m] and ``heading`` [rad]; ``active`` driving;
     ``status`` (0 waiting, 1 driving, 2 exited, 3 crashed); ``nearest`` distance to the
     nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each
@@ -48,6 +48,7 @@ class Trajectory:
     active: np.ndarray
     status: np.ndarray
     nearest: np.ndarray
+    power: np.ndarray
     detected_at: np.ndarray
     route: np.ndarray
     present: np.ndarray
@@ -125,6 +126,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     status = np.zeros((T, N), dtype=np.int8)
     nearest = np.zeros((T, N))
     fh = np.zeros((T, N))
+    power = np.zeros((T, N))
     zero = np.zeros((N, 2))
     privileged = bool(getattr(controller, "privileged", False))
     f_now = np.zeros(N)  # true fault of the last physics step, for privileged controllers
@@ -146,6 +148,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
             rec.nearest[:, 0], rec.pose[:, 0]
         rn[sl, :, 0] = rec.r_nominal_p[:, 0]
         fh[sl] = rec.f_hat[:, 0]
+        power[sl] = rec.power[:, 0]
         f_now = rec.f[-1, 0]
         moved = rec.r_nominal_p[:, 0] != 0.0  # r*_p > 0 on the road (it leads p), 0 off it
         r[sl] = rn[sl] + np.where(moved[..., None], dr[None], 0.0)
@@ -155,7 +158,8 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     t = (np.arange(end) + 1) * cfg.dt
     return Trajectory(t=t, X=X[:end], r=r[:end], r_nominal=rn[:end], f=f[:end], f_hat=fh[:end],
                       xy=pose[:end, :, :2], heading=pose[:end, :, 2], active=status[:end] == DRIVING,
-                      status=status[:end], nearest=nearest[:end], detected_at=state.detected_at[0].copy(),
+                      status=status[:end], nearest=nearest[:end], power=power[:end],
+                      detected_at=state.detected_at[0].copy(),
                       route=sc.route.copy(),
                       present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),
                       controller=name)

@@ -24,7 +24,9 @@ measured state inside the same step, so f_hat and the detection flags are part o
 
 After each physics step every pair of vehicles on the road is checked: centre distance in the
 plane (6) and footprint overlap (:mod:`cavenv.safety`).  Per vehicle and env step the kernel
-accumulates the integrals the reward needs.  All of it is compiled with numba; the batch loop
+accumulates the integrals the reward needs, and the battery energy of (23)-(24)
+(:class:`~cavenv.config.EnergyConfig`; M v a dt is taken as the exact change of kinetic energy
+over the step, the drag and rolling terms at the mean speed).  All of it is compiled with numba; the batch loop
 runs in parallel threads for large batches.  Nothing here draws random numbers.
 """
 
@@ -48,12 +50,12 @@ STATUS_NAMES = ("waiting", "driving", "exited", "crashed")
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
-    A_FAULT, A_RNOM, A_NEAREST = range(10)
-N_ACC = 10
+    A_FAULT, A_RNOM, A_NEAREST, A_ENERGY = range(11)
+N_ACC = 11
 
 # Layout of the scalar parameter vector passed to the kernel.
 P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_DIAG_ON, P_GAMMA, P_THRESH, \
-    P_HOLD, P_FMAX, P_LAMBDA = range(17)
+    P_HOLD, P_FMAX, P_LAMBDA, P_MASS, P_AERO, P_ROLL, P_ETA, P_REGEN = range(22)
 
 
 @dataclass(frozen=True)
@@ -68,13 +70,16 @@ class SimParams:
 
     @classmethod
     def from_config(cls, cfg: CAVConfig) -> SimParams:
-        v, d = cfg.vehicle, cfg.diagnosis
+        v, d, e = cfg.vehicle, cfg.diagnosis, cfg.energy
         model = DiscreteVehicle.from_config(v, cfg.dt)
         observer = design_observer(model, d.observer_pole, d.adaptation_rate, cfg.dt)
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
                             cfg.v2v_range, float(d.estimator == "adaptive_observer"), observer.gamma,
-                            d.threshold, d.hold, d.f_max, d.observer_pole])
+                            d.threshold, d.hold, d.f_max, d.observer_pole, e.mass,
+                            0.5 * e.air_density * e.drag_coefficient * e.frontal_area,
+                            e.rolling_resistance * e.mass * e.gravity, e.drivetrain_efficiency,
+                            e.regeneration_efficiency if e.regeneration else 0.0])
         return cls(cfg, Intersection(cfg.intersection), model, observer, scalars)
 
 
@@ -143,6 +148,7 @@ class Recording:
     status: np.ndarray
     nearest: np.ndarray
     f_hat: np.ndarray
+    power: np.ndarray
 
 
 def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray,
@@ -162,8 +168,8 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
     if record:
         rec = Recording(np.zeros((n_sub, B, N, 4)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)),
                         np.zeros((n_sub, B, N, 3)), np.zeros((n_sub, B, N), dtype=np.int8),
-                        np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)))
-        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest, rec.f_hat)
+                        np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)))
+        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest, rec.f_hat, rec.power)
     else:
         rec = None
         buffers = _EMPTY_RECORD
@@ -178,20 +184,23 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
 
 _EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
                  np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=np.int8), np.zeros((0, 0, 0)),
-                 np.zeros((0, 0, 0)))
+                 np.zeros((0, 0, 0)), np.zeros((0, 0, 0)))
 
 
 @njit(cache=True)
 def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                       present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                      rX, rf, rr, rpose, rstatus, rnear, rfhat):
+                      rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower):
     """Advance scenario b of the batch by n_sub physics steps (the module docstring), in place."""
     N = X.shape[1]
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     diag_on, gamma, thresh, hold_time = par[P_DIAG_ON] > 0.0, par[P_GAMMA], par[P_THRESH], par[P_HOLD]
     f_max, lam = par[P_FMAX], par[P_LAMBDA]
+    mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
     acc[b, :, A_MIN_DIST] = np.inf
+    v_old = np.zeros(N)
+    power = np.zeros(N)
     r_p = np.zeros(N)
     u = np.zeros(N)
     hold = np.zeros(N, dtype=np.bool_)
@@ -238,6 +247,7 @@ def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases
             if not moved[i]:
                 continue
             x0 = X[b, i, 0]
+            v_old[i] = X[b, i, 2]
             if hold[i]:  # a stopped car ("stop" fault) stays where it is
                 X[b, i, 2] = 0.0
                 X[b, i, 3] = 0.0
@@ -306,6 +316,13 @@ def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases
                 if nearest[i] < acc[b, i, A_MIN_DIST]:
                     acc[b, i, A_MIN_DIST] = nearest[i]
                 acc[b, i, A_NEAREST] = nearest[i]
+                # (23)-(24): M v a dt over the step is the change of kinetic energy exactly
+                # (a car stopped by a collision this step spends and recovers nothing)
+                v_new = X[b, i, 2] if acc[b, i, A_CRASHED_NOW] == 0.0 else v_old[i]
+                vm = 0.5 * (v_new + v_old[i])
+                work = 0.5 * mass * (v_new * v_new - v_old[i] * v_old[i]) + (aero * vm * vm + roll) * vm * dt
+                power[i] = (work / eta if work > 0.0 else work * regen) / dt
+                acc[b, i, A_ENERGY] += power[i] * dt
         # 5. vehicles whose time has come enter at the start of their route
         _enter(b, k + 1, present, start_step, phases, X, status, X_hat)
         if record:
@@ -317,6 +334,7 @@ def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases
                 rstatus[m, b, i] = status[b, i]
                 rnear[m, b, i] = nearest[i]
                 rfhat[m, b, i] = f_hat[b, i]
+                rpower[m, b, i] = power[i] if moved[i] else 0.0
                 if status[b, i] != WAITING:  # where it is, or where it left the road
                     x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
                     rpose[m, b, i, 0], rpose[m, b, i, 1], rpose[m, b, i, 2] = x, y, h
@@ -325,11 +343,11 @@ def _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases
 @njit(cache=True)
 def _advance_serial(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                     present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                    rX, rf, rr, rpose, rstatus, rnear, rfhat):
+                    rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower):
     for b in range(X.shape[0]):
         _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                           present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                          rX, rf, rr, rpose, rstatus, rnear, rfhat)
+                          rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower)
 
 
 # A separate function, not the same one compiled twice: numba's cache keys entries by function,
@@ -337,11 +355,11 @@ def _advance_serial(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, sta
 @njit(cache=True, parallel=True)
 def _advance_parallel(n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                       present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                      rX, rf, rr, rpose, rstatus, rnear, rfhat):
+                      rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower):
     for b in prange(X.shape[0]):
         _advance_scenario(b, n_sub, k0, par, Phi, Gr, Gu, Fobs, table, route, phases, start_step, pred, fault,
                           present, dr, X, status, X_hat, f_hat, alarm, detected_at, acc, record,
-                          rX, rf, rr, rpose, rstatus, rnear, rfhat)
+                          rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower)
 
 
 @njit(cache=True)

@@ -19,7 +19,7 @@ CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1
                            "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})
 SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
                 "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "max_decel_mps2", "J",
-                "duration_s"}
+                "energy_kJ", "energy_kJ_per_km", "duration_s"}
 
 
 @pytest.fixture(scope="module")
@@ -241,7 +241,8 @@ def _hand_made():
     zeros = np.zeros((T, N))
     return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros,
                            xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
-                           nearest=nearest, detected_at=np.full(N, np.inf), route=np.zeros(N, dtype=np.int64),
+                           nearest=nearest, power=np.full((T, N), 1000.0) * (status == DRIVING),
+                           detected_at=np.full(N, np.inf), route=np.zeros(N, dtype=np.int64),
                            present=np.array([True, True, False]), config_json=json.dumps(cfg.to_dict()),
                            seed=7, controller="hand")
 
@@ -260,6 +261,8 @@ def test_summarize_known_answers():
     assert m["mean_speed_ratio"] == pytest.approx(speeds.mean() / 10.0)
     assert m["speeding_s"] == 0.5  # 10.2 > 10 + 0.05 once
     assert m["max_decel_mps2"] == pytest.approx(4.0)  # vehicle 1: 8 -> 6 m/s in 0.5 s
+    assert m["energy_kJ"] == pytest.approx(5 * 1000.0 * 0.5 / 1e3)  # 5 driving vehicle-steps at 1 kW
+    assert m["energy_kJ_per_km"] == pytest.approx(2.5 / (speeds.sum() * 0.5 / 1e3))
     J = (np.sum((10.0 - speeds) ** 2) + cfg.reward.setpoint_weight * 5.0) * 0.5
     assert m["J"] == pytest.approx(J)
     assert m["duration_s"] == 2.0
