@@ -129,6 +129,7 @@ class CAVFTCEnv(ParallelEnv):
         big = np.float32(1e6)
         self.state_space = gymnasium.spaces.Box(-big, big, (5 * n + 1,), np.float32)
         self.agents: list[str] = []
+        self._live: set[str] = set()
         self._rng: np.random.Generator | None = None
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
@@ -166,6 +167,7 @@ class CAVFTCEnv(ParallelEnv):
         self._finished = set()
         self._run_until_someone_drives()
         self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
+        self._live = set(self.agents)
         obs = self._observations(self.agents)
         return obs, self._infos(dict.fromkeys(self.agents))
 
@@ -205,6 +207,7 @@ class CAVFTCEnv(ParallelEnv):
         for a in joined:
             rewards[a], terms[a], truncs[a] = 0.0, False, False
         self.agents = sorted(staying + joined, key=self._index.__getitem__)
+        self._live = set(self.agents)
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
@@ -248,8 +251,7 @@ class CAVFTCEnv(ParallelEnv):
     def _actions_to_array(self, actions: dict) -> np.ndarray:
         if not isinstance(actions, dict):
             raise ValueError(f"actions: expected a dict agent -> Box(2,) action, got {type(actions).__name__}")
-        live = set(self.agents)
-        extra = [a for a in actions if a not in live]
+        extra = [a for a in actions if a not in self._live]
         if extra:
             unknown = [a for a in extra if a not in self._index]
             if unknown:
@@ -267,12 +269,12 @@ class CAVFTCEnv(ParallelEnv):
         if stacked.shape != (len(actions), 2):
             shapes = {a: np.shape(v) for a, v in actions.items() if np.shape(v) != (2,)}
             raise ValueError(f"actions: expected shape (2,) per agent (Delta r_p, Delta r_q) [m]; got {shapes}")
-        if not np.isfinite(stacked).all():
-            bad = [a for a, row in zip(actions, stacked, strict=True) if not np.isfinite(row).all()]
-            raise ValueError(f"actions: NaN or infinite set-point increment for {bad}; expected finite values "
-                             f"in [-{self.config.max_delta_r}, {self.config.max_delta_r}] m")
         m = self.config.max_delta_r
-        if np.abs(stacked).max() > m:
+        if not (np.abs(stacked) <= m).all():  # one check in the common case; NaN fails it too
+            if not np.isfinite(stacked).all():
+                bad = [a for a, row in zip(actions, stacked, strict=True) if not np.isfinite(row).all()]
+                raise ValueError(f"actions: NaN or infinite set-point increment for {bad}; expected finite "
+                                 f"values in [-{m}, {m}] m")
             stacked = np.clip(stacked, -m, m)
         dr[[self._index[a] for a in actions]] = stacked
         return dr
