@@ -177,16 +177,8 @@ class CollaborativeFTC:
     def _J(self, P: WindowPrediction, z: np.ndarray) -> float:
         """J of (12) over the window [m^2/s] for stacked increments z."""
         h, w = self._weights(P)
-        v = P.states(z)[1:, :, 2]
-        return float(h * np.sum((self.cfg.speed_limit - v) ** 2) + w * np.sum(z ** 2))
-
-    def _J_grad(self, P: WindowPrediction, z: np.ndarray) -> tuple[float, np.ndarray]:
-        h, w = self._weights(P)
-        Gv = P.G[1:, :, 2, :]
-        e = self.cfg.speed_limit - (P.x_nom[1:, :, 2] + Gv @ z)
-        J = h * np.sum(e ** 2) + w * np.sum(z ** 2)
-        g = -2.0 * h * np.einsum("sn,snz->z", e, Gv) + 2.0 * w * z
-        return float(J), g
+        e = self.cfg.speed_limit - P.states(z)[1:, :, 2]
+        return float(h * np.sum(e ** 2) + w * np.sum(z ** 2))
 
     def _least_squares(self, P: WindowPrediction) -> np.ndarray:
         """Unconstrained minimiser of J: the normal equations (h Gv^T Gv + w I) z = h Gv^T e0."""

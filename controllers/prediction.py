@@ -50,13 +50,6 @@ class WindowPrediction:
         """Predicted states (S+1, n, 4) for stacked increments z (K*m,)."""
         return self.x_nom + self.G @ z
 
-    def delta_r(self, z: np.ndarray) -> np.ndarray:
-        """Longitudinal increments (S+1, n) applied at each sample for z."""
-        out = np.zeros((len(self.t), len(self.idx)))
-        Z = z.reshape(self.K, len(self.tuned))
-        k = np.minimum(self.block, self.K - 1)
-        out[:, self.tuned] = Z[k]
-        return out
 
 
 def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray, pred: np.ndarray,
