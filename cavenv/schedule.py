@@ -44,6 +44,9 @@ from .safety import rectangles_overlap
 
 N_PHASES = 7
 FAULT_NONE = -1
+DIP_SPEED_STEP = 0.2    # [m/s] between candidate dip speeds v_c
+STANDSTILL_STEP = 0.1   # [s] between candidate standstill times T_h
+MAX_STANDSTILL = 60.0   # [s] longest standstill tried before the entry waits
 
 
 @njit(cache=True, inline="always")
@@ -258,22 +261,22 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
         row = table[r]
         l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
         vbox = M if row[C_R] == 0.0 else min(M, math.sqrt(cfg.vehicle.lateral_accel * row[C_R]))
-        vcs = np.concatenate([np.arange(vbox, 0.0, -0.2), np.zeros(int(60.0 / 0.1) + 1)])
-        ths = np.concatenate([np.zeros(len(vcs) - int(60.0 / 0.1) - 1), np.arange(int(60.0 / 0.1) + 1) * 0.1])
+        n_stand = int(round(MAX_STANDSTILL / STANDSTILL_STEP)) + 1
+        dips = np.arange(vbox, 0.0, -DIP_SPEED_STEP)
+        vcs = np.concatenate([dips, np.zeros(n_stand)])
+        ths = np.concatenate([np.zeros(len(dips)), np.arange(n_stand) * STANDSTILL_STEP])
         bs = np.arange(0.0, l_in, b_step)
         t_try, s_try, wait = t0, s0, 0.0
-        while True:
+        m = kb = -1
+        while t_try < cfg.horizon:  # past the horizon the vehicle cannot enter: its slot stays empty
             m, kb = _first_feasible(t_try, s_try, M, vbox, acc, l_in, l_box, l_tot, r, table,
                                     vcs, ths, bs, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin)
-            if t_try >= cfg.horizon:  # cannot enter within the horizon: the slot stays empty
-                m = -1
-                break
             if m >= 0:
                 break
             wait += 1.0  # no dip fits: enter the map later, at its start
             t_try, s_try = t0 + s0 / M + wait, 0.0
             t_try = round(t_try / dt) * dt
-        if m < 0:  # cannot enter within the horizon: the slot stays empty
+        if m < 0:
             continue
         make_phases(ph, t_try, s_try, M, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box)
         comm_on[n_comm] = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, comm[n_comm])
