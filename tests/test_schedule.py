@@ -279,3 +279,12 @@ def test_two_faults_on_one_vehicle_are_not_silently_dropped():
     inter = Intersection(cfg.intersection)
     sc = build_scenario(cfg, inter, np.random.default_rng(0))
     assert sc.fault[0, 0] == 0  # the bias from t = 2 s is in the schedule
+
+
+def test_no_vehicle_is_reserved_to_enter_after_the_horizon():
+    # heavy demand: insertion waits push some arrivals past the horizon; their slots stay empty
+    cfg = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 2.0, "n_max": 60}, "horizon": 30.0})
+    inter = Intersection(cfg.intersection)
+    for seed in range(3):
+        sc = build_scenario(cfg, inter, np.random.default_rng(seed))
+        assert np.all(sc.start_step[sc.present] < cfg.n_steps)
