@@ -39,14 +39,13 @@ from numba import njit, prange
 
 from .adaptive_observer import ObserverGains, design_observer, observer_correct
 from .config import CAVConfig
-from .faults import SENSOR_BIAS, fault_accel, sensor_offset
+from .faults import fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_pose
 from .group_model import DiscreteVehicle
 from .safety import rectangles_overlap
 from .schedule import Scenario, setpoint_p
 
 WAITING, DRIVING, EXITED, CRASHED = 0, 1, 2, 3
-STATUS_NAMES = ("waiting", "driving", "exited", "crashed")
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
@@ -98,10 +97,6 @@ class BatchScenario:
     def stack(cls, scenarios: list[Scenario]) -> BatchScenario:
         return cls(*(np.ascontiguousarray(np.stack([getattr(s, name) for s in scenarios]))
                      for name in ("present", "route", "phases", "start_step", "pred", "fault")))
-
-    @property
-    def batch_size(self) -> int:
-        return self.present.shape[0]
 
 
 @dataclass(frozen=True)
@@ -384,12 +379,16 @@ def _enter_all(k, present, start_step, phases, X, status, X_hat):
 
 def measured_states(batch: BatchScenario, state: SimState, dt: float) -> np.ndarray:
     """States (B, N, 4) as the vehicles measure and broadcast them (a ``sensor_bias`` offsets p)."""
-    f = batch.fault
-    t = state.k * dt
-    on = (f[..., 0] == SENSOR_BIAS) & (t >= f[..., 1])
     X = state.X.copy()
-    X[..., 0] += np.where(on, f[..., 2], 0.0)
+    _offset_measured(X, batch.fault, state.k * dt)
     return X
+
+
+@njit(cache=True)
+def _offset_measured(X, fault, t):
+    for b in range(X.shape[0]):
+        for i in range(X.shape[1]):
+            X[b, i, 0] += sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
 
 
 def current_setpoints(params: SimParams, batch: BatchScenario, state: SimState) -> np.ndarray:

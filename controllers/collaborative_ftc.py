@@ -209,12 +209,6 @@ class CollaborativeFTC:
         offsets = np.array([-v.length / 3.0, 0.0, v.length / 3.0])
         return offsets, float(np.hypot(v.length / 6.0, v.width / 2.0))
 
-    def _circle_centres(self, pose: np.ndarray) -> np.ndarray:
-        """(..., 3 circles, 2) centres of the footprint cover of poses (..., 3)."""
-        off, _ = self._circles()
-        c, s_ = np.cos(pose[..., 2])[..., None], np.sin(pose[..., 2])[..., None]
-        return np.stack([pose[..., 0:1] + off * c, pose[..., 1:2] + off * s_], axis=-1)
-
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
@@ -225,23 +219,21 @@ class CollaborativeFTC:
         """
         n = len(P.idx)
         plan_p = np.array([[profile_eval(obs.plan[g], t)[0] for g in P.idx] for t in P.t])
-        plan_pose = self.inter.poses(np.broadcast_to(obs.route[P.idx], plan_p.shape), plan_p)
         ia, ib = np.triu_indices(n, 1)
         ra, rb = obs.route[P.idx[ia]], obs.route[P.idx[ib]]
         sel = np.broadcast_to(self._can_meet[ra, rb][None], (len(P.t), len(ia))).copy()
         sel[0] = False
         s_idx, p_idx = np.nonzero(sel)
-        cc = self._circle_centres(plan_pose)  # (S+1, n, 3, 2)
-        a, b = ia[p_idx], ib[p_idx]
-        d_plan = np.linalg.norm(cc[s_idx, a][:, :, None] - cc[s_idx, b][:, None, :], axis=-1)  # (M, 3, 3)
-        _, radius = self._circles()
+        rows = np.repeat(np.arange(len(s_idx)), 9)
+        k = np.tile(np.arange(9), len(s_idx))
+        a, b, s, ca, cb = ia[p_idx][rows], ib[p_idx][rows], s_idx[rows], k // 3, k % 3
+        offsets, radius = self._circles()
+        d_plan = _circle_gaps(self.inter.table, np.ascontiguousarray(obs.route[P.idx]), plan_p, offsets,
+                              a, b, s, ca, cb)[0]
         # a pass the plan made closer than the margin stays allowed, but never closer than the
         # circles touching (+ 0.1 m): that keeps the car bodies apart in any relative pose
         ref = np.maximum(np.minimum(2.0 * radius + self.margin, d_plan - 0.1), 2.0 * radius + 0.1)
-        M = len(s_idx)
-        rows = np.repeat(np.arange(M), 9)
-        k = np.tile(np.arange(9), M)
-        return a[rows], b[rows], s_idx[rows], k // 3, k % 3, ref.reshape(M, 9)[rows, k]
+        return a, b, s, ca, cb, ref
 
     def _constrained(self, P: WindowPrediction, obs: ControllerInput):
         """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
