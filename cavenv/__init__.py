@@ -7,9 +7,9 @@ environment; :func:`rollout` runs one closed-loop episode for research code.
 from . import cavftc_v0
 from .config import CAVConfig, FaultConfig, make_config
 from .controller import Controller, ControllerInput
-from .metrics import summarize
+from .metrics import per_vehicle_objective, summarize
 from .rollout import Trajectory, rollout
 
 __all__ = ["cavftc_v0", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
-           "Trajectory", "rollout", "summarize"]
+           "Trajectory", "rollout", "summarize", "per_vehicle_objective"]
 __version__ = "0.1.0"

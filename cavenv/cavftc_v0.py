@@ -163,7 +163,7 @@ class CAVFTCEnv(ParallelEnv):
                              "vehicle slots (from cavenv.schedule.build_scenario with this config)")
         self.scenario = scenario
         self._batch = BatchScenario.stack([scenario])
-        self._state = SimState.initial(self._batch)
+        self._state = SimState.initial(self.params, self._batch)
         self._finished = set()
         self._run_until_someone_drives()
         self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
@@ -293,9 +293,9 @@ class CAVFTCEnv(ParallelEnv):
         """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
-        build_observations(st.X[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred, sc.fault,
-                           st.f_hat[0], st.detected[0], st.k * cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
-                           self._obs_buf, self._pose_buf)
+        build_observations(st.Y[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
+                           st.f_hat[0], st.detected[0], st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
+                           st.rx_s[0, :-1], st.rx_y[0, :-1], cfg.channel.max_age, self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
         return {a: buf[self._index[a]] for a in agents}
 

@@ -26,7 +26,9 @@ MPH = 0.44704  # [m/s] per mile per hour
 
 FAULT_KINDS = ("bias", "ramp", "loss_of_effectiveness", "sensor_bias", "stop")
 DEMAND_MODES = ("batch", "poisson")
-ESTIMATORS = ("adaptive_observer", "none")
+ESTIMATORS = ("adaptive_observer", "kalman", "none")
+DROP_MODELS = ("none", "bernoulli", "gilbert_elliott")
+COUPLING_MODES = ("hold", "literal")
 
 
 def _f(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "",
@@ -55,6 +57,8 @@ class VehicleConfig(_Validated):
     comfort_accel: float = _f(2.0, 0.1, 9.0, "m/s^2", "acceleration and deceleration of scheduled speed changes")
     lateral_accel: float = _f(3.0, 0.1, 9.0, "m/s^2", "lateral acceleration that sets the speed through a turn")
     emergency_decel: float = _f(9.0, 0.1, 15.0, "m/s^2", "deceleration of a vehicle hit by a 'stop' fault")
+    air_drag: bool = _f(False, doc="add the air drag -1/2 rho C_D H p_dot^2 / M of (21) (energy group's "
+                        "parameters); off: the linear model (2)")
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,50 @@ class DiagnosisConfig(_Validated):
     hold: float = _f(0.1, 0.0, 100.0, "s", "|f_hat| > h must hold this long before a fault is declared")
     f_max: float = _f(50.0, 0.0, 1e4, "m/s^2", "estimates are saturated at +-f_max (a car held by a "
                       "'stop' fault has an unbounded equivalent fault)", lo_open=True)
+    fault_walk: float = _f(0.5, 0.0, 1e3, "m/s^2/sqrt(s)", "kalman: intensity of the random walk that models "
+                           "f (VII.B); larger tracks faster and is noisier", lo_open=True)
+    initial_fault_std: float = _f(1.0, 0.0, 1e3, "m/s^2", "kalman: prior standard deviation of f", lo_open=True)
+    min_position_std: float = _f(1e-3, 0.0, 1e3, "m", "kalman: floor of the assumed position noise (keeps "
+                                 "the filter well posed without sensor noise)", lo_open=True)
+    min_speed_std: float = _f(1e-3, 0.0, 1e3, "m/s", "kalman: floor of the assumed speed noise", lo_open=True)
+
+
+@dataclass(frozen=True)
+class ChannelConfig(_Validated):
+    """The V2V channel of (20) (:mod:`cavenv.v2v_channel`): packet drops, delays and range.
+
+    Every vehicle broadcasts its measured state every physics step; each directed link (and the
+    uplink to the diagnosing coordinator) drops and delays its messages independently.  The
+    defaults are the ideal channel of (4): nothing dropped, no delay.
+    """
+
+    drop_model: str = _f("none", choices=DROP_MODELS,
+                         doc="'none'; 'bernoulli': independent drops; 'gilbert_elliott': bursty drops")
+    drop_rate: float = _f(0.0, 0.0, 0.99, "", "mean share of messages dropped (gilbert_elliott: the "
+                          "stationary mean)")
+    burst_length: float = _f(5.0, 1.0, 1e6, "messages", "gilbert_elliott: mean length of a bad spell")
+    loss_good: float = _f(0.0, 0.0, 1.0, "", "gilbert_elliott: drop probability in the good state")
+    loss_bad: float = _f(1.0, 0.0, 1.0, "", "gilbert_elliott: drop probability in the bad state")
+    beacon_period: float = _f(0.0, 0.0, 10.0, "s", "time between two messages of a vehicle (a multiple of dt; "
+                              "0: every physics step, the continuous coupling of (4); 0.1: 10 Hz beacons)")
+    delay: float = _f(0.0, 0.0, 10.0, "s", "smallest delay tau of a message (a multiple of dt)")
+    delay_jitter: float = _f(0.0, 0.0, 10.0, "s", "the delay is uniform over [delay, delay + "
+                             "delay_jitter] in steps of dt (0: fixed delay)")
+    coupling: str = _f("hold", choices=COUPLING_MODES,
+                       doc="'hold': C_ij acts on the newest received state; 'literal': (20), rho_ij "
+                           "C_ij X_j(t - tau_ij), zero in a step without an arriving message")
+    max_age: float = _f(1.0, 0.0, 1e4, "s", "a vehicle is forgotten when its newest message is older",
+                        lo_open=True)
+
+
+@dataclass(frozen=True)
+class NoiseConfig(_Validated):
+    """Process noise sigma_i dw of (20) and sensor noise (:mod:`cavenv.process_noise`)."""
+
+    process_accel: float = _f(0.0, 0.0, 100.0, "m/s^2/sqrt(Hz)", "intensity of white acceleration noise on "
+                              "both axes (discretised exactly by Van Loan's method)")
+    position: float = _f(0.0, 0.0, 100.0, "m", "standard deviation of the measured position p, q")
+    speed: float = _f(0.0, 0.0, 100.0, "m/s", "standard deviation of the measured speeds")
 
 
 @dataclass(frozen=True)
@@ -169,6 +217,8 @@ class CAVConfig:
     demand: DemandConfig = field(default_factory=DemandConfig)
     diagnosis: DiagnosisConfig = field(default_factory=DiagnosisConfig)
     energy: EnergyConfig = field(default_factory=EnergyConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     faults: tuple = field(default=(), metadata={"doc": "fault schedule: a tuple of FaultConfig"})
 
@@ -215,6 +265,20 @@ class CAVConfig:
             raise ValueError(f"diagnosis.adaptation_rate: {self.diagnosis.adaptation_rate} 1/s makes the adaptive "
                              f"observer unstable at dt = {self.dt} s; the stable range is (0, {rate_hi:g}) 1/s "
                              "= (0, 2 (1 + observer_pole) / dt)")
+        ch = self.channel
+        for name in ("delay", "delay_jitter", "beacon_period"):
+            steps = getattr(ch, name) / self.dt
+            if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+                raise ValueError(f"channel.{name}: {getattr(ch, name)} s is not a multiple of dt = {self.dt} s")
+        if ch.drop_model == "gilbert_elliott":
+            if not ch.loss_good <= ch.drop_rate <= ch.loss_bad or ch.loss_good >= ch.loss_bad:
+                raise ValueError(f"channel.drop_rate: {ch.drop_rate} is not attainable by a Gilbert-Elliott "
+                                 f"channel with loss_good = {ch.loss_good} < loss_bad = {ch.loss_bad}; "
+                                 "expected loss_good <= drop_rate <= loss_bad")
+            share_bad = (ch.drop_rate - ch.loss_good) / (ch.loss_bad - ch.loss_good)
+            if share_bad >= 1.0 or share_bad / (1.0 - share_bad) / ch.burst_length > 1.0:
+                raise ValueError(f"channel.burst_length: {ch.burst_length} messages is too short for "
+                                 f"drop_rate = {ch.drop_rate}: the good-to-bad probability would exceed 1")
         if self.delta >= self.vehicle.length + self.schedule_margin + 50.0:
             raise ValueError(f"delta: {self.delta} m is not attainable with the vehicle geometry")
 
@@ -228,6 +292,13 @@ class CAVConfig:
     def substeps(self) -> int:
         """Physics steps per env (decision) step."""
         return int(round(self.decision_dt / self.dt))
+
+    @property
+    def channel_ideal(self) -> bool:
+        """True for the ideal channel of (4): every message arrives at once."""
+        ch = self.channel
+        return ch.drop_model == "none" and ch.delay == 0.0 and ch.delay_jitter == 0.0 and \
+            ch.beacon_period <= self.dt
 
     @property
     def max_vehicles(self) -> int:
@@ -293,7 +364,8 @@ def make_config(config: CAVConfig | Mapping[str, Any] | str | Path | None = None
 
 # ---------------------------------------------------------------------- internals
 _NESTED = {"vehicle": VehicleConfig, "intersection": IntersectionConfig,
-           "demand": DemandConfig, "diagnosis": DiagnosisConfig, "energy": EnergyConfig, "reward": RewardConfig}
+           "demand": DemandConfig, "diagnosis": DiagnosisConfig, "energy": EnergyConfig, "channel": ChannelConfig,
+           "noise": NoiseConfig, "reward": RewardConfig}
 
 
 def _build(cls: type, data: Any, path: str) -> Any:

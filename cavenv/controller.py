@@ -21,11 +21,12 @@ class ControllerInput:
     """What is known at a decision instant t (arrays over the vehicle axis N).
 
     :param t: time [s].
-    :param X: (N, 4) received states [p, q, p_dot, q_dot] ([m], [m], [m/s], [m/s]); zero rows
-        for vehicles not on the road.
+    :param X: (N, 4) the newest received states [p, q, p_dot, q_dot] ([m], [m], [m/s], [m/s]),
+        sent ``age`` seconds ago (:mod:`cavenv.v2v_channel`); zero rows for vehicles not on
+        the road or not heard from yet.
     :param active: (N,) bool, vehicle is driving.
     :param r_nominal: (N, 2) [m] nominal set-points r* at t.
-    :param f_hat: (N,) [m/s^2] fault estimates the vehicles broadcast (their own observers).
+    :param f_hat: (N,) [m/s^2] fault estimates from the messages received (:mod:`cavenv.diagnosis`).
     :param detected: (N,) bool, the vehicle has declared a fault.
     :param route: (N,) route index of each vehicle.
     :param pred: (N,) coupled same-lane predecessor, -1 for none.
@@ -33,6 +34,7 @@ class ControllerInput:
         :mod:`cavenv.schedule`), from which r* at future times follows.
     :param f_true: (N,) [m/s^2] the true faults, given only to controllers that declare
         ``privileged = True`` (oracle baselines); None otherwise.
+    :param age: (N,) [s] age of each row of X (inf: nothing received); None means all 0.
     """
 
     t: float
@@ -45,6 +47,7 @@ class ControllerInput:
     pred: np.ndarray
     plan: np.ndarray
     f_true: np.ndarray | None = None
+    age: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -47,4 +47,36 @@ def summarize(traj: Trajectory) -> dict:
         "energy_kJ_per_km": float(traj.power.sum() * dt / 1e3 / max(np.sum(np.where(act, speed, 0.0)) * dt / 1e3,
                                                                   1e-9)),
         "duration_s": float(traj.t[-1]) if len(traj.t) else 0.0,
+        "J27_mean": float(np.nanmean(per_vehicle_objective(traj)["J"])) if act.any() else float("nan"),
     }
+
+
+def per_vehicle_objective(traj: Trajectory) -> dict[str, np.ndarray]:
+    r"""The objective (27) of every vehicle, over its own interval on the road.
+
+    .. math::
+
+        J_i = \frac{1}{T_{2,i} - T_{1,i}} \int_{T_{1,i}}^{T_{2,i}}
+              \big[(M - \dot p_i)^2 + \vartheta\, |\Delta r_i|^2\big] dt + E_{i},
+
+    with :math:`T_{1,i}`, :math:`T_{2,i}` [s] when vehicle i entered and left (or the episode
+    ended), :math:`\vartheta` = ``reward.setpoint_weight`` and :math:`E_i` its battery energy
+    (23).  The paper adds (m/s)^2 and energy without a scale; here E_i is counted in kJ.  Returns
+    arrays over the vehicle axis (NaN for vehicles that never drove): ``T1_s``, ``T2_s``,
+    ``tracking`` [(m/s)^2] and ``setpoint`` [m^2] (time averages), ``energy_kJ`` and ``J``.
+    """
+    cfg = traj.config
+    dt, M = cfg.dt, cfg.speed_limit
+    act = traj.active
+    steps = act.sum(axis=0)
+    drove = steps > 0
+    first = np.where(drove, np.argmax(act, axis=0), 0)
+    duration = np.where(drove, steps * dt, np.nan)
+    T1 = np.where(drove, traj.t[first] - dt, np.nan)
+    speed_err = np.where(act, (M - traj.X[..., 2]) ** 2, 0.0).sum(axis=0) * dt
+    dr2 = np.where(act, np.sum((traj.r - traj.r_nominal) ** 2, axis=-1), 0.0).sum(axis=0) * dt
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tracking, setpoint = speed_err / duration, dr2 / duration
+    energy = np.where(drove, traj.power.sum(axis=0) * dt / 1e3, np.nan)
+    return {"T1_s": T1, "T2_s": T1 + duration, "tracking": tracking, "setpoint": setpoint,
+            "energy_kJ": energy, "J": tracking + cfg.reward.setpoint_weight * setpoint + energy}

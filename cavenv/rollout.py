@@ -17,7 +17,7 @@ from .atomic_io import atomic_write
 from .config import CAVConfig, make_config
 from .controller import Controller, ControllerInput
 from .schedule import Scenario, build_scenario
-from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints, measured_states
+from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints, received_states
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     if controller is not None:
         controller.reset(cfg, seed)
     name = getattr(controller, "name", "nominal") if controller is not None else "nominal"
-    state = SimState.initial(batch)
+    state = SimState.initial(params, batch)
     T = n_dec * n_sub
     X = np.zeros((T, N, 4))
     r = np.zeros((T, N, 2))
@@ -135,12 +135,13 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         if controller is None:
             dr = zero
         else:
+            Xr, age = received_states(state, cfg.dt)
+            heard = (state.status[0] == DRIVING) & np.isfinite(age[0])
             view = ControllerInput(
-                t=state.k * cfg.dt,
-                X=np.where((state.status[0] == DRIVING)[:, None], measured_states(batch, state, cfg.dt)[0], 0.0),
+                t=state.k * cfg.dt, X=np.where(heard[:, None], Xr[0], 0.0),
                 active=state.status[0] == DRIVING, r_nominal=current_setpoints(params, batch, state)[0],
                 f_hat=state.f_hat[0].copy(), detected=state.detected[0].copy(), route=sc.route, pred=sc.pred,
-                plan=sc.phases, f_true=f_now.copy() if privileged else None)
+                plan=sc.phases, f_true=f_now.copy() if privileged else None, age=age[0])
             dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
         sl = slice(d * n_sub, (d + 1) * n_sub)

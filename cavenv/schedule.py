@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from .config import FAULT_KINDS, CAVConfig
+from .counter_rng import draw_key
 from .geometry import APPROACHES, C_LBOX, C_LIN, C_LTOT, C_R, TURNS, Intersection, route_pose
 from .safety import rectangles_overlap
 
@@ -169,6 +170,7 @@ class Scenario:
     fault: np.ndarray       # (n, 4) float64: kind code (-1 none), onset [s], magnitude, duration [s]
     delay: np.ndarray       # (n,) float64 [s]: planned delay at the box against free flow
     inserted_late: np.ndarray  # (n,) float64 [s]: insertion wait when no dip fitted
+    key: np.ndarray         # () uint64: key of the episode's noise and channel draws (counter_rng)
 
     @property
     def n_present(self) -> int:
@@ -220,6 +222,9 @@ def draw_demand(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator):
 def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator,
                    vehicles: list | None = None) -> Scenario:
     """Draw demand (or take ``vehicles``: a list of (route, t_start, s_start)) and reserve.
+
+    The scenario's key of noise and channel draws comes from ``rng`` after the demand (0 when
+    ``vehicles`` are given without a generator).
 
     Vehicle slots are numbered in FCFS order, so ``cav_0`` reaches the box first.
     """
@@ -301,7 +306,8 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
                           "its fault does not happen", stacklevel=2)
         fault[fc.vehicle] = (FAULT_KINDS.index(fc.kind), fc.onset, fc.magnitude, fc.duration)
     arrays = dict(present=present, route=route, entry_lane=entry_lane, phases=phases,
-                  start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late)
+                  start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late,
+                  key=np.array(draw_key(rng) if rng is not None else 0, dtype=np.uint64))
     for a in arrays.values():
         a.setflags(write=False)
     return Scenario(**arrays)

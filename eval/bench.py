@@ -309,7 +309,7 @@ def _bench_kernel_single(seconds: float, warmup: float) -> dict:
     params = SimParams.from_config(cfg)
     sc = build_scenario(cfg, params.inter, np.random.default_rng(0))
     batch = BatchScenario.stack([sc])
-    state0 = SimState.initial(batch)
+    state0 = SimState.initial(params, batch)
     dr = np.zeros((1, cfg.max_vehicles, 2))
     n_sub = min(KERNEL_STEPS, cfg.n_steps)
 
@@ -358,7 +358,7 @@ def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: 
     from cavenv.simulator import DRIVING, SimState, advance
 
     B, N = batch.present.shape
-    state0 = SimState.initial(batch)
+    state0 = SimState.initial(params, batch)
     dr = np.zeros((B, N, 2))
     state = state0
     driving = 0

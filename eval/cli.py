@@ -1,4 +1,4 @@
-"""The ``cavftc`` command line: ``cavftc run``, ``cavftc reproduce``, ``cavftc bench``."""
+"""The ``cavftc`` command line: ``cavftc run``, ``reproduce``, ``uncertainty``, ``bench``."""
 
 from __future__ import annotations
 
@@ -23,6 +23,12 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--config", type=Path, default=None, help="YAML config (default configs/reproduce.yaml)")
     rep.add_argument("--seed", type=int, default=None, help="scenario seed (default 688)")
 
+    unc = sub.add_parser("uncertainty", help="diagnosis and FTC safety against V2V packet drops and delays")
+    unc.add_argument("--out", type=Path, default=Path("out/uncertainty"),
+                     help="output folder; runs already in it are reused (default out/uncertainty)")
+    unc.add_argument("--config", type=Path, default=None, help="YAML config (default configs/uncertainty.yaml)")
+    unc.add_argument("--seeds", type=int, default=5, help="noise and channel draws per point (default 5)")
+
     bench = sub.add_parser("bench", help="measure simulator speed and compare with other simulators")
     bench.add_argument("--out", type=Path, default=Path("out/bench.json"), help="JSON output (default out/bench.json)")
     bench.add_argument("--quick", action="store_true", help="shorter measurements (for tests)")
@@ -42,6 +48,10 @@ def main(argv: list[str] | None = None) -> int:
 
             run_reproduce(out_dir=args.out, config=args.config,
                           seed=REPRODUCE_SEED if args.seed is None else args.seed)
+        elif args.command == "uncertainty":
+            from .uncertainty_sweep import run_uncertainty
+
+            run_uncertainty(out_dir=args.out, config=args.config, seeds=args.seeds)
         elif args.command == "bench":
             from .bench import run_bench
 

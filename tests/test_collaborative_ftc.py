@@ -122,7 +122,7 @@ def _state_at(cfg, seed, k):
 
     sc = build_scenario(cfg, params.inter, np.random.default_rng(seed))
     batch = BatchScenario.stack([sc])
-    st = SimState.initial(batch)
+    st = SimState.initial(params, batch)
     st, _, _ = advance(params, batch, st, np.zeros((1, cfg.max_vehicles, 2)), k)
     return params, sc, batch, st
 

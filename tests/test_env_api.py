@@ -116,7 +116,7 @@ def test_spaces_are_the_same_objects_and_obs_are_inside():
             break
         obs, *_ = env.step(zeros(env))
     sp = spaces["cav_0"][0]
-    assert sp.shape == (11 + 7 * env.config.n_neighbors,)
+    assert sp.shape == (11 + 8 * env.config.n_neighbors,)
     assert np.all(np.isfinite(sp.low)) and np.all(np.isfinite(sp.high))
     act = spaces["cav_0"][1]
     assert act.shape == (2,) and act.high[0] == env.config.max_delta_r and act.low[0] == -env.config.max_delta_r
@@ -351,11 +351,11 @@ def test_neighbour_slot_known_answer(v2v, visible):
     far = 2 * (cfg.intersection.approach_length + inter.half_size)  # 423 m between the two starts
     o2 = 2 * 0.5 * cfg.intersection.lane_width  # the lanes are 3.5 m apart
     for a in ("cav_0", "cav_1"):
-        slot = obs[a][11:18]
+        slot = obs[a][11:19]
         if visible:
             # the oncoming car is ahead, to the left (right-hand traffic), closing at 2 M
-            np.testing.assert_allclose(slot, [far, o2, -2 * M, 0.0, 0.0, 0.0, 1.0], rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(slot, [far, o2, -2 * M, 0.0, 0.0, 0.0, 0.0, 1.0], rtol=1e-6, atol=1e-6)
             assert infos[a]["nearest_distance"] == np.inf  # nothing measured before the first step
         else:
             np.testing.assert_array_equal(slot, 0.0)
-        np.testing.assert_array_equal(obs[a][18:], 0.0)  # the second slot is empty
+        np.testing.assert_array_equal(obs[a][19:], 0.0)  # the second slot is empty

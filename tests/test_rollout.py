@@ -200,7 +200,7 @@ def test_controller_r_nominal_matches_current_setpoints():
     params = SimParams.from_config(CFG)
     sc = build_scenario(CFG, params.inter, np.random.default_rng(2))
     batch = BatchScenario.stack([sc])
-    st = SimState.initial(batch)
+    st = SimState.initial(params, batch)
     for view in ctrl.inputs[:30]:
         np.testing.assert_array_equal(view.r_nominal, current_setpoints(params, batch, st)[0])
         np.testing.assert_array_equal(view.plan, sc.phases)

@@ -206,7 +206,7 @@ def test_fault_on_another_vehicle_does_not_touch_this_one():
 def _run_state(cfg, sc, until):
     params = SimParams.from_config(cfg)
     batch = BatchScenario.stack([sc])
-    st = SimState.initial(batch)
+    st = SimState.initial(params, batch)
     hist = []
     while st.k * cfg.dt < until - 1e-9:
         st, _, rec = advance(params, batch, st, np.zeros((1, cfg.max_vehicles, 2)), cfg.substeps, record=True)
@@ -281,7 +281,7 @@ def test_rear_end_crash_into_a_stopped_car():
 
 # ---------------------------------------------------------------------- the batch dimension
 def _run(params, batch, n_dec, dr=None):
-    st = SimState.initial(batch)
+    st = SimState.initial(params, batch)
     B, N = batch.present.shape
     accs = []
     for d in range(n_dec):
@@ -331,7 +331,7 @@ def test_advance_is_pure_and_records():
     cfg = BATCH
     params = SimParams.from_config(cfg)
     batch = BatchScenario.stack([build_scenario(cfg, params.inter, np.random.default_rng(s)) for s in (1, 2)])
-    st0 = SimState.initial(batch)
+    st0 = SimState.initial(params, batch)
     X0, status0 = st0.X.copy(), st0.status.copy()
     dr = np.zeros((2, cfg.max_vehicles, 2))
     a, acc_a, rec = advance(params, batch, st0, dr, 7, record=True)
@@ -356,7 +356,7 @@ def test_one_step_equals_the_group_transition():
     r = params.inter.route_index("S", "straight")
     sc = build_scenario(cfg, params.inter, None, vehicles=[(r, 0.0, 60.0), (r, 0.0, 0.0)])
     batch = BatchScenario.stack([sc])
-    st = SimState.initial(batch)
+    st = SimState.initial(params, batch)
     st, _, _ = advance(params, batch, st, np.zeros((1, 2, 2)), 5)  # not at rest: speeds differ a bit
     dr = np.array([[[0.3, -0.2], [-0.1, 0.4]]])
     rn = plan_setpoints(cfg, sc.phases, sc.pred, sc.present, [(st.k + 0.5) * cfg.dt])[0]  # r* at mid-step
