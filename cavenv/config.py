@@ -71,6 +71,8 @@ class IntersectionConfig(_Validated):
                               "kerb radius: the crossing box is lanes*lane_width + this on each side")
     approach_length: float = _f(200.0, 50.0, 2000.0, "m", "length of each approach up to the crossing box")
     exit_length: float = _f(100.0, 10.0, 2000.0, "m", "length of each exit road; an agent leaves at its end")
+    grade: float = _f(0.0, -0.3, 0.3, "", "rise over run of every approach towards the box (exits fall "
+                      "away at the same grade); enters the energy (24) only")
 
 
 @dataclass(frozen=True)
@@ -118,12 +120,12 @@ class DiagnosisConfig(_Validated):
     hold: float = _f(0.1, 0.0, 100.0, "s", "|f_hat| > h must hold this long before a fault is declared")
     f_max: float = _f(50.0, 0.0, 1e4, "m/s^2", "estimates are saturated at +-f_max (a car held by a "
                       "'stop' fault has an unbounded equivalent fault)", lo_open=True)
-    fault_walk: float = _f(0.5, 0.0, 1e3, "m/s^2/sqrt(s)", "kalman: intensity of the random walk that models "
+    fault_walk: float = _f(0.1, 0.0, 1e3, "m/s^2/sqrt(s)", "kalman: intensity of the random walk that models "
                            "f (VII.B); larger tracks faster and is noisier", lo_open=True)
     initial_fault_std: float = _f(1.0, 0.0, 1e3, "m/s^2", "kalman: prior standard deviation of f", lo_open=True)
-    min_position_std: float = _f(1e-3, 0.0, 1e3, "m", "kalman: floor of the assumed position noise (keeps "
+    min_position_std: float = _f(1e-4, 0.0, 1e3, "m", "kalman: floor of the assumed position noise (keeps "
                                  "the filter well posed without sensor noise)", lo_open=True)
-    min_speed_std: float = _f(1e-3, 0.0, 1e3, "m/s", "kalman: floor of the assumed speed noise", lo_open=True)
+    min_speed_std: float = _f(1e-4, 0.0, 1e3, "m/s", "kalman: floor of the assumed speed noise", lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -168,9 +170,9 @@ class NoiseConfig(_Validated):
 class EnergyConfig(_Validated):
     """Power and energy (23)-(25) of each vehicle (Flow's EV power model, DESIGN.md).
 
-    Wheel power P = M v a + 1/2 rho C_D H v^3 + M g dh/dt + C_r M g v (24), with flat roads
-    (dh/dt = 0); the battery supplies P / eta when P > 0 and recovers eta_regen |P| when P < 0
-    (0 without regeneration).
+    Wheel power P = M v a + 1/2 rho C_D H v^3 + M g dh/dt + C_r M g v (24), with the route
+    elevation h of ``intersection.grade`` (flat roads by default); the battery supplies P / eta
+    when P > 0 and recovers eta_regen |P| when P < 0 (0 without regeneration).
     """
 
     mass: float = _f(1663.0, 1.0, 1e5, "kg", "vehicle mass M_i")

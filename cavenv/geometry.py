@@ -198,6 +198,23 @@ def route_pose(table: np.ndarray, route: int, p: float, q: float) -> tuple:
     return x - q * hy, y + q * hx, np.arctan2(hy, hx)
 
 
+@njit(cache=True, inline="always")
+def route_elevation(table: np.ndarray, route: int, p: float, grade: float) -> float:
+    """Elevation h [m] at position p [m] along a route, relative to the crossing box.
+
+    Every approach climbs to the box at ``grade`` (rise over run) and every exit road falls
+    away from it at the same grade (a crest for grade > 0, a dip for grade < 0); the box is
+    flat.  It enters the energy (24) through M g dh/dt.
+    """
+    row = table[route]
+    l_in = row[C_LIN]
+    if p <= l_in:
+        return -grade * (l_in - p)
+    if p <= l_in + row[C_LBOX]:
+        return 0.0
+    return -grade * (p - l_in - row[C_LBOX])
+
+
 @njit(cache=True)
 def poses_into(table: np.ndarray, route: np.ndarray, p: np.ndarray, q: np.ndarray,
                out: np.ndarray) -> None:

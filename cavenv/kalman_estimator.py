@@ -48,6 +48,7 @@ class KalmanGains:
     Q_a: np.ndarray    # (5, 5)
     R: np.ndarray      # (4,) diagonal of R
     P0: np.ndarray     # (5, 5) prior covariance at a vehicle's first message
+    steady_fault_std: float  # [m/s^2] sqrt(P_ff) of the filter in steady state, a message every step
 
 
 def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
@@ -64,7 +65,20 @@ def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
     sp, sv = max(nz.position, d.min_position_std), max(nz.speed, d.min_speed_std)
     R = np.array([sp * sp, sp * sp, sv * sv, sv * sv])
     P0 = np.diag(np.concatenate([R, [d.initial_fault_std ** 2]]))
-    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0)
+    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0, _steady_fault_std(Phi_a, Q_a, R, P0))
+
+
+def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.ndarray) -> float:
+    """sqrt(P_ff) the Riccati recursion settles at with a measurement every step."""
+    P = P0.copy()
+    for _ in range(100_000):
+        M = Phi_a @ P @ Phi_a.T + Q_a
+        K = M[:, :4] @ np.linalg.inv(M[:4, :4] + np.diag(R))
+        P_new = M - K @ M[:4, :]
+        if np.allclose(P_new, P, rtol=1e-10, atol=1e-16):
+            break
+        P = P_new
+    return float(np.sqrt(P_new[4, 4]))
 
 
 @njit(cache=True, inline="always")

@@ -39,7 +39,8 @@ After each physics step every pair of vehicles on the road is checked: centre di
 plane (6) and footprint overlap (:mod:`cavenv.safety`).  Per vehicle and env step the kernel
 accumulates the integrals the reward needs, and the battery energy of (23)-(24)
 (:class:`~cavenv.config.EnergyConfig`; M v a dt is taken as the exact change of kinetic energy
-over the step, the drag and rolling terms at the mean speed).  All of it is compiled with numba;
+over the step and M g dh/dt dt as that of potential energy on graded roads, the drag and
+rolling terms at the mean speed).  All of it is compiled with numba;
 the batch loop runs in parallel threads for large batches.  Random draws (noise, drops, delays)
 are counter-based (:mod:`cavenv.counter_rng`): a pure function of the scenario's key, the step and
 the vehicle, so results do not depend on the batch size or on how an episode is split into calls.
@@ -48,6 +49,7 @@ the vehicle, so results do not depend on the batch size or on how an episode is 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,7 +60,7 @@ from .config import CAVConfig
 from .counter_rng import S_PROCESS_0, S_SENSOR_0, normal_pair
 from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, U_C, U_DRAG, U_RP, U_RQ, diagnose
 from .faults import fault_accel, sensor_offset
-from .geometry import C_LTOT, Intersection, route_pose
+from .geometry import C_LTOT, Intersection, route_elevation, route_pose
 from .group_model import DiscreteVehicle
 from .kalman_estimator import KalmanGains, design_kalman
 from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
@@ -91,7 +93,7 @@ N_ACC = 11
 # Layout of the scalar parameter vector passed to the kernel.
 P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_ESTIMATOR, P_GAMMA, P_THRESH, \
     P_HOLD, P_FMAX, P_LAMBDA, P_MASS, P_AERO, P_ROLL, P_ETA, P_REGEN, P_DRAG, P_CHANNEL, P_NOISE, \
-    P_SIG_P, P_SIG_V = range(27)
+    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = range(29)
 
 _ESTIMATOR_CODES = {"none": EST_NONE, "adaptive_observer": EST_OBSERVER, "kalman": EST_KALMAN}
 
@@ -116,6 +118,12 @@ class SimParams:
         observer = design_observer(model, d.observer_pole, d.adaptation_rate, cfg.dt)
         A, G = vehicle_matrices_noise(cfg)
         noise_L = noise_factor(van_loan(A, G, cfg.dt)[1])
+        kalman = design_kalman(cfg, model)
+        if d.estimator == "kalman" and 3.0 * kalman.steady_fault_std >= d.threshold:
+            warnings.warn(f"diagnosis.threshold: {d.threshold} m/s^2 is within 3 standard deviations of the "
+                          f"Kalman estimate in steady state ({kalman.steady_fault_std:.3g} m/s^2 with this noise): "
+                          "the filter never counts as settled and declares no fault; raise the threshold above "
+                          f"{3.0 * kalman.steady_fault_std:.3g} m/s^2 or lower diagnosis.fault_walk", stacklevel=2)
         aero = 0.5 * e.air_density * e.drag_coefficient * e.frontal_area
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
@@ -124,8 +132,9 @@ class SimParams:
                             e.rolling_resistance * e.mass * e.gravity, e.drivetrain_efficiency,
                             e.regeneration_efficiency if e.regeneration else 0.0,
                             aero / e.mass if v.air_drag else 0.0, float(not cfg.channel_ideal),
-                            float(nz.process_accel > 0.0), nz.position, nz.speed])
-        return cls(cfg, Intersection(cfg.intersection), model, observer, design_kalman(cfg, model), noise_L,
+                            float(nz.process_accel > 0.0), nz.position, nz.speed, cfg.intersection.grade,
+                            e.mass * e.gravity])
+        return cls(cfg, Intersection(cfg.intersection), model, observer, kalman, noise_L,
                    scalars, channel_parameters(cfg))
 
 
@@ -271,10 +280,12 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
+    grade, weight = par[P_GRADE], par[P_WEIGHT]
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
     acc[b, :, A_MIN_DIST] = np.inf
     v_old = np.zeros(N)
+    p_old = np.zeros(N)
     power = np.zeros(N)
     r_p = np.zeros(N)
     u = np.zeros(N)
@@ -326,6 +337,7 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
             if not moved[i]:
                 continue
             x0 = X[b, i, 0]
+            p_old[i] = x0
             v_old[i] = X[b, i, 2]
             if hold[i]:  # a stopped car ("stop" fault) stays where it is
                 X[b, i, 2] = 0.0
@@ -386,11 +398,14 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
                 if nearest[i] < acc[b, i, A_MIN_DIST]:
                     acc[b, i, A_MIN_DIST] = nearest[i]
                 acc[b, i, A_NEAREST] = nearest[i]
-                # (23)-(24): M v a dt over the step is the change of kinetic energy exactly
+                # (23)-(24): M v a dt over the step is the change of kinetic energy exactly, M g dh
                 # (a car stopped by a collision this step spends and recovers nothing)
                 v_new = X[b, i, 2] if acc[b, i, A_CRASHED_NOW] == 0.0 else v_old[i]
                 vm = 0.5 * (v_new + v_old[i])
                 work = 0.5 * mass * (v_new * v_new - v_old[i] * v_old[i]) + (aero * vm * vm + roll) * vm * dt
+                if grade != 0.0:  # M g dh/dt dt: the change of potential energy over the step
+                    work += weight * (route_elevation(table, route[b, i], X[b, i, 0], grade)
+                                      - route_elevation(table, route[b, i], p_old[i], grade))
                 power[i] = (work / eta if work > 0.0 else work * regen) / dt
                 acc[b, i, A_ENERGY] += power[i] * dt
         # 5. vehicles whose time has come enter; everyone measures, broadcasts and is diagnosed

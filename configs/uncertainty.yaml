@@ -22,7 +22,6 @@ channel:
   beacon_period: 0.1
 diagnosis:
   threshold: 0.2
-  fault_walk: 0.1
 faults:
   - vehicle: 8
     onset: 5.0

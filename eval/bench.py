@@ -71,6 +71,7 @@ KEY_ROLLOUT = "cavftc_rollout_physics_steps_per_s"
 KEY_ROLLOUT_PREBUILT = "cavftc_rollout_prebuilt_physics_steps_per_s"
 KEY_KERNEL = "cavftc_kernel_single_physics_steps_per_s"
 KEY_BATCHED = "cavftc_batched_vehicle_steps_per_s"
+KEY_BATCHED_UNCERTAIN = "cavftc_batched_uncertain_vehicle_steps_per_s"
 KEY_NUMPY = "numpy_limit_vehicle_steps_per_s"
 KEY_RATIO = "batched_over_numpy"
 KEY_HIGHWAY = "highway_env_steps_per_s"
@@ -78,8 +79,8 @@ KEY_SUMO_RAW = "sumo_raw_steps_per_s"
 KEY_SUMO_SET = "sumo_setspeed_steps_per_s"
 KEY_REPRODUCE = "reproduce_seconds"
 REPRODUCE_TARGET = 2.0
-INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_NUMPY, KEY_RATIO,
-                 KEY_REPRODUCE)
+INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_BATCHED_UNCERTAIN, KEY_NUMPY,
+                 KEY_RATIO, KEY_REPRODUCE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
 
 
@@ -342,6 +343,14 @@ def _bench_kernel_single(seconds: float, warmup: float) -> dict:
 
 
 # ---------------------------------------------------------------------- 3. batched, 4. numpy limit
+# Sec. VII switched on: a lossy, delayed 10 Hz channel, process and sensor noise, the Kalman
+# filter and air drag
+UNCERTAIN = {"channel": {"drop_model": "gilbert_elliott", "drop_rate": 0.1, "delay": 0.05, "delay_jitter": 0.05,
+                         "beacon_period": 0.1},
+             "noise": {"process_accel": 0.02, "position": 0.01, "speed": 0.01},
+             "diagnosis": {"estimator": "kalman", "threshold": 0.2}, "vehicle": {"air_drag": True}}
+
+
 def _build_batch(n: int):
     from cavenv.config import CAVConfig
     from cavenv.schedule import build_scenario
@@ -354,7 +363,8 @@ def _build_batch(n: int):
     return params, BatchScenario.stack(scenarios), time.perf_counter() - t0
 
 
-def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: float) -> dict:
+def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: float,
+                   system: str = "cavftc batched kernel", target: str | None = None) -> dict:
     from cavenv.simulator import DRIVING, SimState, advance
 
     B, N = batch.present.shape
@@ -386,8 +396,9 @@ def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: 
     note = (f"{B} scenarios x {N} vehicle slots, advance(n_sub={BATCH_NSUB}) over physics steps "
             f"0-{BATCH_STEPS} again and again; vehicle-steps count all slots ({100 * share:.0f} % driving); "
             f"{numba.get_num_threads()} numba threads ({layer}); building the scenarios took {build_seconds:.1f} s")
-    return _row("cavftc batched kernel", vsteps / elapsed, "vehicle-steps/s",
-                f">= {BATCHED_TARGET / 1e6:.0f} M and >= {100 * RATIO_TARGET:.0f} % of numpy", note,
+    if target is None:
+        target = f">= {BATCHED_TARGET / 1e6:.0f} M and >= {100 * RATIO_TARGET:.0f} % of numpy"
+    return _row(system, vsteps / elapsed, "vehicle-steps/s", target, note,
                 vehicle_steps=vsteps, physics_steps=vsteps // (B * N), seconds=elapsed, batch=B, vehicles=N,
                 n_sub=BATCH_NSUB, driving_share=share, build_seconds=build_seconds, threading_layer=layer,
                 numba_threads=numba.get_num_threads(), load=load, threads=numba.get_num_threads())
@@ -677,7 +688,7 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     started = time.perf_counter()
     machine = _machine()
     results: dict[str, dict] = {}
-    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "reproduce"] + (
+    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "uncertain", "reproduce"] + (
         ["highway-env", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
@@ -697,13 +708,20 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
         elif name == "batched":
             params, batch, build_seconds = built
             results[KEY_BATCHED] = _bench_batched(params, batch, build_seconds, seconds, warmup)
-            built = None
             ratio = results[KEY_BATCHED]["value"] / results[KEY_NUMPY]["value"]
             note = (f"batched kernel ({n_batch} scenarios, full logic) over the plain numpy limit "
                     f"({NUMPY_BATCH} scenarios)")
             if any("MACHINE BUSY" in results[k]["note"] for k in (KEY_BATCHED, KEY_NUMPY)):
                 note += "; UNRELIABLE: the machine was busy during one of the two figures"
             results[KEY_RATIO] = _row("batched / numpy limit", ratio, "ratio", f">= {RATIO_TARGET:g}", note)
+        elif name == "uncertain":
+            from cavenv.simulator import SimParams
+
+            params, batch, build_seconds = built
+            results[KEY_BATCHED_UNCERTAIN] = _bench_batched(
+                SimParams.from_config(params.cfg.replace(**UNCERTAIN)), batch, build_seconds, seconds, warmup,
+                "cavftc batched kernel, Sec. VII on (lossy delayed 10 Hz V2V, noise, Kalman, drag)", "—")
+            built = None
         elif name == "reproduce":
             results[KEY_REPRODUCE] = _bench_reproduce(1 if quick else 3)
         elif name == "highway-env":

@@ -52,3 +52,25 @@ def test_env_reports_energy_and_the_energy_reward_option():
     for a in zero:
         assert info[a]["energy_J"] > 0.0
         assert r1[a] == pytest.approx(r0[a] - 2.0 * info[a]["energy_J"] / 1e3)
+
+
+def test_grade_adds_the_climbing_power_and_returns_it_downhill():
+    grade = 0.04
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 40.0,
+                               "intersection": {"grade": grade}})
+    inter, sc = single_vehicle(cfg, "E", "straight")
+    tr = rollout(cfg, None, 0, scenario=sc)
+    flat = rollout(cfg.replace(intersection={"grade": 0.0}), None, 0, scenario=sc)
+    e, v = cfg.energy, cfg.speed_limit
+    climb = e.mass * e.gravity * grade * v  # M g dh/dt at constant speed [W]
+    row = inter.table[sc.route[0]]
+    from cavenv.geometry import C_LBOX, C_LIN
+
+    p = tr.X[:, 0, 0]
+    up = tr.active[:, 0] & (tr.t >= 12.0) & (p < row[C_LIN] - 1.0)
+    down = tr.active[:, 0] & (p > row[C_LIN] + row[C_LBOX] + 1.0)
+    np.testing.assert_allclose(tr.power[up, 0] - flat.power[up, 0], climb / e.drivetrain_efficiency, rtol=1e-3)
+    # downhill the climb comes back: less power drawn (more than the rolling and drag power here,
+    # so the battery regenerates)
+    assert np.all(tr.power[down, 0] < flat.power[down, 0])
+    assert np.all(tr.power[down, 0] < 0.0)

@@ -52,7 +52,7 @@ def test_the_model_is_the_exact_plant_with_a_random_walk_fault():
     np.testing.assert_array_equal(kf.Phi_a[:4, 4], m.Gamma_u)
     np.testing.assert_array_equal(kf.Phi_a[4], [0, 0, 0, 0, 1])
     assert kf.Q_a[4, 4] == pytest.approx(0.3 ** 2 * cfg.dt)
-    np.testing.assert_allclose(kf.R, [1e-4, 1e-4, 1e-4, 1e-4])
+    np.testing.assert_allclose(kf.R, [1e-4, 1e-4, 1e-4, 1e-4])  # the sensor noise, 1 cm and 1 cm/s
     bare = design_kalman(CAVConfig(), m)  # no sensor noise: the floors keep R > 0
     assert np.all(bare.R > 0) and not bare.Q_a[:4, :4].any()
 
@@ -60,7 +60,7 @@ def test_the_model_is_the_exact_plant_with_a_random_walk_fault():
 def _faulty_run(estimator: str, noise: dict, seed: int = 0):
     cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 30.0,
                                "intersection": {"approach_length": 400.0}, "noise": noise,
-                               "diagnosis": {"estimator": estimator, "fault_walk": 0.1},
+                               "diagnosis": {"estimator": estimator, "fault_walk": 0.1, "threshold": 0.2},
                                "faults": [{"vehicle": 0, "onset": 5.0, "kind": "bias", "magnitude": -0.5}]})
     _, sc = single_vehicle(cfg, "S", "straight")
     sc = build_scenario(cfg, SimParams.from_config(cfg).inter, np.random.default_rng(seed),
@@ -79,7 +79,7 @@ def test_the_kalman_estimate_converges_under_noise():
             assert abs(e.mean()) < 0.02  # unbiased
             assert 5.0 < tr.detected_at[0] < 6.0
             early = tr.active[:, 0] & (tr.t < 5.0)
-            assert np.abs(tr.f_hat[early, 0][100:]).max() < 0.1  # no false alarm before the fault
+            assert np.abs(tr.f_hat[early, 0][100:]).max() < 0.2  # no false alarm before the fault
     assert errs["kalman"] < 0.05
     assert errs["kalman"] < errs["adaptive_observer"]  # the filter is built for this noise
 
@@ -110,3 +110,27 @@ def test_predict_only_over_lost_messages_grows_the_covariance():
                 last[j] = s
     one, long = np.mean(by_gap[1]), np.mean([p for g, ps in by_gap.items() if g >= 3 for p in ps])
     assert long > one  # a message after a gap is weighed against a wider prediction
+
+
+def test_a_threshold_inside_the_estimates_noise_is_refused_with_a_warning():
+    noisy = CAVConfig.from_dict({"noise": NOISY, "diagnosis": {"estimator": "kalman", "fault_walk": 0.1}})
+    sigma = design_kalman(noisy, _model(noisy)).steady_fault_std
+    assert 0.02 < sigma < 0.1
+    with pytest.warns(UserWarning, match="diagnosis.threshold"):
+        SimParams.from_config(noisy.replace(diagnosis={"threshold": 2.9 * sigma}))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        SimParams.from_config(noisy.replace(diagnosis={"threshold": 3.1 * sigma}))
+        SimParams.from_config(CAVConfig(diagnosis={"estimator": "kalman"}))  # no noise: tiny sigma
+
+
+def test_the_steady_state_covariance_is_what_the_filter_reaches():
+    cfg = CAVConfig.from_dict({"horizon": 10.0, "noise": NOISY,
+                               "diagnosis": {"estimator": "kalman", "fault_walk": 0.1, "threshold": 0.3}})
+    params = SimParams.from_config(cfg)
+    batch = BatchScenario.stack([build_scenario(cfg, params.inter, np.random.default_rng(0))])
+    st, _, _ = advance(params, batch, SimState.initial(params, batch), np.zeros((1, cfg.max_vehicles, 2)), 500)
+    on = st.status[0] == DRIVING
+    np.testing.assert_allclose(np.sqrt(st.P[0, on, 4, 4]), params.kalman.steady_fault_std, rtol=1e-4)

@@ -46,6 +46,19 @@ def env_configs(draw, faults=True):
         "demand": {"mode": draw(st.sampled_from(["batch", "poisson"])), "n_min": 1, "n_max": n,
                    "rate": draw(st.floats(0.05, 2.0))},
     }
+    if draw(st.booleans()):  # the uncertainty of Sec. VII
+        steps = st.integers(0, 8)
+        data["channel"] = {"drop_model": draw(st.sampled_from(["none", "bernoulli", "gilbert_elliott"])),
+                           "drop_rate": draw(st.floats(0.0, 0.6)), "burst_length": draw(st.floats(2.0, 10.0)),
+                           "delay": round(draw(steps) * dt, 10), "delay_jitter": round(draw(steps) * dt, 10),
+                           "beacon_period": round(draw(steps) * dt, 10),
+                           "coupling": draw(st.sampled_from(["hold", "literal"]))}
+        data["noise"] = {"process_accel": draw(st.floats(0.0, 0.1)), "position": draw(st.floats(0.0, 0.05)),
+                         "speed": draw(st.floats(0.0, 0.05))}
+        data["diagnosis"] = {"estimator": draw(st.sampled_from(["adaptive_observer", "kalman", "none"])),
+                             "threshold": 1.0}
+        data["vehicle"]["air_drag"] = draw(st.booleans())
+        data["intersection"]["grade"] = draw(st.floats(-0.1, 0.1))
     if faults and draw(st.booleans()):
         kind = draw(st.sampled_from(["bias", "ramp", "loss_of_effectiveness", "sensor_bias"]))
         mag = draw(st.floats(0.0, 1.0)) if kind == "loss_of_effectiveness" else draw(st.floats(-3.0, 3.0))
@@ -59,7 +72,8 @@ def _check_step_outputs(env, obs, rewards, terms, truncs, infos):
         space = env.observation_space(a)
         assert o.shape == space.shape and o.dtype == np.float32
         assert space.contains(o), (a, o[~((o >= space.low) & (o <= space.high))])
-        assert o[2] >= 0.0  # speeds never go negative
+        if env.config.noise.speed == 0.0:
+            assert o[2] >= 0.0  # speeds never go negative (a noisy speed sensor may read below 0)
     for a, r in rewards.items():
         assert isinstance(r, float) and math.isfinite(r), (a, r)
         assert r <= 0.0
@@ -73,6 +87,7 @@ def _check_step_outputs(env, obs, rewards, terms, truncs, infos):
             assert info[key] >= 0.0 and (math.isfinite(info[key]) or info[key] == math.inf)
         assert isinstance(info["collided"], bool) and isinstance(info["exited"], bool)
     assert set(obs) >= set(env.agents)
+    assert np.all(env._state.X[0, :, 2] >= 0.0)  # true speeds never go negative
     state = env.state()
     assert env.state_space.contains(state)
 

@@ -19,7 +19,7 @@ CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1
                            "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})
 SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
                 "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "max_decel_mps2", "J",
-                "energy_kJ", "energy_kJ_per_km", "duration_s"}
+                "energy_kJ", "energy_kJ_per_km", "duration_s", "J27_mean"}
 
 
 @pytest.fixture(scope="module")

@@ -218,3 +218,28 @@ def test_literal_coupling_differs_from_hold_only_when_messages_are_lost():
     followers = np.asarray(_scenario(BASE, 2).pred) >= 0
     on = hold.active[:, followers] & literal.active[:, followers]
     assert followers.any() and literal.X[:, followers, 2][on].mean() < hold.X[:, followers, 2][on].mean()
+
+
+SEC_VII = {"demand": {"n_min": 3, "n_max": 12}, "horizon": 20.0,
+           "channel": {"drop_model": "gilbert_elliott", "drop_rate": 0.2, "delay": 0.03, "delay_jitter": 0.04,
+                       "beacon_period": 0.05, "coupling": "literal"},
+           "noise": {"process_accel": 0.05, "position": 0.01, "speed": 0.01},
+           "diagnosis": {"estimator": "kalman"}, "vehicle": {"air_drag": True}, "intersection": {"grade": 0.03}}
+
+
+def test_everything_of_sec_vii_at_once_passes_the_pettingzoo_tests_with_random_n():
+    from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+    parallel_api_test(cavftc_v0.parallel_env(**SEC_VII), num_cycles=300)
+    parallel_seed_test(lambda: cavftc_v0.parallel_env(**SEC_VII), num_cycles=100)
+    sizes = set()
+    for seed in range(6):
+        env = cavftc_v0.parallel_env(**SEC_VII)
+        env.reset(seed=seed)
+        sizes.add(int(env.scenario.present.sum()))
+        for _ in range(20):
+            if not env.agents:
+                break
+            obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+            assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+    assert len(sizes) > 1  # N differs between episodes (VII.A)
