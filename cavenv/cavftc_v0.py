@@ -4,8 +4,12 @@ A PettingZoo **parallel** environment of the CAV group of the paper (eqs. (2)-(5
 agent ``cav_i`` is one CAV whose low-level loop tracks a position set-point; the agent
 chooses the increment Delta r_i of (16) on top of the nominal set-point r*_i that a
 first-come-first-served reservation of the crossing box planned for it.  A fault schedule
-(config ``faults``) injects f_i of (2).  The env is a thin view over the batched simulator
-(:mod:`cavenv.simulator`, batch of one).
+(config ``faults``) injects f_i of (2).  The uncertainty of Sec. VII is part of ``step()``:
+the V2V channel of (20) (config ``channel``: packet drops, delays, range, beacons), process and
+sensor noise (``noise``), air drag (``vehicle.air_drag``), and fault diagnosis from the
+messages received (``diagnosis.estimator``: adaptive observer or Kalman filter); all off by
+default.  The env is a thin view over the batched simulator (:mod:`cavenv.simulator`, batch of
+one); its noise and channel draws come from the reset seed.
 
 >>> from cavenv import cavftc_v0
 >>> env = cavftc_v0.parallel_env()
@@ -32,10 +36,10 @@ Action space
     ``ValueError`` and leave the env unchanged.  A live agent without an action gets 0.
 
 Observation space
-    ``Box(low, high, (11 + 7 K,), float32)``, see :mod:`cavenv.observations` for the table
-    (own state, nominal set-point offset, distances to box and exit, time, own fault estimate
-    and detection flag, and the K nearest received vehicles in the ego frame with their
-    broadcast fault estimates, detection flags and a mask).
+    ``Box(low, high, (11 + 8 K,), float32)``, see :mod:`cavenv.observations` for the table
+    (own measured state, nominal set-point offset, distances to box and exit, time, own fault
+    estimate and detection flag, and the K nearest received vehicles in the ego frame with
+    their fault estimates, detection flags, message ages and a mask).
 
 Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8):
@@ -56,14 +60,15 @@ Episode end
 Arguments
     ``parallel_env(config=None, render_mode=None, **overrides)``: ``config`` a
     :class:`~cavenv.config.CAVConfig`, a mapping or a YAML path; keyword overrides of
-    top-level fields (e.g. ``decision_dt=0.01``).  ``reset(seed, options)`` accepts
+    fields (e.g. ``decision_dt=0.01``, or ``channel={"drop_rate": 0.2, "drop_model": "bernoulli"}``:
+    a partial group merges into the defaults).  ``reset(seed, options)`` accepts
     ``options={"scenario": Scenario}`` to replay a fixed scenario.
 
 Info
     ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
     ``delta_violation_s`` [s], ``collided``, ``exited``, ``speed`` [m/s], ``true_fault``
-    [m/s^2], ``energy_J`` [J] battery energy over the step, ``x``, ``y`` [m] (the broadcast
-    position: offset by a ``sensor_bias`` fault).
+    [m/s^2], ``energy_J`` [J] battery energy over the step, ``x``, ``y`` [m] (the measured
+    position: offset by a ``sensor_bias`` fault and by sensor noise).
 
 Version History
     * v0: initial release.

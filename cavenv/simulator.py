@@ -535,12 +535,6 @@ def _start_all(k, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnois
                     s_last, alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
 
 
-def measured_states(state: SimState) -> np.ndarray:
-    """States (B, N, 4) as the vehicles measure and broadcast them now (sensor noise, a
-    ``sensor_bias`` fault); rows of vehicles not on the road hold their last measurement."""
-    return state.Y.copy()
-
-
 def received_states(state: SimState, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """What the coordinator has received: states (B, N, 4) and their ages (B, N) [s] (inf:
     nothing received yet).  With the ideal channel these are the measured states, age 0."""
