@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from .adaptive_observer import observer_correct, observer_predict
-from .kalman_estimator import kalman_predict, kalman_update
+from .kalman_estimator import KALMAN_WORK_ROWS, kalman_predict, kalman_update
 from .v2v_channel import M_STEP, M_U
 
 EST_NONE, EST_OBSERVER, EST_KALMAN = 0, 1, 2
@@ -42,15 +42,22 @@ U_RP, U_RQ, U_C, U_DRAG = range(4)
 
 
 @njit(cache=True)
+def diagnosis_workspace():
+    """Scratch space of :func:`diagnose` (allocated once per kernel call, not per message)."""
+    return np.zeros((8 + KALMAN_WORK_ROWS, 5))
+
+
+@njit(cache=True)
 def diagnose(kind, b, j, s, t_arrival, y, u, hist, Phi, Gr, Gu, L, F, gamma, Phi_a, Q_a, R, P0,
-             dt, thresh, hold_time, f_max, X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at):
+             dt, thresh, hold_time, f_max, X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, work):
     """Process message s (``y`` (4,), ``u`` (4,) of step s - 1) of vehicle j of scenario b.
 
     ``hist`` (D, N_MSG) is the sender's ring of messages (:mod:`cavenv.v2v_channel`; an empty
     array with the ideal channel, where there are no gaps): slot (m + 1) % D holds the input
     of step m if its step stamp says so.  The arrays
     X_hat (B, N, 4), f_hat, Pcov (B, N, 5, 5), y_last (B, N, 4), s_last (B, N) int64, alarm and
-    detected_at hold the estimator of every vehicle and are updated in place.
+    detected_at hold the estimator of every vehicle and are updated in place; ``work`` is
+    scratch space (:func:`diagnosis_workspace`).
     """
     if kind == EST_NONE:
         return
@@ -67,9 +74,7 @@ def diagnose(kind, b, j, s, t_arrival, y, u, hist, Phi, Gr, Gu, L, F, gamma, Phi
     s0 = s_last[b, j]
     D = hist.shape[0]
     xh = X_hat[b, j]
-    x_pred = np.empty(4)
-    tmp = np.empty((5, 5))
-    z = np.empty(5)
+    x_pred, z, tmp = work[0, :4], work[1, :], work[2:8, :]
     if kind == EST_KALMAN:
         for c in range(4):
             z[c] = xh[c]
@@ -95,7 +100,7 @@ def diagnose(kind, b, j, s, t_arrival, y, u, hist, Phi, Gr, Gu, L, F, gamma, Phi
         for c in range(4):
             xh[c] = x_pred[c]
     else:
-        kalman_update(z, Pcov[b, j], y, R)
+        kalman_update(z, Pcov[b, j], y, R, work[8:])
         z[4] = min(max(z[4], -f_max), f_max)
         for c in range(4):
             xh[c] = z[c]

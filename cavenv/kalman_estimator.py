@@ -83,8 +83,9 @@ def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.
 
 @njit(cache=True, inline="always")
 def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
-    """Prediction of the module docstring, in place; ``u_in`` = u^c + a^d [m/s^2]; ``tmp`` (5, 5)."""
-    z_new = np.empty(5)
+    """Prediction of the module docstring, in place; ``u_in`` = u^c + a^d [m/s^2]; ``tmp`` is
+    (6, 5) scratch space."""
+    z_new = tmp[5]
     for c in range(5):
         acc = 0.0
         for m in range(5):
@@ -107,39 +108,58 @@ def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
             P[c, m] = acc
 
 
+KALMAN_WORK_ROWS = 24  # rows (of 5) of scratch space kalman_update needs
+
+
 @njit(cache=True, inline="always")
-def kalman_update(z, P, y, R):
-    """Measurement update of the module docstring (Joseph form), in place."""
-    S = np.empty((4, 4))
+def kalman_update(z, P, y, R, work):
+    """Measurement update of the module docstring (Joseph form), in place; ``work`` is
+    (KALMAN_WORK_ROWS, 5) scratch space.  S = H P H^T + R (4 x 4, symmetric positive
+    definite) is inverted through its Cholesky factor."""
+    S, K, IKH, T = work[0:4, :4], work[4:9, :4], work[9:14, :], work[14:19, :]
+    Lc, innov = work[19:23, :4], work[23, :4]
     for c in range(4):
         for m in range(4):
             S[c, m] = P[c, m] + (R[c] if c == m else 0.0)
-    Si = np.linalg.inv(S)
-    K = np.zeros((5, 4))
-    for c in range(5):
-        for m in range(4):
-            acc = 0.0
-            for n in range(4):
-                acc += P[c, n] * Si[n, m]
-            K[c, m] = acc
-    innov = np.empty(4)
+    for c in range(4):  # S = Lc Lc^T
+        for m in range(c + 1):
+            acc = S[c, m]
+            for n in range(m):
+                acc -= Lc[c, n] * Lc[m, n]
+            Lc[c, m] = np.sqrt(acc) if c == m else acc / Lc[m, m]
+        for m in range(c + 1, 4):
+            Lc[c, m] = 0.0
+    for c in range(5):  # K = P H^T S^-1: solve S K_c^T = (P H^T)_c^T row by row
+        for m in range(4):  # forward: Lc w = p
+            acc = P[c, m]
+            for n in range(m):
+                acc -= Lc[m, n] * K[c, n]
+            K[c, m] = acc / Lc[m, m]
+        for m in range(3, -1, -1):  # back: Lc^T k = w
+            acc = K[c, m]
+            for n in range(m + 1, 4):
+                acc -= Lc[n, m] * K[c, n]
+            K[c, m] = acc / Lc[m, m]
     for c in range(4):
         innov[c] = y[c] - z[c]
     for c in range(5):
         for m in range(4):
             z[c] += K[c, m] * innov[m]
-    IKH = np.eye(5)
-    for c in range(5):
-        for m in range(4):
-            IKH[c, m] -= K[c, m]
-    T = IKH @ P
-    Pn = T @ IKH.T
-    for c in range(5):
+    for c in range(5):  # I - K H
+        for m in range(5):
+            IKH[c, m] = (1.0 if c == m else 0.0) - (K[c, m] if m < 4 else 0.0)
+    for c in range(5):  # T = (I - K H) P
         for m in range(5):
             acc = 0.0
+            for n in range(5):
+                acc += IKH[c, n] * P[n, m]
+            T[c, m] = acc
+    for c in range(5):  # P = T (I - K H)^T + K R K^T, symmetric
+        for m in range(c + 1):
+            acc = 0.0
+            for n in range(5):
+                acc += T[c, n] * IKH[m, n]
             for n in range(4):
                 acc += K[c, n] * R[n] * K[m, n]
-            Pn[c, m] += acc
-    for c in range(5):
-        for m in range(5):
-            P[c, m] = 0.5 * (Pn[c, m] + Pn[m, c])
+            P[c, m] = acc
+            P[m, c] = acc

@@ -58,7 +58,7 @@ from numba import njit, prange
 from .adaptive_observer import ObserverGains, design_observer
 from .config import CAVConfig
 from .counter_rng import S_PROCESS_0, S_SENSOR_0, normal_pair
-from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, U_C, U_DRAG, U_RP, U_RQ, diagnose
+from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, U_C, U_DRAG, U_RP, U_RQ, diagnose, diagnosis_workspace
 from .faults import fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_elevation, route_pose
 from .group_model import DiscreteVehicle
@@ -293,6 +293,7 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
     hold = np.zeros(N, dtype=np.bool_)
     moved = np.zeros(N, dtype=np.bool_)
     leaving = np.zeros(N, dtype=np.bool_)
+    scratch = diagnosis_workspace()
     pose = np.zeros((N, 3))
     base = np.zeros((N, 4))
     nearest = np.zeros(N)
@@ -411,7 +412,7 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
         # 5. vehicles whose time has come enter; everyone measures, broadcasts and is diagnosed
         for i in range(N):
             leaving[i] = acc[b, i, A_EXITED_NOW] > 0.0
-        _start_step(b, k + 1, moved, leaving, u_msg, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table,
+        _start_step(b, k + 1, moved, leaving, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table,
                     route, phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last,
                     s_last, alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
         if record:
@@ -430,7 +431,7 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
 
 
 @njit(cache=True)
-def _start_step(b, k, moved, leaving, u_msg, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
+def _start_step(b, k, moved, leaving, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
                 phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last, alarm,
                 detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
     """At step k: entries, measurements y_k, the messages of step k and the diagnosis of them.
@@ -474,7 +475,7 @@ def _start_step(b, k, moved, leaving, u_msg, par, cpar, Phi, Gr, Gu, Lobs, Fobs,
             if fresh:
                 diagnose(kind, b, i, k, t, Y[b, i], u_msg[i], ring[b, :0, 0], Phi, Gr, Gu, Lobs, Fobs, gamma,
                          Phi_a, Q_a, Rkf, P0, dt, thresh, hold_time, f_max,
-                         X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at)
+                         X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, scratch)
             continue
         slot = k % ring.shape[2]
         ring[b, i, slot, M_KIND] = MSG_DRIVING if fresh else MSG_STANDING
@@ -493,7 +494,7 @@ def _start_step(b, k, moved, leaving, u_msg, par, cpar, Phi, Gr, Gu, Lobs, Fobs,
             slot = rx_s[b, N, j] % D
             diagnose(kind, b, j, rx_s[b, N, j], t, ring[b, j, slot, M_Y:M_Y + 4], ring[b, j, slot, M_U:M_U + 4],
                      ring[b, j], Phi, Gr, Gu, Lobs, Fobs, gamma, Phi_a, Q_a, Rkf, P0, dt, thresh, hold_time, f_max,
-                     X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at)
+                     X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, scratch)
 
 
 @njit(cache=True)
@@ -529,8 +530,9 @@ def _start_all(k, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnois
     N = X.shape[1]
     moved = np.zeros(N, dtype=np.bool_)
     u_msg = np.zeros((N, 4))
+    scratch = diagnosis_workspace()
     for b in range(X.shape[0]):
-        _start_step(b, k, moved, moved, u_msg, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
+        _start_step(b, k, moved, moved, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
                     phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last,
                     s_last, alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
 

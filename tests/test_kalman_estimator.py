@@ -9,7 +9,7 @@ from conftest import single_vehicle
 
 from cavenv import CAVConfig, rollout
 from cavenv.group_model import DiscreteVehicle
-from cavenv.kalman_estimator import design_kalman, kalman_predict, kalman_update
+from cavenv.kalman_estimator import KALMAN_WORK_ROWS, design_kalman, kalman_predict, kalman_update
 from cavenv.schedule import build_scenario
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
 
@@ -29,7 +29,7 @@ def test_predict_and_update_are_the_textbook_equations():
     P = A @ A.T + np.eye(5)
     z = rng.normal(size=5)
     Pp, zp = P.copy(), z.copy()
-    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, zp, Pp, 3.0, 0.5, -0.2, np.empty((5, 5)))
+    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, zp, Pp, 3.0, 0.5, -0.2, np.empty((6, 5)))
     u = np.concatenate([m.Gamma_r @ [3.0, 0.5] + m.Gamma_u * -0.2, [0.0]])
     np.testing.assert_allclose(zp, kf.Phi_a @ z + u, rtol=1e-12)
     np.testing.assert_allclose(Pp, kf.Phi_a @ P @ kf.Phi_a.T + kf.Q_a, rtol=1e-12)
@@ -39,7 +39,7 @@ def test_predict_and_update_are_the_textbook_equations():
     K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + R)
     z_ref = zp + K @ (y - H @ zp)
     P_ref = (np.eye(5) - K @ H) @ Pp
-    kalman_update(zp, Pp, y, kf.R)
+    kalman_update(zp, Pp, y, kf.R, np.empty((KALMAN_WORK_ROWS, 5)))
     np.testing.assert_allclose(zp, z_ref, rtol=1e-9)
     np.testing.assert_allclose(Pp, P_ref, rtol=1e-7, atol=1e-12)
 
