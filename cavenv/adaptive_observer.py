@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .estimator_layout import D_F, D_GR, D_GU, D_L, D_PHI, E_FHAT, E_XHAT, E_YLAST, W_PRED, W_Y
 from .group_model import DiscreteVehicle
 
 
@@ -83,39 +84,26 @@ def design_observer(model: DiscreteVehicle, pole: float, rate: float, dt: float)
 
 
 @njit(cache=True, inline="always")
-def observer_predict(Phi, Gr, Gu, L, xh, y, r_p, r_q, f_hat, u_c, out):
-    """``out`` = one-step prediction of the state, the first line of the module docstring."""
+def observer_predict(dm, est, b, j, correct, r_p, r_q, u_c, work):
+    """The first line of the module docstring for vehicle j of scenario b, into
+    ``work[W_PRED, :4]``: x_hat and f_hat from ``est[b, j]``, y from its ``y_last`` (no
+    correction L_d (y - x_hat) when ``correct`` is false: predict only), the matrices from the
+    packed ``dm`` (:mod:`cavenv.estimator_layout`)."""
+    fh = est[b, j, E_FHAT]
     for c in range(4):
-        acc = Gr[c, 0] * r_p + Gr[c, 1] * r_q + Gu[c] * (f_hat + u_c)
+        acc = dm[D_GR, c, 0] * r_p + dm[D_GR, c, 1] * r_q + dm[D_GU, 0, c] * (fh + u_c)
         for m in range(4):
-            acc += Phi[c, m] * xh[m] + L[c, m] * (y[m] - xh[m])
-        out[c] = acc
+            xm = est[b, j, E_XHAT + m]
+            acc += dm[D_PHI, c, m] * xm
+            if correct:
+                acc += dm[D_L, c, m] * (est[b, j, E_YLAST + m] - xm)
+        work[W_PRED, c] = acc
 
 
 @njit(cache=True, inline="always")
-def observer_correct(F, gamma, x_pred, y_next, f_hat):
-    """The adaptive law: f_hat + gamma * F (y_{k+1} - x_pred)."""
+def observer_correct(dm, gamma, work, f_hat):
+    """The adaptive law: f_hat + gamma * F (y_{k+1} - x_pred), y_{k+1} = ``work[W_Y]``."""
     innov = 0.0
     for c in range(4):
-        innov += F[c] * (y_next[c] - x_pred[c])
+        innov += dm[D_F, 0, c] * (work[W_Y, c] - work[W_PRED, c])
     return f_hat + gamma * innov
-
-
-def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r: np.ndarray,
-                 u_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Run the observer offline over measurements ``y`` (T, 4) and set-points ``r`` (T, 2).
-
-    Returns (x_hat (T, 4), f_hat (T,)), where index k is the estimate after measurement k.
-    """
-    T = y.shape[0]
-    u_c = np.zeros(T) if u_c is None else u_c
-    xh = np.zeros((T, 4))
-    fh = np.zeros(T)
-    xh[0] = y[0]
-    pred = np.zeros(4)
-    for k in range(T - 1):
-        observer_predict(model.Phi, model.Gamma_r, model.Gamma_u, gains.L, xh[k], y[k], r[k, 0], r[k, 1],
-                         fh[k], u_c[k], pred)
-        fh[k + 1] = observer_correct(gains.F, gains.gamma, pred, y[k + 1], fh[k])
-        xh[k + 1] = pred
-    return xh, fh

@@ -141,6 +141,7 @@ class CAVFTCEnv(ParallelEnv):
         self.scenario: Scenario | None = None
         self._obs_buf = np.zeros((n, obs_dim(self.config)))
         self._pose_buf = np.zeros((n, 3))
+        self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
         self._finished: set[str] = set()
         self._viewer = None
 
@@ -298,9 +299,10 @@ class CAVFTCEnv(ParallelEnv):
         """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
         cfg, st, sc = self.config, self._state, self.scenario
         v = cfg.vehicle
+        rx_s, rx_y = (st.rx_s[0, :-1], st.rx_y[0, :-1]) if st.rx_s.shape[1] else self._no_channel
         build_observations(st.Y[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
                            st.f_hat[0], st.detected[0], st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
-                           st.rx_s[0, :-1], st.rx_y[0, :-1], cfg.channel.max_age, self._obs_buf, self._pose_buf)
+                           rx_s, rx_y, cfg.channel.max_age, self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
         return {a: buf[self._index[a]] for a in agents}
 

@@ -43,7 +43,7 @@ def _mix(z):
 def uniform(key, k, i, j, stream):
     """A uniform draw in [0, 1) for counter (k, i, j, stream) under ``key`` (uint64)."""
     c = np.uint64(((k * 512 + i) * 512 + j) * 16 + stream)
-    h = _mix(_mix(c) ^ key)
+    h = _mix(_mix(c) ^ np.uint64(key))
     return float(h >> _S11) * _TWO_M53
 
 

@@ -17,11 +17,14 @@ missing) the estimator predicts over the gap and updates once:
   update with :math:`y_s`.
 
 The inputs of the missing steps come with message s, which repeats the inputs of the last
-:data:`~cavenv.v2v_channel.INPUT_HISTORY` steps; over a longer gap the oldest of them is held.
-Estimates are saturated at ±f_max.
+:data:`~cavenv.v2v_channel.INPUT_HISTORY` steps (or one beacon period, if longer).  A gap
+longer than that cannot be predicted over: the estimator then restarts its state at
+:math:`y_s`, keeps f_hat (the Kalman filter widens its variance by the random walk over the
+gap) and does not update f on that message.  Estimates are saturated at ±f_max.
 
 **Detection.** The vehicle is declared faulty once :math:`|\hat f| > h` has held for ``hold``
-seconds of message time; ``detected_at`` is the (arrival) time of the deciding message.  The
+seconds of message time, counted from the first message above h (``alarm``: -1 while
+below); ``detected_at`` is the (arrival) time of the deciding message.  The
 Kalman filter also needs its estimate to have settled, :math:`3\sqrt{P_{ff}} < h` (its first
 updates after a vehicle appears carry the prior's uncertainty and swing widely).
 """
@@ -31,87 +34,176 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .adaptive_observer import observer_correct, observer_predict
-from .kalman_estimator import KALMAN_WORK_ROWS, kalman_predict, kalman_update
-from .v2v_channel import M_STEP, M_U
+from .adaptive_observer import ObserverGains, observer_correct, observer_predict
+from .estimator_layout import (
+    D_F,
+    D_GR,
+    D_GU,
+    D_L,
+    D_NOISE,
+    D_P0,
+    D_PHI,
+    D_PHIA,
+    D_QA,
+    D_R,
+    E_ALARM,
+    E_DETECTED,
+    E_FHAT,
+    E_SLAST,
+    E_XHAT,
+    E_YLAST,
+    KALMAN_WORK_ROWS,
+    N_EST,
+    N_SLABS,
+    N_WORK,
+    U_C,
+    U_DRAG,
+    U_RP,
+    U_RQ,
+    W_KALMAN,
+    W_PRED,
+    W_TMP,
+    W_U,
+    W_Y,
+    W_Z,
+)
+from .group_model import DiscreteVehicle
+from .kalman_estimator import KalmanGains, kalman_predict, kalman_update
+from .v2v_channel import M_U, N_MSG
 
 EST_NONE, EST_OBSERVER, EST_KALMAN = 0, 1, 2
 
-# columns of an input record u
-U_RP, U_RQ, U_C, U_DRAG = range(4)
+
+def diagnosis_matrices(model: DiscreteVehicle, observer: ObserverGains, kalman: KalmanGains,
+                       noise_L: np.ndarray) -> np.ndarray:
+    """Phi, Gamma_r, Gamma_u, L_d, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter) and
+    the process-noise factor in one array (:mod:`cavenv.estimator_layout`), so that the kernel
+    and :func:`diagnose` take few arguments."""
+    dm = np.zeros((N_SLABS, 5, 5))
+    dm[D_PHI, :4, :4] = model.Phi
+    dm[D_GR, :4, :2] = model.Gamma_r
+    dm[D_GU, 0, :4] = model.Gamma_u
+    dm[D_L, :4, :4] = observer.L
+    dm[D_F, 0, :4] = observer.F
+    dm[D_PHIA] = kalman.Phi_a
+    dm[D_QA] = kalman.Q_a
+    dm[D_R, 0, :4] = kalman.R
+    dm[D_P0] = kalman.P0
+    dm[D_NOISE, :4, :4] = noise_L
+    return dm
 
 
 @njit(cache=True)
 def diagnosis_workspace():
     """Scratch space of :func:`diagnose` (allocated once per kernel call, not per message)."""
-    return np.zeros((8 + KALMAN_WORK_ROWS, 5))
+    return np.zeros((N_WORK, 5))
 
 
-@njit(cache=True)
-def diagnose(kind, b, j, s, t_arrival, y, u, hist, Phi, Gr, Gu, L, F, gamma, Phi_a, Q_a, R, P0,
-             dt, thresh, hold_time, f_max, X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, work):
-    """Process message s (``y`` (4,), ``u`` (4,) of step s - 1) of vehicle j of scenario b.
+@njit(cache=True, inline="always")
+def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, gamma, thresh, hold_time, f_max, est, Pcov, work):
+    """Process message s of vehicle j of scenario b: y = ``work[W_Y, :4]``, u (of step s - 1)
+    = ``work[W_U, :4]``.
 
-    ``hist`` (D, N_MSG) is the sender's ring of messages (:mod:`cavenv.v2v_channel`; an empty
-    array with the ideal channel, where there are no gaps): slot (m + 1) % D holds the input
-    of step m if its step stamp says so.  The arrays
-    X_hat (B, N, 4), f_hat, Pcov (B, N, 5, 5), y_last (B, N, 4), s_last (B, N) int64, alarm and
-    detected_at hold the estimator of every vehicle and are updated in place; ``work`` is
-    scratch space (:func:`diagnosis_workspace`).
+    ``ring`` (B, N, D, N_MSG) holds the messages sent (:mod:`cavenv.v2v_channel`; unused with
+    the ideal channel, where there are no gaps): slot (m + 1) % D of the sender holds the input
+    of step m, which message s repeats for the ``history`` steps before it.  ``dm`` holds the
+    matrices (:func:`diagnosis_matrices`); ``est`` (B, N, N_EST) and ``Pcov`` (B, N, 5, 5) the
+    estimator of every vehicle, updated in place; ``work`` is scratch space
+    (:func:`diagnosis_workspace`).  The adaptive observer indexes the arrays directly (no
+    views: this runs for every vehicle and step).
     """
     if kind == EST_NONE:
         return
-    if s_last[b, j] < 0:  # first message: start at the measurement, f_hat = 0
+    if est[b, j, E_SLAST] < 0:  # first message: start at the measurement, f_hat = 0
         for c in range(4):
-            X_hat[b, j, c] = y[c]
-            y_last[b, j, c] = y[c]
-        f_hat[b, j] = 0.0
-        Pcov[b, j] = P0
-        s_last[b, j] = s
+            est[b, j, E_XHAT + c] = work[W_Y, c]
+            est[b, j, E_YLAST + c] = work[W_Y, c]
+        est[b, j, E_FHAT] = 0.0
+        Pcov[b, j] = dm[D_P0]
+        est[b, j, E_SLAST] = s
         return
-    if s <= s_last[b, j]:
+    s0 = int(est[b, j, E_SLAST])
+    if s <= s0:
         return
-    s0 = s_last[b, j]
-    D = hist.shape[0]
-    xh = X_hat[b, j]
-    x_pred, z, tmp = work[0, :4], work[1, :], work[2:8, :]
+    # the input of step m travels with message m + 1, and message s repeats those of the
+    # `history` steps before it: a gap longer than that cannot be bridged
+    if s - 1 - s0 > history:
+        for c in range(4):  # resynchronise at y_s, keep f_hat; the alarm starts afresh
+            est[b, j, E_XHAT + c] = work[W_Y, c]
+            est[b, j, E_YLAST + c] = work[W_Y, c]
+        if kind == EST_KALMAN:
+            f_var = Pcov[b, j, 4, 4] + (s - s0) * dm[D_QA, 4, 4]
+            Pcov[b, j] = dm[D_P0]
+            Pcov[b, j, 4, 4] = f_var
+        est[b, j, E_SLAST] = s
+        est[b, j, E_ALARM] = -1.0
+        return
+    D = ring.shape[2]
     if kind == EST_KALMAN:
+        z, tmp = work[W_Z, :], work[W_TMP:W_TMP + 6, :]
         for c in range(4):
-            z[c] = xh[c]
-        z[4] = f_hat[b, j]
-    # the input of step m travels with message m + 1; message s repeats those of its history
-    m_first = s0  # the first step of the gap whose input message s still has
-    while m_first < s - 1 and not (D > 0 and hist[(m_first + 1) % D, M_STEP] == m_first + 1):
-        m_first += 1
-    for m in range(s0, s):
-        mm = max(m, m_first)  # before the history: hold its oldest input
-        um = u if mm == s - 1 else hist[(mm + 1) % D, M_U:M_U + 4]
-        u_in = um[U_C] + um[U_DRAG]
+            z[c] = est[b, j, E_XHAT + c]
+        z[4] = est[b, j, E_FHAT]
+    for m in range(s0, s):  # predict over the steps s0 .. s - 1
+        if m == s - 1:
+            rp, rq, u_in = work[W_U, U_RP], work[W_U, U_RQ], work[W_U, U_C] + work[W_U, U_DRAG]
+        else:  # inside a gap: the input repeated by message s
+            slot = (m + 1) % D
+            rp, rq = ring[b, j, slot, M_U + U_RP], ring[b, j, slot, M_U + U_RQ]
+            u_in = ring[b, j, slot, M_U + U_C] + ring[b, j, slot, M_U + U_DRAG]
         if kind == EST_OBSERVER:
-            y_m = y_last[b, j] if m == s0 else xh  # y = x_hat: no correction (predict only)
-            observer_predict(Phi, Gr, Gu, L, xh, y_m, um[U_RP], um[U_RQ], f_hat[b, j], u_in, x_pred)
+            observer_predict(dm, est, b, j, m == s0, rp, rq, u_in, work)
             if m < s - 1:
                 for c in range(4):
-                    xh[c] = x_pred[c]
+                    est[b, j, E_XHAT + c] = work[W_PRED, c]
         else:
-            kalman_predict(Phi_a, Q_a, Gr, Gu, z, Pcov[b, j], um[U_RP], um[U_RQ], u_in, tmp)
+            kalman_predict(dm[D_PHIA], dm[D_QA], dm[D_GR], dm[D_GU, 0], z, Pcov[b, j], rp, rq, u_in, tmp)
     if kind == EST_OBSERVER:
-        f_hat[b, j] = min(max(observer_correct(F, gamma, x_pred, y, f_hat[b, j]), -f_max), f_max)
+        f_new = observer_correct(dm, gamma, work, est[b, j, E_FHAT])
         for c in range(4):
-            xh[c] = x_pred[c]
+            est[b, j, E_XHAT + c] = work[W_PRED, c]
     else:
-        kalman_update(z, Pcov[b, j], y, R, work[8:])
-        z[4] = min(max(z[4], -f_max), f_max)
+        kalman_update(z, Pcov[b, j], work[W_Y, :4], dm[D_R, 0], work[W_KALMAN:W_KALMAN + KALMAN_WORK_ROWS])
+        f_new = z[4]
         for c in range(4):
-            xh[c] = z[c]
-        f_hat[b, j] = z[4]
+            est[b, j, E_XHAT + c] = z[c]
+    est[b, j, E_FHAT] = min(max(f_new, -f_max), f_max)
     for c in range(4):
-        y_last[b, j, c] = y[c]
-    s_last[b, j] = s
+        est[b, j, E_YLAST + c] = work[W_Y, c]
+    est[b, j, E_SLAST] = s
     settled = kind != EST_KALMAN or 9.0 * Pcov[b, j, 4, 4] < thresh * thresh
-    if abs(f_hat[b, j]) > thresh and settled:
-        alarm[b, j] += (s - s0) * dt
-        if alarm[b, j] >= hold_time - 1e-9 and not np.isfinite(detected_at[b, j]):
-            detected_at[b, j] = t_arrival
+    if abs(est[b, j, E_FHAT]) > thresh and settled:  # exceeding since the first such message
+        alarm = est[b, j, E_ALARM]
+        alarm = 0.0 if alarm < 0.0 else alarm + (s - s0) * dt
+        est[b, j, E_ALARM] = alarm
+        if alarm >= hold_time - 1e-9 and not np.isfinite(est[b, j, E_DETECTED]):
+            est[b, j, E_DETECTED] = t_arrival
     else:
-        alarm[b, j] = 0.0
+        est[b, j, E_ALARM] = -1.0
+
+
+def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r: np.ndarray,
+                 u_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Run the adaptive observer offline (the kernel's :func:`diagnose`, one vehicle, every
+    message received) over measurements ``y`` (T, 4) and set-points ``r`` (T, 2), with coupling
+    inputs ``u_c`` (T,) [m/s^2].
+
+    Returns (x_hat (T, 4), f_hat (T,)), where index k is the estimate after measurement k.
+    """
+    T = y.shape[0]
+    u_c = np.zeros(T) if u_c is None else u_c
+    dm = np.zeros((N_SLABS, 5, 5))
+    dm[D_PHI, :4, :4], dm[D_GR, :4, :2], dm[D_GU, 0, :4] = model.Phi, model.Gamma_r, model.Gamma_u
+    dm[D_L, :4, :4], dm[D_F, 0, :4] = gains.L, gains.F
+    est = np.zeros((1, 1, N_EST))
+    est[..., E_SLAST] = est[..., E_ALARM] = -1.0
+    est[..., E_DETECTED] = np.inf
+    Pcov, work, ring = np.zeros((1, 1, 5, 5)), diagnosis_workspace(), np.zeros((1, 1, 1, N_MSG))
+    xh, fh = np.zeros((T, 4)), np.zeros(T)
+    for k in range(T):
+        work[W_Y, :4] = y[k]
+        if k > 0:
+            work[W_U, :4] = (r[k - 1, 0], r[k - 1, 1], u_c[k - 1], 0.0)
+        diagnose(EST_OBSERVER, 0, 0, k, k, ring, 0, dm, 1.0, gains.gamma, np.inf, 1.0, np.inf, est, Pcov, work)
+        xh[k], fh[k] = est[0, 0, E_XHAT:E_XHAT + 4], est[0, 0, E_FHAT]
+    return xh, fh

@@ -48,7 +48,7 @@ class KalmanGains:
     Q_a: np.ndarray    # (5, 5)
     R: np.ndarray      # (4,) diagonal of R
     P0: np.ndarray     # (5, 5) prior covariance at a vehicle's first message
-    steady_fault_std: float  # [m/s^2] sqrt(P_ff) of the filter in steady state, a message every step
+    steady_fault_std: float  # [m/s^2] sqrt(P_ff) in steady state, a message every beacon period
 
 
 def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
@@ -65,14 +65,18 @@ def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
     sp, sv = max(nz.position, d.min_position_std), max(nz.speed, d.min_speed_std)
     R = np.array([sp * sp, sp * sp, sv * sv, sv * sv])
     P0 = np.diag(np.concatenate([R, [d.initial_fault_std ** 2]]))
-    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0, _steady_fault_std(Phi_a, Q_a, R, P0))
+    period = max(1, round(cfg.channel.beacon_period / cfg.dt))
+    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0, _steady_fault_std(Phi_a, Q_a, R, P0, period))
 
 
-def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.ndarray) -> float:
-    """sqrt(P_ff) the Riccati recursion settles at with a measurement every step."""
+def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.ndarray, period: int) -> float:
+    """sqrt(P_ff) the Riccati recursion settles at (just after an update) with a message every
+    ``period`` steps and none lost."""
     P = P0.copy()
     for _ in range(100_000):
-        M = Phi_a @ P @ Phi_a.T + Q_a
+        M = P
+        for _ in range(period):
+            M = Phi_a @ M @ Phi_a.T + Q_a
         K = M[:, :4] @ np.linalg.inv(M[:4, :4] + np.diag(R))
         P_new = M - K @ M[:4, :]
         if np.allclose(P_new, P, rtol=1e-10, atol=1e-16):
@@ -81,7 +85,7 @@ def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.
     return float(np.sqrt(P_new[4, 4]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
     """Prediction of the module docstring, in place; ``u_in`` = u^c + a^d [m/s^2]; ``tmp`` is
     (6, 5) scratch space."""
@@ -108,10 +112,7 @@ def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
             P[c, m] = acc
 
 
-KALMAN_WORK_ROWS = 24  # rows (of 5) of scratch space kalman_update needs
-
-
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def kalman_update(z, P, y, R, work):
     """Measurement update of the module docstring (Joseph form), in place; ``work`` is
     (KALMAN_WORK_ROWS, 5) scratch space.  S = H P H^T + R (4 x 4, symmetric positive

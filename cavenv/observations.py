@@ -65,6 +65,16 @@ def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.
     return lo, hi
 
 
+@njit(cache=True, inline="always")
+def _plane_state(x, y, h, v_p, v_q, out, row):
+    """Plane position and velocity of route speeds (v_p, v_q) at heading h, into out[row, :4]
+    (indexed, not through a view: this runs for every pair of vehicles)."""
+    c, s = np.cos(h), np.sin(h)
+    out[row, 0], out[row, 1] = x, y
+    out[row, 2] = v_p * c - v_q * s
+    out[row, 3] = v_p * s + v_q * c
+
+
 @njit(cache=True)
 def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
                        v2v_range, rx_s, rx_y, max_age, out, pose):
@@ -80,13 +90,15 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
     out[:] = 0.0
     pose[:] = 0.0
     on_road = np.zeros(N, dtype=np.bool_)
+    own = np.zeros((N, 5))  # x, y, vx, vy, age 0 of each vehicle as it measures itself
     for i in range(N):
         if status[i] != 0:  # entered: pose of a finished vehicle is where it left the road
             on_road[i] = status[i] == _DRIVING or status[i] == _CRASHED
             x, y, h = route_pose(table, route[i], Y[i, 0], Y[i, 1])
             pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
+            _plane_state(x, y, h, Y[i, 2], Y[i, 3], own, i)
     dist = np.empty(N)
-    nb = np.zeros((N, 5))  # x, y, vx, vy, age of each neighbour as received by i
+    nb = own.copy() if ideal else np.zeros((N, 5))  # the neighbours as received (ideal: measured)
     for i in range(N):
         if status[i] == 0:
             continue
@@ -107,30 +119,21 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             dist[j] = np.inf
             if j == i:
                 continue
-            if ideal:
-                if not on_road[j]:
+            if not on_road[j]:  # (with the channel: a vehicle that has left says so, and is forgotten)
+                continue
+            if not ideal:
+                if rx_s[i, j] < 0 or (k - rx_s[i, j]) * dt > max_age + 1e-9:
                     continue
-                xs = Y[j]
-                age = 0.0
-            else:  # a vehicle that has left the road says so and is forgotten at once
-                if not on_road[j] or rx_s[i, j] < 0 or (k - rx_s[i, j]) * dt > max_age + 1e-9:
-                    continue
-                xs = rx_y[i, j]
-                age = (k - rx_s[i, j]) * dt
-            x, y, h = route_pose(table, route[j], xs[0], xs[1])
-            dx, dy = x - pose[i, 0], y - pose[i, 1]
+                x, y, h = route_pose(table, route[j], rx_y[i, j, 0], rx_y[i, j, 1])
+                _plane_state(x, y, h, rx_y[i, j, 2], rx_y[i, j, 3], nb, j)
+                nb[j, 4] = (k - rx_s[i, j]) * dt
+            dx, dy = nb[j, 0] - pose[i, 0], nb[j, 1] - pose[i, 1]
             d = np.sqrt(dx * dx + dy * dy)
             if d <= v2v_range:
                 dist[j] = d
-                c, s = np.cos(h), np.sin(h)
-                nb[j, 0], nb[j, 1], nb[j, 4] = x, y, age
-                nb[j, 2] = xs[2] * c - xs[3] * s
-                nb[j, 3] = xs[2] * s + xs[3] * c
         order = np.argsort(dist)
         c, s = np.cos(pose[i, 2]), np.sin(pose[i, 2])
-        hi = pose[i, 2]
-        vxi = Y[i, 2] * np.cos(hi) - Y[i, 3] * np.sin(hi)
-        vyi = Y[i, 2] * np.sin(hi) + Y[i, 3] * np.cos(hi)
+        vxi, vyi = own[i, 2], own[i, 3]
         for k2 in range(n_neighbors):
             j = order[k2] if k2 < N else -1
             if j < 0 or not np.isfinite(dist[j]):

@@ -48,7 +48,6 @@ the vehicle, so results do not depend on the batch size or on how an episode is 
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from dataclasses import dataclass
 
@@ -58,7 +57,26 @@ from numba import njit, prange
 from .adaptive_observer import ObserverGains, design_observer
 from .config import CAVConfig
 from .counter_rng import S_PROCESS_0, S_SENSOR_0, normal_pair
-from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, U_C, U_DRAG, U_RP, U_RQ, diagnose, diagnosis_workspace
+from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, diagnose, diagnosis_matrices, diagnosis_workspace
+from .estimator_layout import (
+    D_GR,
+    D_GU,
+    D_NOISE,
+    D_PHI,
+    E_ALARM,
+    E_DETECTED,
+    E_FHAT,
+    E_SLAST,
+    E_XHAT,
+    E_YLAST,
+    N_EST,
+    U_C,
+    U_DRAG,
+    U_RP,
+    U_RQ,
+    W_U,
+    W_Y,
+)
 from .faults import fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_elevation, route_pose
 from .group_model import DiscreteVehicle
@@ -67,9 +85,10 @@ from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
 from .schedule import Scenario, setpoint_p
 from .v2v_channel import (
+    C_HISTORY,
     C_LITERAL,
+    C_MAX_AGE,
     M_KIND,
-    M_STEP,
     M_U,
     M_XY,
     M_Y,
@@ -108,6 +127,7 @@ class SimParams:
     observer: ObserverGains
     kalman: KalmanGains
     noise_L: np.ndarray   # (4, 4) factor of the process-noise covariance Q_d (Van Loan)
+    matrices: np.ndarray  # (N_SLABS, 5, 5) the plant's and the estimators' (cavenv.estimator_layout)
     scalars: np.ndarray
     channel: np.ndarray   # channel parameter vector (cavenv.v2v_channel)
 
@@ -135,7 +155,7 @@ class SimParams:
                             float(nz.process_accel > 0.0), nz.position, nz.speed, cfg.intersection.grade,
                             e.mass * e.gravity])
         return cls(cfg, Intersection(cfg.intersection), model, observer, kalman, noise_L,
-                   scalars, channel_parameters(cfg))
+                   diagnosis_matrices(model, observer, kalman, noise_L), scalars, channel_parameters(cfg))
 
 
 @dataclass(frozen=True)
@@ -152,8 +172,9 @@ class BatchScenario:
 
     @classmethod
     def stack(cls, scenarios: list[Scenario]) -> BatchScenario:
-        return cls(*(np.ascontiguousarray(np.stack([getattr(s, name) for s in scenarios]))
-                     for name in ("present", "route", "phases", "start_step", "pred", "fault", "key")))
+        arrays = [np.ascontiguousarray(np.stack([getattr(s, name) for s in scenarios]))
+                  for name in ("present", "route", "phases", "start_step", "pred", "fault")]
+        return cls(*arrays, np.array([s.key for s in scenarios], dtype=np.uint64))
 
 
 @dataclass(frozen=True)
@@ -162,27 +183,24 @@ class SimState:
 
     ``X`` (B, N, 4) true states; ``Y`` (B, N, 4) the states as measured and broadcast (sensor
     noise and a ``sensor_bias`` fault); ``status`` (B, N).  The diagnosis of each vehicle from
-    its messages (:mod:`cavenv.diagnosis`): ``X_hat`` (B, N, 4) and ``f_hat`` (B, N) [m/s^2],
-    ``P`` (B, N, 5, 5) the Kalman covariance, ``y_last`` / ``s_last`` the newest message
-    processed, ``alarm`` (B, N) [s] how long |f_hat| has exceeded the threshold,
-    ``detected_at`` (B, N) [s] when the fault was declared (inf: not declared).  The channel
-    (:mod:`cavenv.v2v_channel`; empty arrays for the ideal channel): ``ring`` (B, N, D, N_MSG)
-    the messages of the last D steps, ``arrivals`` (B, N + 1, N, D), and per receiver (rows
-    0..N-1 the vehicles, row N the coordinator) ``rx_s`` (send step of the newest message
-    received, -1: none), ``rx_y`` its state, ``rx_new``, and the links' Gilbert-Elliott ``ge``.
+    its messages (:mod:`cavenv.diagnosis`), packed in ``est`` (B, N, N_EST) and read through the
+    properties ``X_hat`` (B, N, 4) and ``f_hat`` (B, N) [m/s^2], ``y_last`` / ``s_last`` the
+    newest message processed, ``alarm`` (B, N) [s] how long |f_hat| has exceeded the threshold
+    (-1: it does not), ``detected_at`` (B, N) [s] when the fault was declared (inf: not
+    declared); ``P`` (B, N, 5, 5) the Kalman covariance.  The
+    channel (:mod:`cavenv.v2v_channel`; empty arrays, and a ring of one unused slot, for the
+    ideal channel): ``ring`` (B, N, D, N_MSG) the messages of the last D steps, ``arrivals``
+    (B, N + 1, N, D), and per receiver (rows 0..N-1 the vehicles, row N the coordinator)
+    ``rx_s`` (send step of the newest message received, -1: none), ``rx_y`` its state,
+    ``rx_new``, and the links' Gilbert-Elliott ``ge``.
     """
 
     k: int
     X: np.ndarray
     status: np.ndarray
     Y: np.ndarray
-    X_hat: np.ndarray
-    f_hat: np.ndarray
+    est: np.ndarray
     P: np.ndarray
-    y_last: np.ndarray
-    s_last: np.ndarray
-    alarm: np.ndarray
-    detected_at: np.ndarray
     ring: np.ndarray
     arrivals: np.ndarray
     rx_s: np.ndarray
@@ -198,44 +216,82 @@ class SimState:
             D, R, L = 1, 0, 0
         else:
             D, R, L = ring_length(params.cfg), N + 1, N
-        st = cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8), np.zeros((B, N, 4)),
-                 np.zeros((B, N, 4)), np.zeros((B, N)), np.zeros((B, N, 5, 5)), np.zeros((B, N, 4)),
-                 np.full((B, N), -1, dtype=np.int64), np.zeros((B, N)), np.full((B, N), np.inf),
-                 np.zeros((B, L, D, N_MSG)), np.full((B, R, L, D), -1, dtype=np.int64),
+        est = np.zeros((B, N, N_EST))
+        est[..., E_SLAST] = est[..., E_ALARM] = -1.0
+        est[..., E_DETECTED] = np.inf
+        st = cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8), np.zeros((B, N, 4)), est,
+                 np.zeros((B, N, 5, 5)), np.zeros((B, N, D, N_MSG)), np.full((B, R, L, D), -1, dtype=np.int64),
                  np.full((B, R, L), -1, dtype=np.int64), np.zeros((B, R, L, 4)),
                  np.zeros((B, R, L), dtype=np.bool_), np.full((B, R, L), -1, dtype=np.int8))
-        _start_all(*_kernel_args(params, batch, st))
+        _advance_serial(0, True, np.zeros((B, N, 2)), np.zeros((B, N, N_ACC)), _EMPTY_RECORD,
+                        *_kernel_args(params, batch, st))
         return st
+
+    @property
+    def X_hat(self) -> np.ndarray:
+        return self.est[..., E_XHAT:E_XHAT + 4]
+
+    @property
+    def f_hat(self) -> np.ndarray:
+        return self.est[..., E_FHAT]
+
+    @property
+    def y_last(self) -> np.ndarray:
+        return self.est[..., E_YLAST:E_YLAST + 4]
+
+    @property
+    def s_last(self) -> np.ndarray:
+        return self.est[..., E_SLAST].astype(np.int64)
+
+    @property
+    def alarm(self) -> np.ndarray:
+        return self.est[..., E_ALARM]
+
+    @property
+    def detected_at(self) -> np.ndarray:
+        return self.est[..., E_DETECTED]
 
     @property
     def detected(self) -> np.ndarray:
         """(B, N) bool: the vehicle's fault has been declared."""
         return np.isfinite(self.detected_at)
 
+    def arrays(self) -> tuple:
+        """The state's arrays, in field order (everything but k)."""
+        return (self.X, self.status, self.Y, self.est, self.P, self.ring, self.arrivals, self.rx_s, self.rx_y,
+                self.rx_new, self.ge)
+
     def copy(self) -> SimState:
-        return SimState(self.k, *(getattr(self, f.name).copy() for f in dataclasses.fields(self)[1:]))
+        return SimState(self.k, *(a.copy() for a in self.arrays()))
+
+
+# columns of a recording: X (4), the fault f, r*_p, the plane pose (3), status, the nearest
+# distance, f_hat and the battery power
+R_X, R_F, R_RNOM, R_POSE, R_STATUS, R_NEAR, R_FHAT, R_POWER = 0, 4, 5, 6, 9, 10, 11, 12
+N_REC = 13
 
 
 @dataclass(frozen=True)
 class Recording:
-    """Per-physics-step records of one :func:`advance` call, shapes (n_sub, B, N, ...)."""
+    """Per-physics-step records of one :func:`advance` call, ``data`` (n_sub, B, N, N_REC);
+    the properties give X (4), f, r_nominal_p, pose (3), status, nearest, f_hat and power."""
 
-    X: np.ndarray
-    f: np.ndarray
-    r_nominal_p: np.ndarray
-    pose: np.ndarray
-    status: np.ndarray
-    nearest: np.ndarray
-    f_hat: np.ndarray
-    power: np.ndarray
+    data: np.ndarray
+
+    X = property(lambda self: self.data[..., R_X:R_X + 4])
+    f = property(lambda self: self.data[..., R_F])
+    r_nominal_p = property(lambda self: self.data[..., R_RNOM])
+    pose = property(lambda self: self.data[..., R_POSE:R_POSE + 3])
+    status = property(lambda self: self.data[..., R_STATUS].astype(np.int8))
+    nearest = property(lambda self: self.data[..., R_NEAR])
+    f_hat = property(lambda self: self.data[..., R_FHAT])
+    power = property(lambda self: self.data[..., R_POWER])
 
 
 def _kernel_args(params: SimParams, batch: BatchScenario, st: SimState) -> tuple:
-    m, ob, kf = params.model, params.observer, params.kalman
-    return (st.k, params.scalars, params.channel, m.Phi, m.Gamma_r, m.Gamma_u, ob.L, ob.F, kf.Phi_a, kf.Q_a, kf.R,
-            kf.P0, params.noise_L, params.inter.table, batch.route, batch.phases, batch.start_step, batch.pred,
-            batch.fault, batch.present, batch.key, st.X, st.status, st.Y, st.X_hat, st.f_hat, st.P, st.y_last,
-            st.s_last, st.alarm, st.detected_at, st.ring, st.arrivals, st.rx_s, st.rx_y, st.rx_new, st.ge)
+    return (st.k, params.scalars, params.channel, params.matrices, params.inter.table, batch.route, batch.phases,
+            batch.start_step, batch.pred, batch.fault, batch.present, batch.key, st.X, st.status, st.Y, st.est, st.P,
+            st.ring, st.arrivals, st.rx_s, st.rx_y, st.rx_new, st.ge)
 
 
 def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray,
@@ -251,38 +307,30 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
     B, N = batch.present.shape
     st = state if inplace else state.copy()
     acc = np.zeros((B, N, N_ACC))
-    if record:
-        rec = Recording(np.zeros((n_sub, B, N, 4)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)),
-                        np.zeros((n_sub, B, N, 3)), np.zeros((n_sub, B, N), dtype=np.int8),
-                        np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)), np.zeros((n_sub, B, N)))
-        buffers = (rec.X, rec.f, rec.r_nominal_p, rec.pose, rec.status, rec.nearest, rec.f_hat, rec.power)
-    else:
-        rec = None
-        buffers = _EMPTY_RECORD
+    rec = Recording(np.zeros((n_sub, B, N, N_REC))) if record else None
     kernel = _advance_parallel if B >= 32 else _advance_serial
-    kernel(n_sub, np.ascontiguousarray(delta_r, dtype=np.float64), acc, record, *buffers,
-           *_kernel_args(params, batch, st))
-    return dataclasses.replace(st, k=st.k + n_sub), acc, rec
+    kernel(n_sub, False, np.ascontiguousarray(delta_r, dtype=np.float64), acc,
+           rec.data if record else _EMPTY_RECORD, *_kernel_args(params, batch, st))
+    return SimState(st.k + n_sub, *st.arrays()), acc, rec
 
 
-_EMPTY_RECORD = (np.zeros((0, 0, 0, 4)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
-                 np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=np.int8), np.zeros((0, 0, 0)),
-                 np.zeros((0, 0, 0)), np.zeros((0, 0, 0)))
+_EMPTY_RECORD = np.zeros((0, 0, 0, N_REC))
 
 
 @njit(cache=True)
-def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower,
-                      k0, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-                      start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-                      alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
-    """Advance scenario b of the batch by n_sub physics steps (the module docstring), in place."""
+def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
+                      present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
+    """Advance scenario b of the batch by n_sub physics steps (the module docstring), in place;
+    ``rec`` (n_sub, B, N, N_REC) records every step unless it is empty."""
     N = X.shape[1]
+    record = rec.shape[0] > 0
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
     grade, weight = par[P_GRADE], par[P_WEIGHT]
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
+    max_age = cpar[C_MAX_AGE] + 1e-9
     acc[b, :, A_MIN_DIST] = np.inf
     v_old = np.zeros(N)
     p_old = np.zeros(N)
@@ -293,248 +341,223 @@ def _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rne
     hold = np.zeros(N, dtype=np.bool_)
     moved = np.zeros(N, dtype=np.bool_)
     leaving = np.zeros(N, dtype=np.bool_)
+    fresh = np.zeros(N, dtype=np.bool_)
     scratch = diagnosis_workspace()
     pose = np.zeros((N, 3))
     base = np.zeros((N, 4))
     nearest = np.zeros(N)
-    for m in range(n_sub):
-        k = k0 + m
-        t = k * dt
-        # 1. inputs from what the vehicle measures and receives at t (sampled and held)
-        for i in range(N):
-            if status[b, i] != DRIVING:
-                continue
-            j = pred[b, i]
-            if j >= 0 and status[b, j] != DRIVING:
-                j = -1
-            rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
-            r_p[i] = rn + dr[b, i, 0]
-            uc = 0.0
-            if j >= 0:
-                if not channel_on:
-                    uc = kc * (Y[b, j, 2] - Y[b, i, 2])
-                elif literal:  # (20): rho_ij C_ij X_j(t - tau_ij), and the diagonal term always
-                    uc = kc * ((rx_y[b, i, j, 2] if rx_new[b, i, j] else 0.0) - Y[b, i, 2])
-                elif rx_s[b, i, j] >= 0:  # hold the newest received state
-                    uc = kc * (rx_y[b, i, j, 2] - Y[b, i, 2])
-            a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
-            f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
-                                     fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
-            acc[b, i, A_FAULT] = f
-            acc[b, i, A_RNOM] = rn
-            rq = dr[b, i, 1]
-            for c in range(4):  # the fault-free exact-ZOH step
-                base[i, c] = (Phi[c, 0] * X[b, i, 0] + Phi[c, 1] * X[b, i, 1] + Phi[c, 2] * X[b, i, 2]
-                              + Phi[c, 3] * X[b, i, 3] + Gr[c, 0] * r_p[i] + Gr[c, 1] * rq + Gu[c] * uc)
-            u[i] = f
-            if c_drag > 0.0:  # (21): drag at the mid-step speed of the drag-free step
-                vm = 0.5 * (X[b, i, 2] + base[i, 2] + Gu[2] * f)
-                u[i] -= c_drag * vm * abs(vm)
-            u_msg[i, U_RP], u_msg[i, U_RQ], u_msg[i, U_C] = r_p[i], rq, uc
-            u_msg[i, U_DRAG] = -c_drag * Y[b, i, 2] * abs(Y[b, i, 2])  # the drag the vehicle knows of
-        # 2. exact ZOH update (with the process noise w_k = L z_k of (20))
-        for i in range(N):
-            moved[i] = status[b, i] == DRIVING
-            if not moved[i]:
-                continue
-            x0 = X[b, i, 0]
-            p_old[i] = x0
-            v_old[i] = X[b, i, 2]
-            if hold[i]:  # a stopped car ("stop" fault) stays where it is
-                X[b, i, 2] = 0.0
-                X[b, i, 3] = 0.0
-            else:
-                for c in range(4):
-                    X[b, i, c] = base[i, c] + Gu[c] * u[i]
-                if noise_on:
-                    z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
-                    z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
-                    for c in range(4):
-                        X[b, i, c] += Lnoise[c, 0] * z0 + Lnoise[c, 1] * z1 + Lnoise[c, 2] * z2 + Lnoise[c, 3] * z3
-                if X[b, i, 2] < 0.0:
-                    X[b, i, 2] = 0.0
-                    if X[b, i, 0] < x0:
-                        X[b, i, 0] = x0
-            if X[b, i, 0] >= table[route[b, i], C_LTOT]:
-                status[b, i] = EXITED
-                acc[b, i, A_EXITED_NOW] = 1.0
-        # 3. pairwise safety among vehicles on the road
-        for i in range(N):
-            if status[b, i] == DRIVING or status[b, i] == CRASHED:
-                x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
-        nearest[:] = np.inf
-        for i in range(N):
-            si = status[b, i]
-            if si != DRIVING and si != CRASHED:
-                continue
-            for j in range(i + 1, N):
-                sj = status[b, j]
-                if sj != DRIVING and sj != CRASHED:
-                    continue
-                dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
-                d = np.sqrt(dx * dx + dy * dy)
-                if d < nearest[i]:
-                    nearest[i] = d
-                if d < nearest[j]:
-                    nearest[j] = d
-                if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
-                                      pose[j, 2], hl, hw):
-                    for v in (i, j):
-                        if status[b, v] == DRIVING:
-                            status[b, v] = CRASHED
-                            acc[b, v, A_CRASHED_NOW] = 1.0
-                        X[b, v, 2] = 0.0
-                        X[b, v, 3] = 0.0
-        # 4. integrals for the reward, (12)
-        for i in range(N):
-            if moved[i]:
-                e = (M - X[b, i, 2]) / M
-                acc[b, i, A_SPEED_ERR] += e * e * dt
-                acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
-                if nearest[i] < delta:
-                    acc[b, i, A_DELTA_TIME] += dt
-                if X[b, i, 2] > M + tol:
-                    acc[b, i, A_SPEEDING_TIME] += dt
-                if nearest[i] < acc[b, i, A_MIN_DIST]:
-                    acc[b, i, A_MIN_DIST] = nearest[i]
-                acc[b, i, A_NEAREST] = nearest[i]
-                # (23)-(24): M v a dt over the step is the change of kinetic energy exactly, M g dh
-                # (a car stopped by a collision this step spends and recovers nothing)
-                v_new = X[b, i, 2] if acc[b, i, A_CRASHED_NOW] == 0.0 else v_old[i]
-                vm = 0.5 * (v_new + v_old[i])
-                work = 0.5 * mass * (v_new * v_new - v_old[i] * v_old[i]) + (aero * vm * vm + roll) * vm * dt
-                if grade != 0.0:  # M g dh/dt dt: the change of potential energy over the step
-                    work += weight * (route_elevation(table, route[b, i], X[b, i, 0], grade)
-                                      - route_elevation(table, route[b, i], p_old[i], grade))
-                power[i] = (work / eta if work > 0.0 else work * regen) / dt
-                acc[b, i, A_ENERGY] += power[i] * dt
-        # 5. vehicles whose time has come enter; everyone measures, broadcasts and is diagnosed
-        for i in range(N):
-            leaving[i] = acc[b, i, A_EXITED_NOW] > 0.0
-        _start_step(b, k + 1, moved, leaving, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table,
-                    route, phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last,
-                    s_last, alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
-        if record:
-            for i in range(N):
-                for c in range(4):
-                    rX[m, b, i, c] = X[b, i, c]
-                rf[m, b, i] = acc[b, i, A_FAULT] if moved[i] else 0.0
-                rr[m, b, i] = acc[b, i, A_RNOM] if moved[i] else 0.0
-                rstatus[m, b, i] = status[b, i]
-                rnear[m, b, i] = nearest[i]
-                rfhat[m, b, i] = f_hat[b, i]
-                rpower[m, b, i] = power[i] if moved[i] else 0.0
-                if status[b, i] != WAITING:  # where it is, or where it left the road
-                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                    rpose[m, b, i, 0], rpose[m, b, i, 1], rpose[m, b, i, 2] = x, y, h
-
-
-@njit(cache=True)
-def _start_step(b, k, moved, leaving, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
-                phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last, alarm,
-                detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
-    """At step k: entries, measurements y_k, the messages of step k and the diagnosis of them.
-
-    A message is diagnosed when its sender moved over the last step (or has just entered);
-    a crashed car keeps broadcasting its (standing) state but is not diagnosed.  ``leaving``
-    marks the vehicles that left the road during the current env step.
-    """
-    N = X.shape[1]
-    dt = par[P_DT]
     kind, gamma, thresh, hold_time, f_max = int(par[P_ESTIMATOR]), par[P_GAMMA], par[P_THRESH], par[P_HOLD], \
         par[P_FMAX]
     sig_p, sig_v = par[P_SIG_P], par[P_SIG_V]
-    channel_on = par[P_CHANNEL] > 0.0
-    t = k * dt
-    for i in range(N):
-        fresh = moved[i]
-        if status[b, i] == WAITING and present[b, i] and k >= start_step[b, i]:
-            status[b, i] = DRIVING  # enter at (s_0, 0, v_0, 0)
-            X[b, i, 0] = phases[b, i, 0, 1]
-            X[b, i, 1] = 0.0
-            X[b, i, 2] = phases[b, i, 0, 2]
-            X[b, i, 3] = 0.0
-            fresh = True
-        on_road = status[b, i] == DRIVING or status[b, i] == CRASHED
-        if not (on_road or fresh):
-            if channel_on:  # a vehicle that left during this env step still listens
-                ring[b, i, k % ring.shape[2], M_KIND] = MSG_LISTENING if leaving[i] else MSG_NONE
-            continue
-        for c in range(4):
-            Y[b, i, c] = X[b, i, c]
-        Y[b, i, 0] += sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], t)
-        if sig_p > 0.0 or sig_v > 0.0:
-            z0, z1 = normal_pair(key[b], k, i, 0, S_SENSOR_0)
-            z2, z3 = normal_pair(key[b], k, i, 1, S_SENSOR_0)
-            Y[b, i, 0] += sig_p * z0
-            Y[b, i, 1] += sig_p * z1
-            Y[b, i, 2] += sig_v * z2
-            Y[b, i, 3] += sig_v * z3
-        if not channel_on:
-            if fresh:
-                diagnose(kind, b, i, k, t, Y[b, i], u_msg[i], ring[b, :0, 0], Phi, Gr, Gu, Lobs, Fobs, gamma,
-                         Phi_a, Q_a, Rkf, P0, dt, thresh, hold_time, f_max,
-                         X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, scratch)
-            continue
-        slot = k % ring.shape[2]
-        ring[b, i, slot, M_KIND] = MSG_DRIVING if fresh else MSG_STANDING
-        for c in range(4):
-            ring[b, i, slot, M_Y + c] = Y[b, i, c]
-            ring[b, i, slot, M_U + c] = u_msg[i, c]
-        x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
-        ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
-        ring[b, i, slot, M_STEP] = k
-    if not channel_on:
-        return
-    channel_step(b, k, cpar, key[b], ring, arrivals, rx_s, rx_y, rx_new, ge)
+    history = int(cpar[C_HISTORY]) if channel_on else 0
     D = ring.shape[2]
-    for j in range(N):  # the coordinator (receiver row N) diagnoses what reached it
-        if rx_new[b, N, j] and ring[b, j, rx_s[b, N, j] % D, M_KIND] == MSG_DRIVING:
-            slot = rx_s[b, N, j] % D
-            diagnose(kind, b, j, rx_s[b, N, j], t, ring[b, j, slot, M_Y:M_Y + 4], ring[b, j, slot, M_U:M_U + 4],
-                     ring[b, j], Phi, Gr, Gu, Lobs, Fobs, gamma, Phi_a, Q_a, Rkf, P0, dt, thresh, hold_time, f_max,
-                     X_hat, f_hat, Pcov, y_last, s_last, alarm, detected_at, scratch)
+    y_msg, u_in_msg = scratch[W_Y, :4], scratch[W_U, :4]  # the message diagnose reads
+    # with start, first the end of a step for step k0 alone (the initial state: SimState.initial)
+    for m in range(-1 if start else 0, n_sub):
+        k = k0 + m
+        t = k * dt
+        if m >= 0:
+            # 1. inputs from what the vehicle measures and receives at t (sampled and held)
+            for i in range(N):
+                if status[b, i] != DRIVING:
+                    continue
+                j = pred[b, i]
+                if j >= 0 and status[b, j] != DRIVING:
+                    j = -1
+                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
+                r_p[i] = rn + dr[b, i, 0]
+                uc = 0.0
+                if j >= 0:
+                    if not channel_on:
+                        uc = kc * (Y[b, j, 2] - Y[b, i, 2])
+                    elif literal:  # (20): rho_ij C_ij X_j(t - tau_ij), and the diagonal term always
+                        uc = kc * ((rx_y[b, i, j, 2] if rx_new[b, i, j] else 0.0) - Y[b, i, 2])
+                    elif rx_s[b, i, j] >= 0 and (k - rx_s[b, i, j]) * dt <= max_age:  # hold the newest
+                        uc = kc * (rx_y[b, i, j, 2] - Y[b, i, 2])
+                a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
+                f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
+                                         fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
+                acc[b, i, A_FAULT] = f
+                acc[b, i, A_RNOM] = rn
+                rq = dr[b, i, 1]
+                for c in range(4):  # the fault-free exact-ZOH step
+                    acc_c = dm[D_GR, c, 0] * r_p[i] + dm[D_GR, c, 1] * rq + dm[D_GU, 0, c] * uc
+                    for n in range(4):
+                        acc_c += dm[D_PHI, c, n] * X[b, i, n]
+                    base[i, c] = acc_c
+                u[i] = f
+                if c_drag > 0.0:  # (21): drag at the mid-step speed of the drag-free step
+                    vm = 0.5 * (X[b, i, 2] + base[i, 2] + dm[D_GU, 0, 2] * f)
+                    u[i] -= c_drag * vm * abs(vm)
+                u_msg[i, U_RP], u_msg[i, U_RQ], u_msg[i, U_C] = r_p[i], rq, uc
+                u_msg[i, U_DRAG] = -c_drag * Y[b, i, 2] * abs(Y[b, i, 2])  # the drag the vehicle knows of
+            # 2. exact ZOH update (with the process noise w_k = L z_k of (20))
+            for i in range(N):
+                moved[i] = status[b, i] == DRIVING
+                if not moved[i]:
+                    continue
+                x0 = X[b, i, 0]
+                p_old[i] = x0
+                v_old[i] = X[b, i, 2]
+                if hold[i]:  # a stopped car ("stop" fault) stays where it is
+                    X[b, i, 2] = 0.0
+                    X[b, i, 3] = 0.0
+                else:
+                    for c in range(4):
+                        X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
+                    if noise_on:
+                        z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
+                        z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
+                        for c in range(4):
+                            X[b, i, c] += (dm[D_NOISE, c, 0] * z0 + dm[D_NOISE, c, 1] * z1 + dm[D_NOISE, c, 2] * z2
+                                           + dm[D_NOISE, c, 3] * z3)
+                    if X[b, i, 2] < 0.0:
+                        X[b, i, 2] = 0.0
+                        if X[b, i, 0] < x0:
+                            X[b, i, 0] = x0
+                if X[b, i, 0] >= table[route[b, i], C_LTOT]:
+                    status[b, i] = EXITED
+                    acc[b, i, A_EXITED_NOW] = 1.0
+            # 3. pairwise safety among vehicles on the road
+            for i in range(N):
+                if status[b, i] == DRIVING or status[b, i] == CRASHED:
+                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                    pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
+            nearest[:] = np.inf
+            for i in range(N):
+                si = status[b, i]
+                if si != DRIVING and si != CRASHED:
+                    continue
+                for j in range(i + 1, N):
+                    sj = status[b, j]
+                    if sj != DRIVING and sj != CRASHED:
+                        continue
+                    dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
+                    d = np.sqrt(dx * dx + dy * dy)
+                    if d < nearest[i]:
+                        nearest[i] = d
+                    if d < nearest[j]:
+                        nearest[j] = d
+                    if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
+                                          pose[j, 2], hl, hw):
+                        for v in (i, j):
+                            if status[b, v] == DRIVING:
+                                status[b, v] = CRASHED
+                                acc[b, v, A_CRASHED_NOW] = 1.0
+                            X[b, v, 2] = 0.0
+                            X[b, v, 3] = 0.0
+            # 4. integrals for the reward, (12)
+            for i in range(N):
+                if moved[i]:
+                    e = (M - X[b, i, 2]) / M
+                    acc[b, i, A_SPEED_ERR] += e * e * dt
+                    acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
+                    if nearest[i] < delta:
+                        acc[b, i, A_DELTA_TIME] += dt
+                    if X[b, i, 2] > M + tol:
+                        acc[b, i, A_SPEEDING_TIME] += dt
+                    if nearest[i] < acc[b, i, A_MIN_DIST]:
+                        acc[b, i, A_MIN_DIST] = nearest[i]
+                    acc[b, i, A_NEAREST] = nearest[i]
+                    # (23)-(24): M v a dt over the step is the change of kinetic energy exactly, M g dh
+                    # (a car stopped by a collision this step spends and recovers nothing)
+                    v_new = X[b, i, 2] if acc[b, i, A_CRASHED_NOW] == 0.0 else v_old[i]
+                    vm = 0.5 * (v_new + v_old[i])
+                    work = 0.5 * mass * (v_new * v_new - v_old[i] * v_old[i]) + (aero * vm * vm + roll) * vm * dt
+                    if grade != 0.0:  # M g dh/dt dt: the change of potential energy over the step
+                        work += weight * (route_elevation(table, route[b, i], X[b, i, 0], grade)
+                                          - route_elevation(table, route[b, i], p_old[i], grade))
+                    power[i] = (work / eta if work > 0.0 else work * regen) / dt
+                    acc[b, i, A_ENERGY] += power[i] * dt
+        # 5. vehicles whose time has come enter; everyone measures, broadcasts and is diagnosed
+        kn = k + 1
+        tn = kn * dt
+        for i in range(N):
+            leaving[i] = acc[b, i, A_EXITED_NOW] > 0.0
+            fresh[i] = moved[i] and status[b, i] != CRASHED  # a car stopped by a collision is no data
+            if status[b, i] == WAITING and present[b, i] and kn >= start_step[b, i]:
+                status[b, i] = DRIVING  # enter at (s_0, 0, v_0, 0)
+                X[b, i, 0] = phases[b, i, 0, 1]
+                X[b, i, 1] = 0.0
+                X[b, i, 2] = phases[b, i, 0, 2]
+                X[b, i, 3] = 0.0
+                fresh[i] = True
+            on_road = status[b, i] == DRIVING or status[b, i] == CRASHED
+            if not (on_road or fresh[i]):
+                if channel_on:  # a vehicle that left during this env step still listens, where it left
+                    slot = kn % D
+                    ring[b, i, slot, M_KIND] = MSG_LISTENING if leaving[i] else MSG_NONE
+                    x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
+                    ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
+                continue
+            for c in range(4):
+                Y[b, i, c] = X[b, i, c]
+            Y[b, i, 0] += sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], tn)
+            if sig_p > 0.0 or sig_v > 0.0:
+                z0, z1 = normal_pair(key[b], kn, i, 0, S_SENSOR_0)
+                z2, z3 = normal_pair(key[b], kn, i, 1, S_SENSOR_0)
+                Y[b, i, 0] += sig_p * z0
+                Y[b, i, 1] += sig_p * z1
+                Y[b, i, 2] += sig_v * z2
+                Y[b, i, 3] += sig_v * z3
+            if channel_on:
+                slot = kn % D
+                ring[b, i, slot, M_KIND] = MSG_DRIVING if fresh[i] else MSG_STANDING
+                for c in range(4):
+                    ring[b, i, slot, M_Y + c] = Y[b, i, c]
+                    ring[b, i, slot, M_U + c] = u_msg[i, c]
+                x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
+                ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
+        if channel_on:
+            channel_step(b, kn, cpar, key[b], ring, arrivals, rx_s, rx_y, rx_new, ge)
+        for j in range(N):  # diagnose the messages that reached the coordinator (all, when ideal)
+            if channel_on:
+                s_msg = rx_s[b, N, j]
+                if not (rx_new[b, N, j] and ring[b, j, s_msg % D, M_KIND] == MSG_DRIVING):
+                    continue
+                for c in range(4):
+                    y_msg[c] = ring[b, j, s_msg % D, M_Y + c]
+                    u_in_msg[c] = ring[b, j, s_msg % D, M_U + c]
+            else:
+                if not fresh[j]:
+                    continue
+                s_msg = kn
+                for c in range(4):
+                    y_msg[c] = Y[b, j, c]
+                    u_in_msg[c] = u_msg[j, c]
+            diagnose(kind, b, j, s_msg, tn, ring, history, dm, dt, gamma, thresh, hold_time, f_max, est, Pcov,
+                     scratch)
+        if record and m >= 0:
+            for i in range(N):
+                for c in range(4):
+                    rec[m, b, i, R_X + c] = X[b, i, c]
+                rec[m, b, i, R_F] = acc[b, i, A_FAULT] if moved[i] else 0.0
+                rec[m, b, i, R_RNOM] = acc[b, i, A_RNOM] if moved[i] else 0.0
+                rec[m, b, i, R_STATUS] = status[b, i]
+                rec[m, b, i, R_NEAR] = nearest[i]
+                rec[m, b, i, R_FHAT] = est[b, i, E_FHAT]
+                rec[m, b, i, R_POWER] = power[i] if moved[i] else 0.0
+                if status[b, i] != WAITING:  # where it is, or where it left the road
+                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                    rec[m, b, i, R_POSE], rec[m, b, i, R_POSE + 1], rec[m, b, i, R_POSE + 2] = x, y, h
 
 
 @njit(cache=True)
-def _advance_serial(n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower,
-                    k0, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-                    start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-                    alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
+def _advance_serial(n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
+                    present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
     for b in range(X.shape[0]):
-        _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower,
-                          k0, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-                          start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-                          alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
+        _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred,
+                          fault, present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge)
 
 
 # A separate function, not the same one compiled twice: numba's cache keys entries by function,
 # and two dispatchers of one function would load each other's (serial / parallel) machine code.
 @njit(cache=True, parallel=True)
-def _advance_parallel(n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower,
-                      k0, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-                      start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-                      alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
+def _advance_parallel(n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
+                      present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
     for b in prange(X.shape[0]):
-        _advance_scenario(b, n_sub, dr, acc, record, rX, rf, rr, rpose, rstatus, rnear, rfhat, rpower,
-                          k0, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-                          start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-                          alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
-
-
-@njit(cache=True)
-def _start_all(k, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, Lnoise, table, route, phases,
-               start_step, pred, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last, s_last,
-               alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge):
-    N = X.shape[1]
-    moved = np.zeros(N, dtype=np.bool_)
-    u_msg = np.zeros((N, 4))
-    scratch = diagnosis_workspace()
-    for b in range(X.shape[0]):
-        _start_step(b, k, moved, moved, u_msg, scratch, par, cpar, Phi, Gr, Gu, Lobs, Fobs, Phi_a, Q_a, Rkf, P0, table, route,
-                    phases, start_step, fault, present, key, X, status, Y, X_hat, f_hat, Pcov, y_last,
-                    s_last, alarm, detected_at, ring, arrivals, rx_s, rx_y, rx_new, ge)
+        _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred,
+                          fault, present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge)
 
 
 def received_states(state: SimState, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -34,12 +34,12 @@ from .counter_rng import S_DELAY, S_DROP, S_GE, uniform
 
 # channel parameter vector
 C_MODEL, C_RATE, C_G2B, C_B2G, C_LOSS_GOOD, C_LOSS_BAD, C_DMIN, C_DJIT, C_LITERAL, C_RANGE, C_MAX_AGE, \
-    C_PERIOD = range(12)
+    C_PERIOD, C_HISTORY = range(13)
 DROP_NONE, DROP_BERNOULLI, DROP_GE = 0, 1, 2
 
-# columns of a message in the send ring: kind, y (4), u (4), plane position (2), send step
-M_KIND, M_Y, M_U, M_XY, M_STEP = 0, 1, 5, 9, 11
-N_MSG = 12
+# columns of a message in the send ring: kind, y (4), u (4), plane position (2)
+M_KIND, M_Y, M_U, M_XY = 0, 1, 5, 9
+N_MSG = 11
 # a message also carries the inputs its sender applied over this many steps before it, so that
 # a diagnoser can predict over a gap of lost messages with the inputs really applied
 INPUT_HISTORY = 50
@@ -61,15 +61,19 @@ def channel_parameters(cfg: CAVConfig) -> np.ndarray:
     return np.array([model, ch.drop_rate, g2b, b2g, ch.loss_good, ch.loss_bad,
                      round(ch.delay / cfg.dt), round(ch.delay_jitter / cfg.dt),
                      float(ch.coupling == "literal"), cfg.v2v_range, ch.max_age,
-                     max(1, round(ch.beacon_period / cfg.dt))])
+                     max(1, round(ch.beacon_period / cfg.dt)), input_history(cfg)])
+
+
+def input_history(cfg: CAVConfig) -> int:
+    """Steps of inputs a message repeats: :data:`INPUT_HISTORY`, or one beacon period if longer."""
+    return max(INPUT_HISTORY, round(cfg.channel.beacon_period / cfg.dt))
 
 
 def ring_length(cfg: CAVConfig) -> int:
     """Slots of the send and arrival rings: the longest delay in steps, plus one, plus the
-    input history a message carries (at least one beacon period)."""
+    input history a message carries."""
     ch = cfg.channel
-    history = max(INPUT_HISTORY, round(ch.beacon_period / cfg.dt))
-    return int(round((ch.delay + ch.delay_jitter) / cfg.dt)) + 1 + history
+    return int(round((ch.delay + ch.delay_jitter) / cfg.dt)) + 1 + input_history(cfg)
 
 
 @njit(cache=True, inline="always")

@@ -7,11 +7,12 @@ delay, and fixed delays 0-300 ms without drops.  Each point is repeated over ``s
 of the noise and the channel (the traffic is the same scenario every time).  Measured per run:
 
 * ``diag_rmse`` [m/s^2]: RMS of f_hat - f of the faulty vehicle while it drives after the onset;
-* ``detection_delay_s`` [s] and ``false_alarms`` (healthy vehicles declared faulty);
+* ``detection_delay_s`` [s] (mean over the runs that declared the fault after its onset) and
+  ``false_alarms`` (healthy vehicles declared faulty, and the faulty one declared too early);
 * ``collisions``, ``min_distance_m``, ``delta_violation_s`` (:func:`cavenv.summarize`).
 
-Every run is cached as ``runs/<config hash>_<seed>.json`` (written atomically), so an
-interrupted sweep resumes where it stopped.  Writes ``uncertainty.png``, ``summary.csv`` and
+Every run is cached as ``runs/v<RESULTS_VERSION>_<config hash>_<seed>.json`` (written
+atomically), so an interrupted sweep resumes where it stopped.  Writes ``uncertainty.png``, ``summary.csv`` and
 ``summary.md`` (mean over seeds, and the worst case).
 """
 
@@ -42,6 +43,8 @@ UNCERTAINTY_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "uncer
 DROP_RATES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 DELAYS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # [s]
 ESTIMATORS = {"adaptive_observer": "adaptive observer", "kalman": "Kalman filter"}
+# part of every cache key: bump it when the simulator or the metrics change what a run gives
+RESULTS_VERSION = 2
 METRICS = ("diag_rmse", "detection_delay_s", "false_alarms", "collisions", "min_distance_m", "delta_violation_s")
 
 
@@ -66,9 +69,10 @@ def run_metrics(traj: Trajectory, cfg: CAVConfig) -> dict:
     s = summarize(traj)
     healthy = np.ones(len(traj.present), dtype=bool)
     healthy[i] = False
+    early = bool(traj.detected_at[i] < fc.onset)  # the faulty car declared before its fault: a false alarm
     return {"diag_rmse": float(np.sqrt(np.mean(err ** 2))) if len(err) else float("nan"),
-            "detection_delay_s": float(traj.detected_at[i] - fc.onset),
-            "false_alarms": int(np.sum(np.isfinite(traj.detected_at) & healthy & traj.present)),
+            "detection_delay_s": float("nan") if early else float(traj.detected_at[i] - fc.onset),
+            "false_alarms": int(np.sum(np.isfinite(traj.detected_at) & healthy & traj.present)) + int(early),
             "collisions": s["collisions"], "min_distance_m": s["min_distance_m"],
             "delta_violation_s": s["delta_violation_s"]}
 
@@ -76,7 +80,7 @@ def run_metrics(traj: Trajectory, cfg: CAVConfig) -> dict:
 def run_point(cfg: CAVConfig, seed: int, cache: Path) -> dict:
     """One run (or its cached result): the reproduction scenario with noise and channel draws
     from ``seed``."""
-    path = cache / f"{cfg.config_hash()}_{seed}.json"
+    path = cache / f"v{RESULTS_VERSION}_{cfg.config_hash()}_{seed}.json"
     if path.exists():
         return json.loads(path.read_text())
     params = SimParams.from_config(cfg)
@@ -107,7 +111,7 @@ def run_uncertainty(out_dir: Path = Path("out/uncertainty"), config: Path | None
         row = {"estimator": est, "drop_rate": p, "delay_s": tau, "runs": len(runs)}
         for m in METRICS:
             values = np.array([r[m] for r in runs], dtype=float)
-            row[m] = float(np.mean(values))
+            row[m] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
         row["worst_min_distance_m"] = float(min(r["min_distance_m"] for r in runs))
         row["runs_with_collision"] = int(sum(r["collisions"] > 0 for r in runs))
         rows.append(row)

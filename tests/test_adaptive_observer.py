@@ -9,8 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cavenv import rollout
-from cavenv.adaptive_observer import design_observer, run_observer, stable_rate_range
+from cavenv.adaptive_observer import design_observer, stable_rate_range
 from cavenv.config import CAVConfig, VehicleConfig
+from cavenv.diagnosis import run_observer
 from cavenv.group_model import DiscreteVehicle
 
 DT = 0.01

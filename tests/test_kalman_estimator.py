@@ -8,8 +8,9 @@ import pytest
 from conftest import single_vehicle
 
 from cavenv import CAVConfig, rollout
+from cavenv.estimator_layout import KALMAN_WORK_ROWS
 from cavenv.group_model import DiscreteVehicle
-from cavenv.kalman_estimator import KALMAN_WORK_ROWS, design_kalman, kalman_predict, kalman_update
+from cavenv.kalman_estimator import design_kalman, kalman_predict, kalman_update
 from cavenv.schedule import build_scenario
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
 

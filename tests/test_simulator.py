@@ -375,3 +375,16 @@ def test_fault_free_underdamped_gains_respect_the_speed_limit():
     tr = rollout(cfg, None, 0, scenario=sc)
     assert summarize(tr)["speeding_s"] == 0.0
     assert tr.X[tr.active][:, 2].max() <= cfg.speed_limit + cfg.speed_tolerance
+
+
+def test_state_arrays_are_every_field_in_order():
+    import dataclasses
+
+    cfg = CAVConfig.from_dict({"horizon": 1.0, "channel": {"delay": 0.02}})
+    params = SimParams.from_config(cfg)
+    batch = BatchScenario.stack([build_scenario(cfg, params.inter, np.random.default_rng(0))])
+    st = SimState.initial(params, batch)
+    names = [f.name for f in dataclasses.fields(SimState)][1:]
+    assert all(a is getattr(st, n) for a, n in zip(st.arrays(), names, strict=True))
+    copy = st.copy()
+    assert all(np.array_equal(a, b) and a is not b for a, b in zip(copy.arrays(), st.arrays(), strict=True))

@@ -26,7 +26,7 @@ def test_the_sweep_writes_its_figure_and_tables_and_resumes(tmp_path, small_grid
     by = {(r["estimator"], float(r["drop_rate"]), float(r["delay_s"])): r for r in rows}
     for est in ("adaptive_observer", "kalman"):
         ideal, late = by[(est, 0.0, 0.0)], by[(est, 0.0, 0.2)]
-        assert int(ideal["collisions"]) == 0  # the FTC keeps the reproduction safe
+        assert float(ideal["collisions"]) == 0.0  # the FTC keeps the reproduction safe
         # a 200 ms delay makes the fault known 200 ms later
         assert float(late["detection_delay_s"]) == pytest.approx(float(ideal["detection_delay_s"]) + 0.2, abs=0.011)
         assert float(late["diag_rmse"]) > float(ideal["diag_rmse"])

@@ -1,0 +1,30 @@
+"""How the fault estimators' data are packed for the kernel (:mod:`cavenv.diagnosis`).
+
+The estimator of every vehicle is one row of ``SimState.est`` (columns ``E_*``), the constant
+matrices of the plant and the estimators one (N_SLABS, 5, 5) array (slabs ``D_*``; vectors in
+row 0 of their slab), and
+their scratch space one array (rows ``W_*``).  Packing keeps the per-message call cheap: numba
+pays for every array argument and every view it creates.
+"""
+
+from __future__ import annotations
+
+# a vehicle's estimator: x_hat (4), f_hat, the newest measurement processed y_last (4) and
+# its send step s_last, alarm [s] (-1: below the threshold), detected_at [s] (inf: not yet)
+E_XHAT, E_FHAT, E_YLAST, E_SLAST, E_ALARM, E_DETECTED = 0, 4, 5, 9, 10, 11
+N_EST = 12
+
+# the matrices: Phi, Gamma_r, Gamma_u (the plant's exact step, shared with the estimators),
+# L_d, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman), and the process-noise factor L
+D_PHI, D_GR, D_GU, D_L, D_F, D_PHIA, D_QA, D_R, D_P0, D_NOISE = range(10)
+N_SLABS = 10
+
+# scratch rows (of 5): the prediction, the Kalman state and temporaries, the message's y and u
+KALMAN_WORK_ROWS = 24  # rows the Kalman update needs
+W_PRED, W_Z, W_TMP = 0, 1, 2  # W_TMP .. W_TMP + 5
+W_KALMAN = 8
+W_Y, W_U = W_KALMAN + KALMAN_WORK_ROWS, W_KALMAN + KALMAN_WORK_ROWS + 1
+N_WORK = W_U + 1
+
+# columns of an input record u
+U_RP, U_RQ, U_C, U_DRAG = range(4)
