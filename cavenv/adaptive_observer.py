@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .estimator_layout import D_F, D_GR, D_GU, D_L, D_PHI, E_FHAT, E_XHAT, E_YLAST, W_PRED, W_Y
+from .estimator_layout import D_F, D_GR, D_GU, D_PHI, E_FHAT, E_XHAT, E_YLAST, W_PRED, W_Y
 from .group_model import DiscreteVehicle
 
 
@@ -84,19 +84,20 @@ def design_observer(model: DiscreteVehicle, pole: float, rate: float, dt: float)
 
 
 @njit(cache=True, inline="always")
-def observer_predict(dm, est, b, j, correct, r_p, r_q, u_c, work):
+def observer_predict(dm, est, b, j, correct, lam, r_p, r_q, u_c, work):
     """The first line of the module docstring for vehicle j of scenario b, into
-    ``work[W_PRED, :4]``: x_hat and f_hat from ``est[b, j]``, y from its ``y_last`` (no
-    correction L_d (y - x_hat) when ``correct`` is false: predict only), the matrices from the
-    packed ``dm`` (:mod:`cavenv.estimator_layout`)."""
+    ``work[W_PRED, :4]``: x_hat and f_hat from ``est[b, j]``, y from its ``y_last``, the matrices
+    from the packed ``dm`` (:mod:`cavenv.estimator_layout`).  With L_d = Phi - lambda I the
+    correction is folded in: Phi x_hat + L_d (y - x_hat) = Phi y - lambda (y - x_hat).  Without
+    ``correct`` (a missing message) it predicts only: Phi x_hat."""
     fh = est[b, j, E_FHAT]
+    src = E_YLAST if correct else E_XHAT
     for c in range(4):
         acc = dm[D_GR, c, 0] * r_p + dm[D_GR, c, 1] * r_q + dm[D_GU, 0, c] * (fh + u_c)
         for m in range(4):
-            xm = est[b, j, E_XHAT + m]
-            acc += dm[D_PHI, c, m] * xm
-            if correct:
-                acc += dm[D_L, c, m] * (est[b, j, E_YLAST + m] - xm)
+            acc += dm[D_PHI, c, m] * est[b, j, src + m]
+        if correct:
+            acc -= lam * (est[b, j, E_YLAST + c] - est[b, j, E_XHAT + c])
         work[W_PRED, c] = acc
 
 

@@ -39,7 +39,6 @@ from .estimator_layout import (
     D_F,
     D_GR,
     D_GU,
-    D_L,
     D_NOISE,
     D_P0,
     D_PHI,
@@ -76,14 +75,13 @@ EST_NONE, EST_OBSERVER, EST_KALMAN = 0, 1, 2
 
 def diagnosis_matrices(model: DiscreteVehicle, observer: ObserverGains, kalman: KalmanGains,
                        noise_L: np.ndarray) -> np.ndarray:
-    """Phi, Gamma_r, Gamma_u, L_d, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter) and
+    """Phi, Gamma_r, Gamma_u, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter) and
     the process-noise factor in one array (:mod:`cavenv.estimator_layout`), so that the kernel
     and :func:`diagnose` take few arguments."""
     dm = np.zeros((N_SLABS, 5, 5))
     dm[D_PHI, :4, :4] = model.Phi
     dm[D_GR, :4, :2] = model.Gamma_r
     dm[D_GU, 0, :4] = model.Gamma_u
-    dm[D_L, :4, :4] = observer.L
     dm[D_F, 0, :4] = observer.F
     dm[D_PHIA] = kalman.Phi_a
     dm[D_QA] = kalman.Q_a
@@ -100,7 +98,8 @@ def diagnosis_workspace():
 
 
 @njit(cache=True, inline="always")
-def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, gamma, thresh, hold_time, f_max, est, Pcov, work):
+def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, lam, gamma, thresh, hold_time, f_max, est, Pcov,
+             work):
     """Process message s of vehicle j of scenario b: y = ``work[W_Y, :4]``, u (of step s - 1)
     = ``work[W_U, :4]``.
 
@@ -152,7 +151,7 @@ def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, gamma, thresh, hol
             rp, rq = ring[b, j, slot, M_U + U_RP], ring[b, j, slot, M_U + U_RQ]
             u_in = ring[b, j, slot, M_U + U_C] + ring[b, j, slot, M_U + U_DRAG]
         if kind == EST_OBSERVER:
-            observer_predict(dm, est, b, j, m == s0, rp, rq, u_in, work)
+            observer_predict(dm, est, b, j, m == s0, lam, rp, rq, u_in, work)
             if m < s - 1:
                 for c in range(4):
                     est[b, j, E_XHAT + c] = work[W_PRED, c]
@@ -194,7 +193,7 @@ def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r:
     u_c = np.zeros(T) if u_c is None else u_c
     dm = np.zeros((N_SLABS, 5, 5))
     dm[D_PHI, :4, :4], dm[D_GR, :4, :2], dm[D_GU, 0, :4] = model.Phi, model.Gamma_r, model.Gamma_u
-    dm[D_L, :4, :4], dm[D_F, 0, :4] = gains.L, gains.F
+    dm[D_F, 0, :4] = gains.F
     est = np.zeros((1, 1, N_EST))
     est[..., E_SLAST] = est[..., E_ALARM] = -1.0
     est[..., E_DETECTED] = np.inf
@@ -204,6 +203,7 @@ def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r:
         work[W_Y, :4] = y[k]
         if k > 0:
             work[W_U, :4] = (r[k - 1, 0], r[k - 1, 1], u_c[k - 1], 0.0)
-        diagnose(EST_OBSERVER, 0, 0, k, k, ring, 0, dm, 1.0, gains.gamma, np.inf, 1.0, np.inf, est, Pcov, work)
+        diagnose(EST_OBSERVER, 0, 0, k, k, ring, 0, dm, 1.0, gains.lam, gains.gamma, np.inf, 1.0, np.inf, est, Pcov,
+                 work)
         xh[k], fh[k] = est[0, 0, E_XHAT:E_XHAT + 4], est[0, 0, E_FHAT]
     return xh, fh

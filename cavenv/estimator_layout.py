@@ -15,9 +15,10 @@ E_XHAT, E_FHAT, E_YLAST, E_SLAST, E_ALARM, E_DETECTED = 0, 4, 5, 9, 10, 11
 N_EST = 12
 
 # the matrices: Phi, Gamma_r, Gamma_u (the plant's exact step, shared with the estimators),
-# L_d, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman), and the process-noise factor L
-D_PHI, D_GR, D_GU, D_L, D_F, D_PHIA, D_QA, D_R, D_P0, D_NOISE = range(10)
-N_SLABS = 10
+# F (adaptive observer; its L_d = Phi - lambda I needs no slab), Phi_a, Q_a, R, P0 (Kalman),
+# and the process-noise factor L
+D_PHI, D_GR, D_GU, D_F, D_PHIA, D_QA, D_R, D_P0, D_NOISE = range(9)
+N_SLABS = 9
 
 # scratch rows (of 5): the prediction, the Kalman state and temporaries, the message's y and u
 KALMAN_WORK_ROWS = 24  # rows the Kalman update needs

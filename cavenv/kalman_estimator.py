@@ -48,7 +48,22 @@ class KalmanGains:
     Q_a: np.ndarray    # (5, 5)
     R: np.ndarray      # (4,) diagonal of R
     P0: np.ndarray     # (5, 5) prior covariance at a vehicle's first message
-    steady_fault_std: float  # [m/s^2] sqrt(P_ff) in steady state, a message every beacon period
+    period: int        # steps between two messages of a vehicle (the beacon period)
+
+    def steady_fault_std(self) -> float:
+        """sqrt(P_ff) [m/s^2] the Riccati recursion settles at (just after an update) with a
+        message every ``period`` steps and none lost."""
+        P = self.P0.copy()
+        for n in range(100_000):
+            M = P
+            for _ in range(self.period):
+                M = self.Phi_a @ M @ self.Phi_a.T + self.Q_a
+            K = M[:, :4] @ np.linalg.inv(M[:4, :4] + np.diag(self.R))
+            P_new = M - K @ M[:4, :]
+            if n % 20 == 0 and np.allclose(P_new, P, rtol=1e-10, atol=1e-16):
+                break
+            P = P_new
+        return float(np.sqrt(P_new[4, 4]))
 
 
 def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
@@ -65,24 +80,7 @@ def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
     sp, sv = max(nz.position, d.min_position_std), max(nz.speed, d.min_speed_std)
     R = np.array([sp * sp, sp * sp, sv * sv, sv * sv])
     P0 = np.diag(np.concatenate([R, [d.initial_fault_std ** 2]]))
-    period = max(1, round(cfg.channel.beacon_period / cfg.dt))
-    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0, _steady_fault_std(Phi_a, Q_a, R, P0, period))
-
-
-def _steady_fault_std(Phi_a: np.ndarray, Q_a: np.ndarray, R: np.ndarray, P0: np.ndarray, period: int) -> float:
-    """sqrt(P_ff) the Riccati recursion settles at (just after an update) with a message every
-    ``period`` steps and none lost."""
-    P = P0.copy()
-    for _ in range(100_000):
-        M = P
-        for _ in range(period):
-            M = Phi_a @ M @ Phi_a.T + Q_a
-        K = M[:, :4] @ np.linalg.inv(M[:4, :4] + np.diag(R))
-        P_new = M - K @ M[:4, :]
-        if np.allclose(P_new, P, rtol=1e-10, atol=1e-16):
-            break
-        P = P_new
-    return float(np.sqrt(P_new[4, 4]))
+    return KalmanGains(np.ascontiguousarray(Phi_a), Q_a, R, P0, max(1, round(cfg.channel.beacon_period / cfg.dt)))
 
 
 @njit(cache=True)

@@ -139,11 +139,12 @@ class SimParams:
         A, G = vehicle_matrices_noise(cfg)
         noise_L = noise_factor(van_loan(A, G, cfg.dt)[1])
         kalman = design_kalman(cfg, model)
-        if d.estimator == "kalman" and 3.0 * kalman.steady_fault_std >= d.threshold:
+        sigma_f = kalman.steady_fault_std() if d.estimator == "kalman" else 0.0
+        if 3.0 * sigma_f >= d.threshold:
             warnings.warn(f"diagnosis.threshold: {d.threshold} m/s^2 is within 3 standard deviations of the "
-                          f"Kalman estimate in steady state ({kalman.steady_fault_std:.3g} m/s^2 with this noise): "
-                          "the filter never counts as settled and declares no fault; raise the threshold above "
-                          f"{3.0 * kalman.steady_fault_std:.3g} m/s^2 or lower diagnosis.fault_walk", stacklevel=2)
+                          f"Kalman estimate in steady state ({sigma_f:.3g} m/s^2 with this noise): the filter "
+                          "never counts as settled and declares no fault; raise the threshold above "
+                          f"{3.0 * sigma_f:.3g} m/s^2 or lower diagnosis.fault_walk", stacklevel=2)
         aero = 0.5 * e.air_density * e.drag_coefficient * e.frontal_area
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
@@ -348,6 +349,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     nearest = np.zeros(N)
     kind, gamma, thresh, hold_time, f_max = int(par[P_ESTIMATOR]), par[P_GAMMA], par[P_THRESH], par[P_HOLD], \
         par[P_FMAX]
+    lam = par[P_LAMBDA]
     sig_p, sig_v = par[P_SIG_P], par[P_SIG_V]
     history = int(cpar[C_HISTORY]) if channel_on else 0
     D = ring.shape[2]
@@ -525,7 +527,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 for c in range(4):
                     y_msg[c] = Y[b, j, c]
                     u_in_msg[c] = u_msg[j, c]
-            diagnose(kind, b, j, s_msg, tn, ring, history, dm, dt, gamma, thresh, hold_time, f_max, est, Pcov,
+            diagnose(kind, b, j, s_msg, tn, ring, history, dm, dt, lam, gamma, thresh, hold_time, f_max, est, Pcov,
                      scratch)
         if record and m >= 0:
             for i in range(N):

@@ -115,7 +115,7 @@ def test_predict_only_over_lost_messages_grows_the_covariance():
 
 def test_a_threshold_inside_the_estimates_noise_is_refused_with_a_warning():
     noisy = CAVConfig.from_dict({"noise": NOISY, "diagnosis": {"estimator": "kalman", "fault_walk": 0.1}})
-    sigma = design_kalman(noisy, _model(noisy)).steady_fault_std
+    sigma = design_kalman(noisy, _model(noisy)).steady_fault_std()
     assert 0.02 < sigma < 0.1
     with pytest.warns(UserWarning, match="diagnosis.threshold"):
         SimParams.from_config(noisy.replace(diagnosis={"threshold": 2.9 * sigma}))
@@ -134,4 +134,4 @@ def test_the_steady_state_covariance_is_what_the_filter_reaches():
     batch = BatchScenario.stack([build_scenario(cfg, params.inter, np.random.default_rng(0))])
     st, _, _ = advance(params, batch, SimState.initial(params, batch), np.zeros((1, cfg.max_vehicles, 2)), 500)
     on = st.status[0] == DRIVING
-    np.testing.assert_allclose(np.sqrt(st.P[0, on, 4, 4]), params.kalman.steady_fault_std, rtol=1e-4)
+    np.testing.assert_allclose(np.sqrt(st.P[0, on, 4, 4]), params.kalman.steady_fault_std(), rtol=1e-4)
