@@ -132,9 +132,10 @@ class DiagnosisConfig(_Validated):
 class ChannelConfig(_Validated):
     """The V2V channel of (20) (:mod:`cavenv.v2v_channel`): packet drops, delays and range.
 
-    Every vehicle broadcasts its measured state every physics step; each directed link (and the
-    uplink to the diagnosing coordinator) drops and delays its messages independently.  The
-    defaults are the ideal channel of (4): nothing dropped, no delay.
+    Every vehicle broadcasts its measured state every ``beacon_period`` (every physics step by
+    default); each directed link (and the uplink to the diagnosing coordinator) drops and delays
+    its messages independently.  The defaults are the ideal channel of (4): nothing dropped, no
+    delay.
     """
 
     drop_model: str = _f("none", choices=DROP_MODELS,
