@@ -57,7 +57,6 @@ class ObserverGains:
 
     lam: float         # observer pole lambda of Phi - L_d, in [0, 1)
     gamma: float       # adaptation gain per step, Gamma_f * dt
-    L: np.ndarray      # (4, 4) L_d = Phi - lambda I
     F: np.ndarray      # (4,) Gamma_u^T / |Gamma_u|^2
 
 
@@ -79,8 +78,7 @@ def design_observer(model: DiscreteVehicle, pole: float, rate: float, dt: float)
                          f"and observer_pole = {pole}; the stable range is ({lo:g}, {hi:g}) 1/s "
                          "(0 < rate * dt < 2 (1 + pole))")
     g = model.Gamma_u
-    return ObserverGains(pole, rate * dt, np.ascontiguousarray(model.Phi - pole * np.eye(4)),
-                         np.ascontiguousarray(g / float(g @ g)))
+    return ObserverGains(pole, rate * dt, np.ascontiguousarray(g / float(g @ g)))
 
 
 @njit(cache=True, inline="always")

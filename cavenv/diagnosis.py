@@ -73,22 +73,33 @@ from .v2v_channel import M_U, N_MSG
 EST_NONE, EST_OBSERVER, EST_KALMAN = 0, 1, 2
 
 
-def diagnosis_matrices(model: DiscreteVehicle, observer: ObserverGains, kalman: KalmanGains,
-                       noise_L: np.ndarray) -> np.ndarray:
+def diagnosis_matrices(model: DiscreteVehicle, observer: ObserverGains, kalman: KalmanGains | None = None,
+                       noise_L: np.ndarray | None = None) -> np.ndarray:
     """Phi, Gamma_r, Gamma_u, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter) and
     the process-noise factor in one array (:mod:`cavenv.estimator_layout`), so that the kernel
-    and :func:`diagnose` take few arguments."""
+    and :func:`diagnose` take few arguments; the Kalman and noise slabs stay 0 without them."""
     dm = np.zeros((N_SLABS, 5, 5))
     dm[D_PHI, :4, :4] = model.Phi
     dm[D_GR, :4, :2] = model.Gamma_r
     dm[D_GU, 0, :4] = model.Gamma_u
     dm[D_F, 0, :4] = observer.F
-    dm[D_PHIA] = kalman.Phi_a
-    dm[D_QA] = kalman.Q_a
-    dm[D_R, 0, :4] = kalman.R
-    dm[D_P0] = kalman.P0
-    dm[D_NOISE, :4, :4] = noise_L
+    if kalman is not None:
+        dm[D_PHIA] = kalman.Phi_a
+        dm[D_QA] = kalman.Q_a
+        dm[D_R, 0, :4] = kalman.R
+        dm[D_P0] = kalman.P0
+    if noise_L is not None:
+        dm[D_NOISE, :4, :4] = noise_L
     return dm
+
+
+def new_estimators(B: int, N: int) -> np.ndarray:
+    """The estimator state (B, N, N_EST) before any message: nothing processed, no alarm, no
+    fault declared."""
+    est = np.zeros((B, N, N_EST))
+    est[..., E_SLAST] = est[..., E_ALARM] = -1.0
+    est[..., E_DETECTED] = np.inf
+    return est
 
 
 @njit(cache=True)
@@ -191,12 +202,7 @@ def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r:
     """
     T = y.shape[0]
     u_c = np.zeros(T) if u_c is None else u_c
-    dm = np.zeros((N_SLABS, 5, 5))
-    dm[D_PHI, :4, :4], dm[D_GR, :4, :2], dm[D_GU, 0, :4] = model.Phi, model.Gamma_r, model.Gamma_u
-    dm[D_F, 0, :4] = gains.F
-    est = np.zeros((1, 1, N_EST))
-    est[..., E_SLAST] = est[..., E_ALARM] = -1.0
-    est[..., E_DETECTED] = np.inf
+    dm, est = diagnosis_matrices(model, gains), new_estimators(1, 1)
     Pcov, work, ring = np.zeros((1, 1, 5, 5)), diagnosis_workspace(), np.zeros((1, 1, 1, N_MSG))
     xh, fh = np.zeros((T, 4)), np.zeros(T)
     for k in range(T):

@@ -57,7 +57,15 @@ from numba import njit, prange
 from .adaptive_observer import ObserverGains, design_observer
 from .config import CAVConfig
 from .counter_rng import S_PROCESS_0, S_SENSOR_0, normal_pair
-from .diagnosis import EST_KALMAN, EST_NONE, EST_OBSERVER, diagnose, diagnosis_matrices, diagnosis_workspace
+from .diagnosis import (
+    EST_KALMAN,
+    EST_NONE,
+    EST_OBSERVER,
+    diagnose,
+    diagnosis_matrices,
+    diagnosis_workspace,
+    new_estimators,
+)
 from .estimator_layout import (
     D_GR,
     D_GU,
@@ -66,10 +74,7 @@ from .estimator_layout import (
     E_ALARM,
     E_DETECTED,
     E_FHAT,
-    E_SLAST,
     E_XHAT,
-    E_YLAST,
-    N_EST,
     U_C,
     U_DRAG,
     U_RP,
@@ -110,23 +115,23 @@ A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_
 N_ACC = 11
 
 # Layout of the scalar parameter vector passed to the kernel.
-P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_RANGE, P_ESTIMATOR, P_GAMMA, P_THRESH, \
+P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_ESTIMATOR, P_GAMMA, P_THRESH, \
     P_HOLD, P_FMAX, P_LAMBDA, P_MASS, P_AERO, P_ROLL, P_ETA, P_REGEN, P_DRAG, P_CHANNEL, P_NOISE, \
-    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = range(29)
+    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = range(28)
 
 _ESTIMATOR_CODES = {"none": EST_NONE, "adaptive_observer": EST_OBSERVER, "kalman": EST_KALMAN}
 
 
 @dataclass(frozen=True)
 class SimParams:
-    """Static, derived parameters of a config: matrices and the scalar vectors."""
+    """Static, derived parameters of a config: matrices (``matrices`` packs those the kernel
+    uses, with the process-noise factor) and the scalar vectors."""
 
     cfg: CAVConfig
     inter: Intersection
     model: DiscreteVehicle
     observer: ObserverGains
     kalman: KalmanGains
-    noise_L: np.ndarray   # (4, 4) factor of the process-noise covariance Q_d (Van Loan)
     matrices: np.ndarray  # (N_SLABS, 5, 5) the plant's and the estimators' (cavenv.estimator_layout)
     scalars: np.ndarray
     channel: np.ndarray   # channel parameter vector (cavenv.v2v_channel)
@@ -148,14 +153,14 @@ class SimParams:
         aero = 0.5 * e.air_density * e.drag_coefficient * e.frontal_area
         scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
                             cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
-                            cfg.v2v_range, _ESTIMATOR_CODES[d.estimator], observer.gamma,
+                            _ESTIMATOR_CODES[d.estimator], observer.gamma,
                             d.threshold, d.hold, d.f_max, d.observer_pole, e.mass, aero,
                             e.rolling_resistance * e.mass * e.gravity, e.drivetrain_efficiency,
                             e.regeneration_efficiency if e.regeneration else 0.0,
                             aero / e.mass if v.air_drag else 0.0, float(not cfg.channel_ideal),
                             float(nz.process_accel > 0.0), nz.position, nz.speed, cfg.intersection.grade,
                             e.mass * e.gravity])
-        return cls(cfg, Intersection(cfg.intersection), model, observer, kalman, noise_L,
+        return cls(cfg, Intersection(cfg.intersection), model, observer, kalman,
                    diagnosis_matrices(model, observer, kalman, noise_L), scalars, channel_parameters(cfg))
 
 
@@ -185,10 +190,9 @@ class SimState:
     ``X`` (B, N, 4) true states; ``Y`` (B, N, 4) the states as measured and broadcast (sensor
     noise and a ``sensor_bias`` fault); ``status`` (B, N).  The diagnosis of each vehicle from
     its messages (:mod:`cavenv.diagnosis`), packed in ``est`` (B, N, N_EST) and read through the
-    properties ``X_hat`` (B, N, 4) and ``f_hat`` (B, N) [m/s^2], ``y_last`` / ``s_last`` the
-    newest message processed, ``alarm`` (B, N) [s] how long |f_hat| has exceeded the threshold
-    (-1: it does not), ``detected_at`` (B, N) [s] when the fault was declared (inf: not
-    declared); ``P`` (B, N, 5, 5) the Kalman covariance.  The
+    properties ``X_hat`` (B, N, 4) and ``f_hat`` (B, N) [m/s^2], ``alarm`` (B, N) [s] how long
+    |f_hat| has exceeded the threshold (-1: it does not), ``detected_at`` (B, N) [s] when the
+    fault was declared (inf: not declared); ``P`` (B, N, 5, 5) the Kalman covariance.  The
     channel (:mod:`cavenv.v2v_channel`; empty arrays, and a ring of one unused slot, for the
     ideal channel): ``ring`` (B, N, D, N_MSG) the messages of the last D steps, ``arrivals``
     (B, N + 1, N, D), and per receiver (rows 0..N-1 the vehicles, row N the coordinator)
@@ -217,10 +221,7 @@ class SimState:
             D, R, L = 1, 0, 0
         else:
             D, R, L = ring_length(params.cfg), N + 1, N
-        est = np.zeros((B, N, N_EST))
-        est[..., E_SLAST] = est[..., E_ALARM] = -1.0
-        est[..., E_DETECTED] = np.inf
-        st = cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8), np.zeros((B, N, 4)), est,
+        st = cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8), np.zeros((B, N, 4)), new_estimators(B, N),
                  np.zeros((B, N, 5, 5)), np.zeros((B, N, D, N_MSG)), np.full((B, R, L, D), -1, dtype=np.int64),
                  np.full((B, R, L), -1, dtype=np.int64), np.zeros((B, R, L, 4)),
                  np.zeros((B, R, L), dtype=np.bool_), np.full((B, R, L), -1, dtype=np.int8))
@@ -235,14 +236,6 @@ class SimState:
     @property
     def f_hat(self) -> np.ndarray:
         return self.est[..., E_FHAT]
-
-    @property
-    def y_last(self) -> np.ndarray:
-        return self.est[..., E_YLAST:E_YLAST + 4]
-
-    @property
-    def s_last(self) -> np.ndarray:
-        return self.est[..., E_SLAST].astype(np.int64)
 
     @property
     def alarm(self) -> np.ndarray:

@@ -76,7 +76,7 @@ def test_stable_range_is_sharp(pole):
     _, inside = run_observer(MODEL, design_observer(MODEL, pole, 0.98 * hi, DT), X, r)
     assert abs(inside[-1] + 0.5) < 1e-3
     g = design_observer(MODEL, pole, 0.98 * hi, DT)
-    unstable = type(g)(g.lam, 1.02 * hi * DT, g.L, g.F)
+    unstable = type(g)(g.lam, 1.02 * hi * DT, g.F)
     _, outside = run_observer(MODEL, unstable, X, r)
     assert abs(outside[-1] + 0.5) > 1.0
 
