@@ -19,6 +19,10 @@ biased).  For vehicle i with measured (received) state :math:`y_k`, applied set-
 
     \hat x_{k+1} &= \hat x^-_{k+1}.
 
+The prediction :math:`\hat x^-` then passes through the plant's speed floor
+(:func:`speed_floor`: :math:`\dot p < 0 \to 0` and p held), the nonlinearity of a car whose
+brakes hold it at a standstill; inside the linear range it changes nothing.
+
 With :math:`e = y - \hat x` and :math:`\tilde f = f - \hat f` the error obeys
 :math:`e_{k+1} = \lambda e_k + \Gamma_u \tilde f_k`, so :math:`P = I` solves the discrete
 Lyapunov equation :math:`(\Phi - L_d)^T P (\Phi - L_d) - P = (\lambda^2 - 1) I < 0` and
@@ -48,7 +52,7 @@ import numpy as np
 from numba import njit
 
 from .estimator_layout import D_F, D_GR, D_GU, D_PHI, E_FHAT, E_XHAT, E_YLAST, W_PRED, W_Y
-from .group_model import DiscreteVehicle
+from .group_model import DiscreteVehicle, speed_floor
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ def observer_predict(dm, est, b, j, correct, lam, r_p, r_q, u_c, work):
         if correct:
             acc -= lam * (est[b, j, E_YLAST + c] - est[b, j, E_XHAT + c])
         work[W_PRED, c] = acc
+    speed_floor(work[W_PRED], est[b, j, src])
 
 
 @njit(cache=True, inline="always")

@@ -32,8 +32,10 @@ Agents
 Action space
     ``Box(-max_delta_r, max_delta_r, (2,), float32)``: Delta r = (Delta r_p, Delta r_q) [m],
     held for ``decision_dt``.  Finite values outside the box are clipped to it; NaN or
-    infinite values, wrong shapes, unknown agents and agents that have left raise
-    ``ValueError`` and leave the env unchanged.  A live agent without an action gets 0.
+    infinite values, wrong shapes, values that are not real numbers (strings, complex, None),
+    unknown agents and agents that have left raise ``ValueError`` naming the agent and leave the
+    env unchanged.  A live agent without an action gets 0.  The AEC view (``env()``)
+    checks each agent's action when that agent steps.
 
 Observation space
     ``Box(low, high, (11 + 8 K,), float32)``, see :mod:`cavenv.observations` for the table
@@ -55,7 +57,8 @@ Starting state
 
 Episode end
     Termination per agent: exit reached or collision.  Truncation: all live agents at
-    ``horizon`` (default 100 s).
+    ``horizon`` (default 100 s).  Once no agent is left, ``step()`` raises ``RuntimeError``
+    until ``reset()``.
 
 Arguments
     ``parallel_env(config=None, render_mode=None, **overrides)``: ``config`` a
@@ -81,7 +84,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .config import CAVConfig, make_config
 from .geometry import C_LTOT
@@ -180,6 +184,9 @@ class CAVFTCEnv(ParallelEnv):
     def step(self, actions: dict):
         if self._state is None:
             raise RuntimeError("step() before reset(): call env.reset(seed=...) first")
+        if not self.agents:
+            raise RuntimeError("step(): the episode is over (every agent is done); call env.reset() "
+                               "to start a new one")
         dr = self._actions_to_array(actions)
         cfg = self.config
         self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps, inplace=True)
@@ -231,6 +238,8 @@ class CAVFTCEnv(ParallelEnv):
         if self.render_mode is None:
             gymnasium.logger.warn("render() without render_mode: pass render_mode='rgb_array' or 'human'")
             return None
+        if self._state is None:
+            raise RuntimeError("render() before reset(): call env.reset(seed=...) first")
         from .rendering import render_frame
 
         frame = render_frame(self.params.inter, self._poses(), self._state.status[0], self._faulty(),
@@ -268,22 +277,38 @@ class CAVFTCEnv(ParallelEnv):
         dr = np.zeros((self.config.max_vehicles, 2))
         if not actions:
             return dr
-        try:
-            stacked = np.array(list(actions.values()), dtype=np.float64)
-        except (ValueError, TypeError) as exc:
-            raise ValueError(f"actions: each action must be a length-2 array of numbers [m] ({exc})") from None
-        if stacked.shape != (len(actions), 2):
-            shapes = {a: np.shape(v) for a, v in actions.items() if np.shape(v) != (2,)}
-            raise ValueError(f"actions: expected shape (2,) per agent (Delta r_p, Delta r_q) [m]; got {shapes}")
+        try:  # one call in the common case: every action already a length-2 sequence of numbers
+            stacked = np.array(list(actions.values()))
+        except (ValueError, TypeError):  # ragged: some action has another shape
+            stacked = None
+        if stacked is None or stacked.dtype.kind not in "biuf" or stacked.shape != (len(actions), 2):
+            stacked = np.array([self._action_row(a, v) for a, v in actions.items()])
         m = self.config.max_delta_r
         if not (np.abs(stacked) <= m).all():  # one check in the common case; NaN fails it too
             if not np.isfinite(stacked).all():
-                bad = [a for a, row in zip(actions, stacked, strict=True) if not np.isfinite(row).all()]
-                raise ValueError(f"actions: NaN or infinite set-point increment for {bad}; expected finite "
-                                 f"values in [-{m}, {m}] m")
+                bad = ", ".join(f"actions[{a!r}]" for a, row in zip(actions, stacked, strict=True)
+                                if not np.isfinite(row).all())
+                raise ValueError(f"{bad}: NaN or infinite set-point increment; expected finite values in "
+                                 f"[-{m}, {m}] m")
             stacked = np.clip(stacked, -m, m)
         dr[[self._index[a] for a in actions]] = stacked
         return dr
+
+    def _action_row(self, agent: str, action: Any) -> np.ndarray:
+        """``action`` as a float row of shape (2,); ``ValueError`` naming ``agent`` if it is not one."""
+        m = self.config.max_delta_r
+        expected = f"expected real numbers (Delta r_p, Delta r_q) in [-{m}, {m}] m, shape (2,)"
+        if action is None:
+            raise ValueError(f"actions[{agent!r}]: got None; {expected}")
+        try:
+            row = np.asarray(action)
+        except (ValueError, TypeError):
+            raise ValueError(f"actions[{agent!r}]: {action!r} is not an array; {expected}") from None
+        if row.dtype.kind not in "biuf":
+            raise ValueError(f"actions[{agent!r}]: got {type(action).__name__} of dtype {row.dtype}; {expected}")
+        if row.shape != (2,):
+            raise ValueError(f"actions[{agent!r}]: got shape {row.shape}; {expected}")
+        return row.astype(np.float64)
 
     def _run_until_someone_drives(self) -> None:
         """With nobody driving but vehicles still due, advance until one enters (or the horizon)."""
@@ -351,6 +376,23 @@ class CAVFTCEnv(ParallelEnv):
         plt.pause(1.0 / self.metadata["render_fps"])
 
 
+class _AECView(parallel_to_aec_wrapper):
+    """PettingZoo's AEC view of the parallel env, checking each agent's action when it is given.
+
+    The wrapper collects the actions and steps the parallel env at the last agent of a cycle: a
+    bad action would raise only there, at another agent's turn, and again at every later step
+    until reset()."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                raise ValueError(f"actions[{agent!r}]: the agent is done; step it with None")
+        else:
+            self.env._actions_to_array({agent: action})  # raises ValueError naming the agent
+        super().step(action)
+
+
 def raw_env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
             **overrides: Any) -> CAVFTCEnv:
     """The unwrapped parallel environment."""
@@ -365,4 +407,4 @@ def parallel_env(config: CAVConfig | dict | str | None = None, render_mode: str 
 
 def env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None, **overrides: Any):
     """The AEC (agent-by-agent) view of the same environment."""
-    return parallel_to_aec(parallel_env(config, render_mode=render_mode, **overrides))
+    return OrderEnforcingWrapper(_AECView(parallel_env(config, render_mode=render_mode, **overrides)))

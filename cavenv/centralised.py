@@ -3,8 +3,10 @@
 One agent controls every vehicle slot: the observation is the concatenation of all
 ``n_max`` per-agent observations (zeros for slots not on the road), the action the
 concatenation of all Delta r_i, the reward the sum of the per-agent rewards.  The episode
-terminates when no vehicle is waiting or driving, and is truncated at the horizon.  Useful
-for centralised baselines and for Gymnasium's ``check_env``.
+terminates when no vehicle is waiting or driving, and is truncated (not terminated) when the
+horizon ends it with vehicles still on the road or due; ``step()`` after the end raises
+``RuntimeError`` until ``reset()``.  Useful for centralised baselines and for Gymnasium's
+``check_env``.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import gymnasium
 import numpy as np
 
 from .cavftc_v0 import CAVFTCEnv
+from .simulator import DRIVING, WAITING
 
 
 class CentralisedEnv(gymnasium.Env):
@@ -44,14 +47,19 @@ class CentralisedEnv(gymnasium.Env):
         return self._flat(obs), {"agents": infos}
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
+        action = np.asarray(action)
+        if action.dtype.kind not in "biuf":
+            raise ValueError(f"action: expected real numbers [m], got dtype {action.dtype}")
         if action.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape} (2 per vehicle slot) [m], "
                              f"got {action.shape}")
         per = action.reshape(-1, 2)
-        obs, rew, term, trunc, infos = self.env.step({a: per[self.env._index[a]] for a in self.env.agents})
-        truncated = bool(trunc) and any(trunc.values())
-        terminated = not self.env.agents and not truncated
+        obs, rew, _, _, infos = self.env.step({a: per[self.env._index[a]] for a in self.env.agents})
+        terminated = truncated = False
+        if not self.env.agents:  # the end: nobody left on the road or due, or the horizon
+            status = self.env._state.status[0]
+            truncated = bool(((status == DRIVING) | ((status == WAITING) & self.env.scenario.present)).any())
+            terminated = not truncated
         return self._flat(obs), float(sum(rew.values())), terminated, truncated, {"agents": infos}
 
     def render(self):

@@ -5,22 +5,28 @@ in :class:`CAVConfig` (with nested groups).  Defaults are the paper's example (S
 N = 10 CAVs, dt = 0.01 s, [T1, T2] = [0, 100] s, delta = 1.8 m, M = 30 mph = 13.4112 m/s.
 
 A config is built from keyword arguments, a mapping (``CAVConfig.from_dict``) or a YAML
-file (``CAVConfig.from_yaml``).  Nested groups may be given as mappings.  An unknown key, a
-value of the wrong type or a value out of range raises :class:`ValueError` naming the field
-(with its dotted path) and what is allowed.  Configs are frozen dataclasses: hashable,
-picklable and serialisable (``to_dict`` / ``config_hash``), so sweeps can key results on them.
+file (``CAVConfig.from_yaml``).  Nested groups may be given as mappings, and numpy scalars
+(``np.float32``, ``np.int64``, ``np.bool_``) count as the Python numbers they stand for.  An
+unknown key, a value of the wrong type (a bool for a number, a float for an integer) or a value
+out of range raises :class:`ValueError` naming the field (with its dotted path) and what is
+allowed.  Configs are frozen dataclasses: hashable, picklable and serialisable (``to_dict`` /
+``config_hash``), so sweeps can key results on them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 MPH = 0.44704  # [m/s] per mile per hour
 
@@ -316,14 +322,27 @@ class CAVConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> CAVConfig:
-        """Build from a YAML file (a mapping at the top)."""
+        """Build from a YAML file (a mapping at the top); errors in it raise ``ValueError`` naming it.
+
+        Plain YAML only (no tags such as ``!!python/...``); numbers in exponent notation without a
+        dot or an exponent sign (``1e-2``, ``2.5e3``) are floats, as in YAML 1.2."""
         import yaml
 
-        text = Path(path).read_text()
-        data = yaml.safe_load(text) or {}
+        try:
+            data = yaml.load(Path(path).read_bytes(), Loader=_yaml_loader()) or {}  # a SafeLoader
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+            what = getattr(exc, "problem", None) or str(exc)
+            if isinstance(exc, yaml.constructor.ConstructorError):
+                what += " (config files take plain YAML values: no tags such as !!python/...)"
+            raise ValueError(f"{path}: not valid YAML{where}: {what}") from None
         if not isinstance(data, Mapping):
             raise ValueError(f"{path}: expected a mapping of config keys at the top, got {type(data).__name__}")
-        return cls.from_dict(data)
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     def to_dict(self) -> dict:
         """A plain nested dict (tuples become lists) that ``from_dict`` reads back."""
@@ -371,6 +390,33 @@ _NESTED = {"vehicle": VehicleConfig, "intersection": IntersectionConfig,
            "noise": NoiseConfig, "reward": RewardConfig}
 
 
+@functools.cache
+def _yaml_loader() -> type:
+    """PyYAML's SafeLoader, also reading ``1e-2``-style numbers as floats.
+
+    PyYAML implements YAML 1.1, whose floats need a dot and a signed exponent: it reads ``1e-2``
+    and ``1.0e5`` as strings.  This adds the exponent forms of the YAML 1.2 core schema."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                 re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+                                 list("-+0123456789."))
+    return Loader
+
+
+def _plain(value: np.generic) -> Any:
+    """A numpy scalar as the Python value it stands for (``np.int64(3)`` -> 3, ``np.bool_`` -> bool).
+
+    A numpy float becomes the float of the shortest decimal that it prints as, the number it was
+    written as: ``np.float32(0.01)`` -> 0.01 rather than its binary value 0.009999999776..."""
+    if isinstance(value, np.floating):
+        return float(np.format_float_positional(value, unique=True))
+    return value.item()
+
+
 def _build(cls: type, data: Any, path: str) -> Any:
     where = path.rstrip(".") or "config"
     if not isinstance(data, Mapping):
@@ -404,6 +450,9 @@ def _validate(obj: Any, path: str) -> None:
     for f in dataclasses.fields(obj):
         name = f"{path}{f.name}"
         value = getattr(obj, f.name)
+        if isinstance(value, np.generic):  # a numpy scalar counts as the Python number it stands for
+            value = _plain(value)
+            object.__setattr__(obj, f.name, value)
         meta = f.metadata
         default = f.default if f.default is not dataclasses.MISSING else None
         if f.name in _NESTED and isinstance(obj, CAVConfig):
@@ -433,6 +482,8 @@ def _validate(obj: Any, path: str) -> None:
         elif isinstance(default, tuple):
             if not isinstance(value, tuple):
                 raise ValueError(f"{name}: expected a list, got {value!r}")
+            value = tuple(_plain(v) if isinstance(v, np.generic) else v for v in value)
+            object.__setattr__(obj, f.name, value)
         choices = meta.get("choices")
         if choices is not None and value not in choices:
             raise ValueError(f"{name}: {value!r} is not one of {list(choices)}")

@@ -40,6 +40,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.linalg import expm
 
 from .config import VehicleConfig
@@ -144,3 +145,15 @@ def group_discrete(v: VehicleConfig, pred: np.ndarray, dt: float) -> tuple[np.nd
     Bd = np.kron(np.eye(n), d.Gamma_r)
     Ed = np.kron(np.eye(n), d.Gamma_u.reshape(4, 1))
     return Ad, Bd, Ed
+
+
+@njit(cache=True, inline="always")
+def speed_floor(x, p_start):
+    """The plant's one nonlinearity on a predicted state ``x`` [p, q, p_dot, q_dot], in place:
+    brakes hold a stopped car, so p_dot < 0 becomes 0 and p does not fall below ``p_start``
+    [m], its position at the start of the step (:mod:`cavenv.simulator`).  Without it a car
+    braked to a standstill reads as a fault: the linear model predicts it rolling backwards."""
+    if x[2] < 0.0:
+        x[2] = 0.0
+        if x[0] < p_start:
+            x[0] = p_start

@@ -24,7 +24,9 @@ known air drag and :math:`\sigma_p, \sigma_v` the sensor noise (floored by
     \text{update:}\quad S = H P^- H^T + R,\quad K = P^- H^T S^{-1},\quad
     \hat z = \hat z^- + K (y - H \hat z^-),\quad P = (I - K H) P^- (I - K H)^T + K R K^T
 
-with :math:`H = [I_4\ 0]`.  When a message is missing the update is skipped (predict only),
+with :math:`H = [I_4\ 0]`; the predicted state passes through the plant's speed floor
+(:func:`cavenv.group_model.speed_floor`: a stopped car does not roll back), a projection of
+the estimate onto the states the plant can reach.  When a message is missing the update is skipped (predict only),
 so P grows over a gap and the next measurement is weighted accordingly.
 """
 
@@ -36,7 +38,7 @@ import numpy as np
 from numba import njit
 
 from .config import CAVConfig
-from .group_model import DiscreteVehicle
+from .group_model import DiscreteVehicle, speed_floor
 from .process_noise import van_loan, vehicle_matrices_noise
 
 
@@ -95,6 +97,7 @@ def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
         if c < 4:
             acc += Gr[c, 0] * r_p + Gr[c, 1] * r_q + Gu[c] * u_in
         z_new[c] = acc
+    speed_floor(z_new, z[0])
     z[:] = z_new
     for c in range(5):  # tmp = Phi_a P
         for m in range(5):

@@ -1,6 +1,8 @@
 """Safety, throughput and objective metrics of a :class:`~cavenv.rollout.Trajectory`.
 
-All metrics are over vehicles while they drive.  ``energy_kJ`` is the total battery energy (25)
+All metrics are over vehicles while they drive; the distance metrics (``min_distance_m``,
+``delta_violation_*``) also include the step of a crash (:func:`contact_rows`), and a driving
+vehicle's distances include wrecks and the step it entered on.  ``energy_kJ`` is the total battery energy (25)
 of all vehicles and ``energy_kJ_per_km`` that over the distance they drove.  ``max_decel_mps2`` is the hardest braking
 [m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``).  ``J`` is the objective of (12),
 :math:`\\int (\\tilde x^T \\tilde x + \\vartheta \\Delta r^T \\Delta r) dt` with
@@ -23,8 +25,9 @@ def summarize(traj: Trajectory) -> dict:
     act = traj.active
     speed = traj.X[..., 2]
     dr = traj.r - traj.r_nominal
-    near = np.where(act, traj.nearest, np.inf)
-    viol = act & (traj.nearest < cfg.delta)
+    contact = contact_rows(traj)
+    near = np.where(contact, traj.nearest, np.inf)
+    viol = contact & (traj.nearest < cfg.delta)
     final = traj.status[-1] if len(traj.t) else np.zeros_like(traj.present, dtype=np.int8)
     n = int(traj.present.sum())
     accel = np.diff(speed, axis=0) / dt
@@ -49,6 +52,16 @@ def summarize(traj: Trajectory) -> dict:
         "duration_s": float(traj.t[-1]) if len(traj.t) else 0.0,
         "J27_mean": float(np.nanmean(per_vehicle_objective(traj)["J"])) if act.any() else float("nan"),
     }
+
+
+def contact_rows(traj: Trajectory) -> np.ndarray:
+    """(T, N) bool: the rows the distance metrics read, every step a vehicle drove and the
+    step it crashed on (its status there is already CRASHED); a wreck's own rows after that
+    are not counted again, but the driving vehicles' distances include wrecks."""
+    crashed = traj.status == CRASHED
+    first = crashed.copy()
+    first[1:] &= ~crashed[:-1]
+    return traj.active | first
 
 
 def per_vehicle_objective(traj: Trajectory) -> dict[str, np.ndarray]:

@@ -2,12 +2,18 @@
 
 ``rollout(config, controller, seed)`` draws the scenario from ``seed``, runs the batched
 simulator with a batch of one, calls the controller every ``decision_dt`` and records every
-physics step in a :class:`Trajectory`.
+physics step in a :class:`Trajectory`.  The recording is dense, (T, n_max) per array at
+:data:`RECORD_BYTES_PER_VEHICLE_STEP` bytes per vehicle slot and physics step, so ``rollout``
+refuses a configuration whose full-horizon recording (:func:`record_bytes`) exceeds its
+``max_record_bytes``; it grows the arrays as the episode runs, so one that ends early holds only
+the steps it ran.
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -18,6 +24,15 @@ from .config import CAVConfig, make_config
 from .controller import Controller, ControllerInput
 from .schedule import Scenario, build_scenario
 from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints, received_states
+
+DEFAULT_MAX_RECORD_BYTES = 2 * 1024 ** 3  # [B] largest recording rollout makes unless told otherwise
+CHUNK_BYTES = 64 * 1024 ** 2  # [B] the recording grows by chunks of whole decision steps of about this size
+
+# what rollout records per vehicle slot and physics step, in its loop's order: trailing shape, dtype
+_RECORDED = (((4,), np.float64), ((2,), np.float64), ((2,), np.float64), ((), np.float64), ((), np.float64),
+             ((3,), np.float64), ((), np.int8), ((), np.float64), ((), np.float64))
+RECORD_BYTES_PER_VEHICLE_STEP = 1 + sum(int(np.prod(shape)) * np.dtype(dtype).itemsize  # 1: ``active``
+                                        for shape, dtype in _RECORDED)
 
 
 @dataclass(frozen=True)
@@ -71,16 +86,94 @@ class Trajectory:
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:
-        """Read a trajectory written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as z:
-            missing = {f.name for f in fields(cls)} - set(z.files)
-            if missing:
-                raise ValueError(f"{path}: not a cavftc trajectory (missing {sorted(missing)})")
-            kw = {f.name: z[f.name] for f in fields(cls)}
+        """Read a trajectory written by :meth:`save`.
+
+        :raises ValueError: naming ``path`` when the file is not a readable .npz (corrupt,
+            truncated, another format), lacks a field, or a field has the wrong kind of values
+            or the wrong shape: the (T, N, ...) fields must agree with T = len(t) and
+            N = len(present), and N and T with the saved config.
+        """
+        names = [f.name for f in fields(cls)]
+        try:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            with z:
+                missing = set(names) - set(z.files)
+                kw = {} if missing else {name: z[name] for name in names}
+        except (EOFError, ValueError, OSError, zipfile.BadZipFile, zlib.error) as exc:
+            if isinstance(exc, (FileNotFoundError, IsADirectoryError, PermissionError)):
+                raise
+            raise ValueError(f"{path}: not a readable cavftc trajectory (.npz): {type(exc).__name__}: {exc}") from exc
+        if missing:
+            raise ValueError(f"{path}: not a cavftc trajectory (missing {sorted(missing)})")
+        _check_fields(path, kw)
         for name in ("config_json", "controller"):
             kw[name] = str(kw[name])
         kw["seed"] = int(kw["seed"])
         return cls(**kw)
+
+
+# per field of a saved Trajectory: dtype kinds allowed and its shape, with T and N standing for
+# the number of physics steps and of vehicle slots
+_SAVED_LAYOUT = {"t": ("f", ("T",)), "X": ("f", ("T", "N", 4)), "r": ("f", ("T", "N", 2)),
+                 "r_nominal": ("f", ("T", "N", 2)), "f": ("f", ("T", "N")), "f_hat": ("f", ("T", "N")),
+                 "xy": ("f", ("T", "N", 2)), "heading": ("f", ("T", "N")), "active": ("b", ("T", "N")),
+                 "status": ("iu", ("T", "N")), "nearest": ("f", ("T", "N")), "power": ("f", ("T", "N")),
+                 "detected_at": ("f", ("N",)), "route": ("iu", ("N",)), "present": ("b", ("N",)),
+                 "config_json": ("U", ()), "seed": ("iu", ()), "controller": ("U", ())}
+
+
+def _check_fields(path: str | Path, kw: dict[str, np.ndarray]) -> None:
+    """Raise ``ValueError`` naming ``path`` unless the loaded arrays ``kw`` form a Trajectory."""
+    kinds = {"f": "floating-point", "b": "boolean", "iu": "integer", "U": "string"}
+    for name, (kind, _) in _SAVED_LAYOUT.items():
+        if kw[name].dtype.kind not in kind:
+            raise ValueError(f"{path}: field {name} holds {kw[name].dtype} values, expected {kinds[kind]} ones")
+    if kw["t"].ndim != 1 or kw["present"].ndim != 1:
+        bad = "t" if kw["t"].ndim != 1 else "present"
+        raise ValueError(f"{path}: field {bad} has shape {kw[bad].shape}, expected one axis")
+    T, N = kw["t"].shape[0], kw["present"].shape[0]
+    for name, (_, shape) in _SAVED_LAYOUT.items():
+        expected = tuple({"T": T, "N": N}.get(n, n) for n in shape)
+        if kw[name].shape != expected:
+            raise ValueError(f"{path}: field {name} has shape {kw[name].shape}, expected {expected} "
+                             f"(T = {T} physics steps from t, N = {N} vehicle slots from present)")
+    try:
+        cfg = CAVConfig.from_dict(json.loads(str(kw["config_json"])))
+    except ValueError as exc:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"{path}: field config_json is not a valid configuration: {exc}") from exc
+    if N != cfg.max_vehicles or T > cfg.n_steps:
+        raise ValueError(f"{path}: the arrays hold {T} physics steps of {N} vehicle slots, but the saved config "
+                         f"has demand.n_max = {cfg.max_vehicles} and {cfg.n_steps} physics steps")
+
+
+def record_bytes(config: CAVConfig) -> int:
+    """Bytes [B] of the :class:`Trajectory` of a full-horizon rollout of ``config``.
+
+    T = horizon / dt physics steps of n_max vehicle slots at :data:`RECORD_BYTES_PER_VEHICLE_STEP`
+    bytes each, and 8 bytes a step for the times.
+    """
+    return config.n_steps * (config.max_vehicles * RECORD_BYTES_PER_VEHICLE_STEP + 8)
+
+
+def _new_chunk(rows: int, n: int) -> list[np.ndarray]:
+    """Zeroed arrays (rows, n, ...) of the recorded fields, in :data:`_RECORDED` order."""
+    return [np.zeros((rows, n, *shape), dtype=dtype) for shape, dtype in _RECORDED]
+
+
+def _join(chunks: list[list[np.ndarray]], end: int) -> list[np.ndarray]:
+    """The first ``end`` rows of each recorded field over the chunks (views of a lone chunk); the
+    chunks are emptied field by field, so the join needs at most one field more than its result."""
+    used = end - sum(c[0].shape[0] for c in chunks[:-1])
+    out = []
+    for q in range(len(_RECORDED)):
+        parts = [c[q] for c in chunks]
+        for c in chunks:
+            c[q] = None
+        parts[-1] = parts[-1][:used]
+        out.append(parts[0] if len(parts) == 1 else np.concatenate(parts))
+    return out
 
 
 def check_delta_r(delta_r: np.ndarray, n: int, who: str, bound: float) -> np.ndarray:
@@ -98,7 +191,8 @@ def check_delta_r(delta_r: np.ndarray, n: int, who: str, bound: float) -> np.nda
 
 
 def rollout(config: CAVConfig | dict | str | None = None, controller: Controller | None = None,
-            seed: int = 0, scenario: Scenario | None = None, stop_when_done: bool = True) -> Trajectory:
+            seed: int = 0, scenario: Scenario | None = None, stop_when_done: bool = True,
+            max_record_bytes: int | None = DEFAULT_MAX_RECORD_BYTES) -> Trajectory:
     """Run one episode closed loop and record it.
 
     :param config: a :class:`CAVConfig`, a mapping, a YAML path, or None for the defaults.
@@ -106,8 +200,19 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     :param seed: seeds the scenario draw (demand, routes) reproducibly.
     :param scenario: use this scenario instead of drawing one.
     :param stop_when_done: end when no vehicle is waiting or driving any more.
+    :param max_record_bytes: largest recording [B] allowed, checked against the full horizon
+        (:func:`record_bytes`) before anything runs; None: no limit.
+    :raises ValueError: when the recording would exceed ``max_record_bytes``.
     """
     cfg = make_config(config)
+    need = record_bytes(cfg)
+    if max_record_bytes is not None and need > max_record_bytes:
+        raise ValueError(
+            f"rollout: recording {cfg.n_steps:,} physics steps (horizon = {cfg.horizon:g} s at dt = {cfg.dt:g} s) "
+            f"of {cfg.max_vehicles} vehicle slots (demand.n_max) takes {need / 1e9:.3g} GB at "
+            f"{RECORD_BYTES_PER_VEHICLE_STEP} bytes per vehicle-step, more than max_record_bytes = "
+            f"{max_record_bytes / 1e9:.3g} GB; shorten horizon, lower demand.n_max, or pass a larger "
+            f"max_record_bytes")
     params = SimParams.from_config(cfg)
     rng = np.random.default_rng(seed)
     sc = scenario if scenario is not None else build_scenario(cfg, params.inter, rng)
@@ -118,15 +223,8 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
     name = getattr(controller, "name", "nominal") if controller is not None else "nominal"
     state = SimState.initial(params, batch)
     T = n_dec * n_sub
-    X = np.zeros((T, N, 4))
-    r = np.zeros((T, N, 2))
-    rn = np.zeros((T, N, 2))
-    f = np.zeros((T, N))
-    pose = np.zeros((T, N, 3))
-    status = np.zeros((T, N), dtype=np.int8)
-    nearest = np.zeros((T, N))
-    fh = np.zeros((T, N))
-    power = np.zeros((T, N))
+    rows = n_sub * max(1, CHUNK_BYTES // (n_sub * N * RECORD_BYTES_PER_VEHICLE_STEP))  # physics steps a chunk
+    chunks: list[list[np.ndarray]] = []
     zero = np.zeros((N, 2))
     privileged = bool(getattr(controller, "privileged", False))
     f_now = np.zeros(N)  # true fault of the last physics step, for privileged controllers
@@ -144,7 +242,11 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
                 plan=sc.phases, f_true=f_now.copy() if privileged else None, age=age[0])
             dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
-        sl = slice(d * n_sub, (d + 1) * n_sub)
+        k = d * n_sub % rows
+        if k == 0:
+            chunks.append(_new_chunk(min(rows, T - d * n_sub), N))
+            X, r, rn, f, fh, pose, status, nearest, power = chunks[-1]
+        sl = slice(k, k + n_sub)
         X[sl], f[sl], status[sl], nearest[sl], pose[sl] = rec.X[:, 0], rec.f[:, 0], rec.status[:, 0], \
             rec.nearest[:, 0], rec.pose[:, 0]
         rn[sl, :, 0] = rec.r_nominal_p[:, 0]
@@ -156,10 +258,11 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         if stop_when_done and not np.any((state.status[0] <= DRIVING) & sc.present):
             end = (d + 1) * n_sub
             break
+    X, r, rn, f, fh, pose, status, nearest, power = _join(chunks, end)
     t = (np.arange(end) + 1) * cfg.dt
-    return Trajectory(t=t, X=X[:end], r=r[:end], r_nominal=rn[:end], f=f[:end], f_hat=fh[:end],
-                      xy=pose[:end, :, :2], heading=pose[:end, :, 2], active=status[:end] == DRIVING,
-                      status=status[:end], nearest=nearest[:end], power=power[:end],
+    return Trajectory(t=t, X=X, r=r, r_nominal=rn, f=f, f_hat=fh,
+                      xy=pose[:, :, :2], heading=pose[:, :, 2], active=status == DRIVING,
+                      status=status, nearest=nearest, power=power,
                       detected_at=state.detected_at[0].copy(),
                       route=sc.route.copy(),
                       present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),

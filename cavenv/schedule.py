@@ -17,7 +17,16 @@ ones later (v_c falling from v_box to 0 in 0.2 m/s steps, then a standstill T_h 
 0.1 s steps; for each, the stopping point ``b`` moving back for queues); the first whose planned footprint, inflated by
 ``schedule_margin``, never touches a planned footprint of an earlier vehicle and keeps centres
 more than delta + margin apart on a ``schedule_dt`` grid is reserved.  A vehicle for which no
-dip works enters the map later (insertion waits, as SUMO's insertion backlog).
+dip works enters the map later, in whole seconds of insertion wait (as SUMO's insertion
+backlog); the backlog of an entry lane is first in, first out, so a vehicle never enters before
+the one ahead of it in its lane, and once one cannot enter before the horizon, neither can those
+behind it (their slots stay empty).
+
+**Unmet demand.**  :func:`check_demand` refuses, before any scheduling, demand that cannot be
+met by construction: a turn that cannot slow from M to its box speed on the approach, or more
+vehicles than can enter the map within the horizon even one closest headway apart.
+:func:`build_scenario` warns (:class:`UnmetDemandWarning`) when fewer vehicles could be
+scheduled than the demand asked for, and shows a progress bar while it schedules many.
 
 **Set-point.**  With the PD loop and coupling of (2), the set-point that makes the vehicle
 follow s(t) exactly in the fault-free case is
@@ -37,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from tqdm import tqdm
 
 from .config import FAULT_KINDS, CAVConfig
 from .counter_rng import draw_key
@@ -48,6 +58,13 @@ FAULT_NONE = -1
 DIP_SPEED_STEP = 0.2    # [m/s] between candidate dip speeds v_c
 STANDSTILL_STEP = 0.1   # [s] between candidate standstill times T_h
 MAX_STANDSTILL = 60.0   # [s] longest standstill tried before the entry waits
+INSERTION_WAIT = 1.0    # [s] between insertion attempts of a vehicle that no dip fits
+PROGRESS_MIN_VEHICLES = 50  # a build scheduling more vehicles than this shows a progress bar ...
+PROGRESS_DELAY = 1.0        # [s] ... once it has run this long
+
+
+class UnmetDemandWarning(UserWarning):
+    """Fewer vehicles could be scheduled to enter within the horizon than the demand asked for."""
 
 
 @njit(cache=True, inline="always")
@@ -89,32 +106,54 @@ def _first_feasible(t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, v
                     grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin):
     """Index (m, k) of the first candidate (vcs[m], ths[m], bs[k]) without conflict, or (-1, -1).
 
-    Conflicts of successive candidates tend to sit at the same time, so the grid points around
-    the last conflict found are checked first (same answer, fewer checks).
+    ``comm`` holds the planned poses of the ``n_comm`` reserved vehicles, vehicle j's grid points
+    [comm_on[j, 0], comm_on[j, 1]) from row comm_on[j, 2] on.  Only those still on the map when
+    the candidate enters are checked.  Conflicts of successive candidates tend to sit at the same
+    time, so the grid points around the last conflict found are checked first.  Candidates share
+    their start: all cruise at vmax from (t0, s0), and the standstills (vc = 0) of one stopping
+    point b differ only in how long they hold.  A candidate is at the same pose as an earlier one
+    until they part (the end of the cruise, or of the shorter hold), so a conflict the earlier
+    one met before that is the later one's too (same answer, fewer checks).
     """
     ph = np.empty((N_PHASES, 4))
     dmin2 = dmin * dmin
     g_first = int(math.ceil(t0 / grid_dt - 1e-9))
+    live = np.empty(n_comm, dtype=np.int64)
+    n_live = 0
+    for j in range(n_comm):
+        if comm_on[j, 1] > g_first:
+            live[n_live] = j
+            n_live += 1
     hint = -1
+    g_cruise = n_grid  # earliest conflict found while cruising
+    g_hold = np.full(bs.shape[0], n_grid)  # per b: earliest conflict of a standstill before it drove on
     for m in range(vcs.shape[0]):
         for kb in range(bs.shape[0]):
             if not make_phases(ph, t0, s0, vmax, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box):
                 break
             bad = -1
-            if hint >= 0:
+            if g_cruise < n_grid and ph[1, 0] > g_cruise * grid_dt:
+                bad = g_cruise
+            elif vcs[m] == 0.0 and g_hold[kb] < n_grid and ph[3, 0] > g_hold[kb] * grid_dt:
+                bad = g_hold[kb]
+            elif hint >= 0:
                 for g in range(max(g_first, hint - 10), min(n_grid, hint + 11)):
-                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
+                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, live, n_live, hl, hw, dmin2):
                         bad = g
                         break
             if bad < 0:
                 for g in range(g_first, n_grid):
                     if profile_eval(ph, g * grid_dt)[0] >= l_tot:
                         break
-                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
+                    if _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, live, n_live, hl, hw, dmin2):
                         bad = g
                         break
             if bad < 0:
                 return m, kb
+            if ph[1, 0] > bad * grid_dt:
+                g_cruise = min(g_cruise, bad)
+            if vcs[m] == 0.0 and ph[3, 0] > bad * grid_dt:
+                g_hold[kb] = min(g_hold[kb], bad)
             hint = bad
             if vcs[m] >= vmax and ths[m] == 0.0:
                 break  # no dip at all: every stopping point b gives the same profile
@@ -122,25 +161,27 @@ def _first_feasible(t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, v
 
 
 @njit(cache=True, inline="always")
-def _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, n_comm, hl, hw, dmin2):
-    """Does the candidate ``ph`` meet a reserved vehicle at grid point g?"""
+def _conflict_at(ph, g, grid_dt, l_tot, route, table, comm, comm_on, live, n_live, hl, hw, dmin2):
+    """Does the candidate ``ph`` meet a reserved vehicle ``live[:n_live]`` at grid point g?"""
     s, _, _ = profile_eval(ph, g * grid_dt)
     if s >= l_tot:
         return False
     x, y, h = route_pose(table, route, s, 0.0)
-    for j in range(n_comm):
+    for q in range(n_live):
+        j = live[q]
         if g < comm_on[j, 0] or g >= comm_on[j, 1]:
             continue
-        dx, dy = comm[j, g, 0] - x, comm[j, g, 1] - y
-        if dx * dx + dy * dy < dmin2 or rectangles_overlap(x, y, h, comm[j, g, 0], comm[j, g, 1], comm[j, g, 2],
-                                                           hl, hw):
+        k = comm_on[j, 2] + g - comm_on[j, 0]
+        dx, dy = comm[k, 0] - x, comm[k, 1] - y
+        if dx * dx + dy * dy < dmin2 or rectangles_overlap(x, y, h, comm[k, 0], comm[k, 1], comm[k, 2], hl, hw):
             return True
     return False
 
 
 @njit(cache=True)
 def _fill_track(ph, route, table, l_tot, grid_dt, n_grid, out):
-    """Planned poses on the grid into ``out`` (n_grid, 3); returns the [first, end) grid range."""
+    """Planned poses on the grid into ``out`` (n_grid, 3) from row 0 on; returns the [first, end)
+    grid range."""
     g0 = int(math.ceil(ph[0, 0] / grid_dt - 1e-9))
     g = g0
     while g < n_grid:
@@ -148,7 +189,7 @@ def _fill_track(ph, route, table, l_tot, grid_dt, n_grid, out):
         if s >= l_tot:
             break
         x, y, h = route_pose(table, route, s, 0.0)
-        out[g, 0], out[g, 1], out[g, 2] = x, y, h
+        out[g - g0, 0], out[g - g0, 1], out[g - g0, 2] = x, y, h
         g += 1
     return g0, g
 
@@ -189,8 +230,7 @@ def draw_demand(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator):
         routes = [int(rng.choice(inter.routes_for(APPROACHES[a], TURNS[t])))
                   for a, t in zip(approach, turn, strict=True)]
         lanes = [inter.routes[r].entry_lane_id for r in routes]
-        l_in = cfg.intersection.approach_length
-        front_hi = max(0.0, l_in - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)
+        front_hi = _batch_front(cfg)
         for lane in sorted(set(lanes)):
             members = [k for k in range(n) if lanes[k] == lane]
             s = rng.uniform(0.4 * front_hi, front_hi)
@@ -219,6 +259,71 @@ def draw_demand(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator):
     return vehicles
 
 
+def _batch_front(cfg: CAVConfig) -> float:
+    """Furthest start [m] of a batch-mode vehicle on its approach at t = 0."""
+    return max(0.0, cfg.intersection.approach_length - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)
+
+
+def _box_speed(cfg: CAVConfig, turn_radius: float) -> float:
+    """Planned speed [m/s] through the crossing box on a route of turn radius [m] (0: straight)."""
+    M = cfg.speed_limit
+    return M if turn_radius == 0.0 else min(M, math.sqrt(cfg.vehicle.lateral_accel * turn_radius))
+
+
+def check_demand(cfg: CAVConfig, inter: Intersection, routes: list[int] | None = None) -> None:
+    """Refuse demand that no schedule can meet, naming the config fields to change.
+
+    Two cheap bounds, the same for every draw of the demand:
+
+    - a vehicle enters at M and slows at ``comfort_accel`` to its box speed v_box before the
+      box, which takes (M^2 - v_box^2) / (2 comfort_accel) [m] of the approach;
+    - an entry lane admits a vehicle at most every h = g / M [s], g [m] the scheduler's closest
+      same-lane spacing max(length + 2 margin, delta + margin), so within the horizon at most
+      floor(horizon / h) + 1 vehicles enter a lane (batch mode: plus those standing on its
+      approach at t = 0).  The demand may not ask for more vehicles than all its entry lanes
+      admit: ``n_min`` in batch mode, the expected number of arrivals min(n_max, 4 rate
+      horizon) in poisson mode.
+
+    :param routes: the routes of given vehicles (only the first bound applies); None: drawn
+        demand, every route of a turn with a positive probability in ``demand.turn_probs``.
+    :raises ValueError: when either bound is broken.
+    """
+    d, M, acc = cfg.demand, cfg.speed_limit, cfg.vehicle.comfort_accel
+    drawn = routes is None
+    if drawn:
+        routes = [r.index for r in inter.routes if d.turn_probs[TURNS.index(r.turn)] > 0.0]
+    for r in sorted(set(routes)):
+        row, route = inter.table[r], inter.routes[r]
+        vbox = _box_speed(cfg, row[C_R])
+        need = (M * M - vbox * vbox) / (2.0 * acc)
+        if need > row[C_LIN] + 1e-9:
+            raise ValueError(
+                f"demand: vehicles turning {route.turn} (route {r} from {route.approach}) must slow from "
+                f"speed_limit = {M:g} m/s to {vbox:.3g} m/s before the box, which takes {need:.4g} m at "
+                f"vehicle.comfort_accel = {acc:g} m/s^2, but intersection.approach_length is {row[C_LIN]:g} m; "
+                f"raise vehicle.comfort_accel, vehicle.lateral_accel or intersection.approach_length, lower "
+                f"speed_limit, or give {route.turn} turns probability 0 in demand.turn_probs")
+    if not drawn:
+        return
+    gap = max(cfg.vehicle.length + 2.0 * cfg.schedule_margin, cfg.delta + cfg.schedule_margin)
+    headway = gap / M
+    lanes = len({inter.routes[r].entry_lane_id for r in routes})
+    per_lane = math.floor(cfg.horizon / headway) + 1
+    if d.mode == "batch":
+        per_lane += math.floor(_batch_front(cfg) / gap) + 1
+        asked, what, fix = d.n_min, f"demand.n_min = {d.n_min}", "lower demand.n_min"
+    else:
+        asked = min(d.n_max, 4.0 * d.rate * cfg.horizon)
+        what = (f"{asked:.4g} expected arrivals: demand.rate = {d.rate:g} veh/s on each of 4 approaches over "
+                f"horizon = {cfg.horizon:g} s, at most demand.n_max = {d.n_max}")
+        fix = "lower demand.rate or demand.n_max"
+    if asked > lanes * per_lane:
+        raise ValueError(
+            f"demand: asks for {what}, but at most {lanes * per_lane} vehicles can enter within the horizon: "
+            f"{lanes} entry lanes, each admitting a vehicle at most every {headway:.3g} s (a spacing of {gap:g} m "
+            f"at speed_limit = {M:g} m/s); {fix}, or raise horizon, speed_limit or intersection.lanes")
+
+
 def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator,
                    vehicles: list | None = None) -> Scenario:
     """Draw demand (or take ``vehicles``: a list of (route, t_start, s_start)) and reserve.
@@ -227,11 +332,18 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     ``vehicles`` are given without a generator).
 
     Vehicle slots are numbered in FCFS order, so ``cav_0`` reaches the box first.
+
+    :raises ValueError: for demand that cannot be met by construction (:func:`check_demand`).
+    :warns UnmetDemandWarning: when fewer vehicles than asked for can enter within the horizon.
     """
-    if vehicles is None:
+    drawn = vehicles is None
+    if drawn:
+        check_demand(cfg, inter)
         vehicles = draw_demand(cfg, inter, rng)
     if len(vehicles) > cfg.max_vehicles:
         raise ValueError(f"vehicles: {len(vehicles)} given but demand.n_max = {cfg.max_vehicles}")
+    if not drawn:
+        check_demand(cfg, inter, routes=[int(r) for r, _, _ in vehicles])
     M, acc = cfg.speed_limit, cfg.vehicle.comfort_accel
     table, dt = inter.table, cfg.dt
     # align entries with the physics grid, then FCFS order by free-flow box arrival
@@ -243,8 +355,10 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     n_max = cfg.max_vehicles
     grid_dt = cfg.schedule_dt
     n_grid = int(math.ceil(cfg.horizon / grid_dt)) + 1
-    comm = np.zeros((max(len(vehicles), 1), n_grid, 3))
-    comm_on = np.zeros((max(len(vehicles), 1), 2), dtype=np.int64)
+    track = np.empty((n_grid, 3))  # one vehicle's planned poses on the grid
+    comm = np.empty((4096, 3))  # the reserved vehicles' tracks, one after the other (grows)
+    comm_on = np.zeros((max(len(vehicles), 1), 3), dtype=np.int64)  # [first, end) grid point, first row
+    n_rows = 0
     hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
     hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
     dmin = cfg.delta + cfg.schedule_margin
@@ -260,44 +374,63 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     delay = np.zeros(n_max)
     late = np.zeros(n_max)
     last_in_lane: dict[int, int] = {}
+    lane_entry: dict[int, float] = {}  # entry lane -> time [s] its last reserved vehicle passes s = 0
+    backed_up: set[int] = set()  # entry lanes whose backlog cannot enter before the horizon
     ph = np.empty((N_PHASES, 4))
     n_comm = 0
-    for i, (r, t0, s0) in enumerate(vehicles):
+    progress = tqdm(vehicles, desc="scheduling", unit="veh", leave=False, delay=PROGRESS_DELAY,
+                    disable=len(vehicles) <= PROGRESS_MIN_VEHICLES)
+    for i, (r, t0, s0) in enumerate(progress):
+        lane = inter.routes[r].entry_lane_id
+        if lane in backed_up:
+            continue  # behind a vehicle that cannot enter before the horizon
         row = table[r]
         l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
-        vbox = M if row[C_R] == 0.0 else min(M, math.sqrt(cfg.vehicle.lateral_accel * row[C_R]))
+        vbox = _box_speed(cfg, row[C_R])
         n_stand = int(round(MAX_STANDSTILL / STANDSTILL_STEP)) + 1
         dips = np.arange(vbox, 0.0, -DIP_SPEED_STEP)
         vcs = np.concatenate([dips, np.zeros(n_stand)])
         ths = np.concatenate([np.zeros(len(dips)), np.arange(n_stand) * STANDSTILL_STEP])
         bs = np.arange(0.0, l_in, b_step)
         t_try, s_try, wait = t0, s0, 0.0
+        while t_try - s_try / M < lane_entry.get(lane, -math.inf) and t_try < cfg.horizon:
+            wait += INSERTION_WAIT  # first in, first out: not onto the map before the vehicle ahead
+            t_try, s_try = round((t0 + s0 / M + wait) / dt) * dt, 0.0
         m = kb = -1
         while t_try < cfg.horizon:  # past the horizon the vehicle cannot enter: its slot stays empty
             m, kb = _first_feasible(t_try, s_try, M, vbox, acc, l_in, l_box, l_tot, r, table,
                                     vcs, ths, bs, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin)
             if m >= 0:
                 break
-            wait += 1.0  # no dip fits: enter the map later, at its start
-            t_try, s_try = t0 + s0 / M + wait, 0.0
-            t_try = round(t_try / dt) * dt
+            wait += INSERTION_WAIT  # no dip fits: enter the map later, at its start
+            t_try, s_try = round((t0 + s0 / M + wait) / dt) * dt, 0.0
         if m < 0:
+            backed_up.add(lane)
             continue
         make_phases(ph, t_try, s_try, M, vcs[m], ths[m], bs[kb], vbox, acc, l_in, l_box)
-        comm_on[n_comm] = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, comm[n_comm])
+        g0, g1 = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, track)
+        if n_rows + g1 - g0 > comm.shape[0]:
+            comm = np.concatenate([comm, np.empty((max(comm.shape[0], g1 - g0), 3))])
+        comm[n_rows:n_rows + g1 - g0] = track[:g1 - g0]
+        comm_on[n_comm] = g0, g1, n_rows
+        n_rows += g1 - g0
         n_comm += 1
         present[i] = True
         route[i] = r
-        lane = inter.routes[r].entry_lane_id
         entry_lane[i] = lane
         phases[i] = ph
         start_step[i] = int(round(t_try / dt))
         pred[i] = last_in_lane.get(lane, -1)
         last_in_lane[lane] = i
+        lane_entry[lane] = t_try - s_try / M
         free_arrival = t0 + (l_in - s0) / M
         planned_arrival = _time_at(ph, l_in)
         delay[i] = planned_arrival - free_arrival
         late[i] = wait
+    progress.close()
+    if int(present.sum()) < len(vehicles):
+        warnings.warn(_unmet_demand(cfg, len(vehicles), int(present.sum()), len(backed_up)), UnmetDemandWarning,
+                      stacklevel=2)
     fault = np.zeros((n_max, 4))
     fault[:, 0] = FAULT_NONE
     for fc in cfg.faults:
@@ -311,6 +444,22 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     for a in arrays.values():
         a.setflags(write=False)
     return Scenario(**arrays)
+
+
+def _unmet_demand(cfg: CAVConfig, asked: int, scheduled: int, lanes: int) -> str:
+    """The message of :class:`UnmetDemandWarning`: the counts and the config fields to change."""
+    d, M, acc = cfg.demand, cfg.speed_limit, cfg.vehicle.comfort_accel
+    fewer = "demand.rate or demand.n_max" if d.mode == "poisson" else "demand.n_min and demand.n_max"
+    msg = (f"demand: only {scheduled} of the {asked} vehicles asked for can be scheduled to enter within "
+           f"horizon = {cfg.horizon:g} s ({lanes} entry lane{'' if lanes == 1 else 's'} backed up past it); "
+           f"the other {asked - scheduled} slots stay empty. Lower {fewer}, or raise horizon")
+    stop = M * M / (2.0 * acc)
+    if stop > cfg.intersection.approach_length:
+        msg += (f". No vehicle can stop before the box: braking from speed_limit = {M:g} m/s at "
+                f"vehicle.comfort_accel = {acc:g} m/s^2 takes {stop:.4g} m, more than intersection.approach_length "
+                f"= {cfg.intersection.approach_length:g} m, so only waiting to enter resolves a conflict; raise "
+                f"those two or lower speed_limit")
+    return msg
 
 
 def _time_at(ph: np.ndarray, s_target: float) -> float:

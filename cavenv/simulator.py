@@ -14,7 +14,14 @@ with f_i the fault of (2) (:mod:`cavenv.faults`), :math:`y_i` the vehicle's meas
 and :math:`\hat{\dot p}_j` its same-lane predecessor's speed as received over V2V
 (:mod:`cavenv.v2v_channel`: the newest message, or in (20) read literally only a message
 arriving now; the ideal channel of (4) by default, where it is j's measurement now).  The
-coupling is on while the predecessor is on the road.  r* is sampled at the middle of the step,
+coupling is on while the predecessor is on the road.  With the newest message held
+(``channel.coupling: hold``) a message sent at :math:`t_s < t` is carried to t along j's
+plan, :math:`\hat{\dot p}_j = y_{\dot p, j}(t_s) + \dot s_j(t) - \dot s_j(t_s)` (exact
+while j keeps its plan, so a delay alone changes nothing), and when nothing from j is newer
+than ``channel.max_age`` the follower falls back from cooperative to autonomous following:
+no coupling, and no coupling feedforward in r* either (CACC practice with stale
+predecessor messages; cancelling a planned coupling term that the channel has switched off
+would act like a fault of k_c times the planned speed).  r* is sampled at the middle of the step,
 so that holding it over the step follows a ramp without lag (sampled at t_k the vehicle would
 settle M dt / 2 behind its plan).  Optional terms:
 
@@ -25,8 +32,11 @@ settle M dt / 2 behind its plan).  Optional terms:
 * sensor noise on the measured (and broadcast) state, ``noise.position`` / ``noise.speed``.
 
 Then speeds are kept non-negative (``p_dot < 0`` -> 0: the brakes hold the car, DESIGN.md note
-3).  Vehicles enter at their ``start_step`` (placed at the end of the step before, so a state at
-step k already holds every vehicle due by k), leave (status EXITED) when ``p`` passes the end of
+3; :func:`cavenv.group_model.speed_floor` is the same rule for the estimators).  Vehicles enter
+at their ``start_step`` (placed at the end of the step before, so a state at step k already
+holds every vehicle due by k) if their entry is clear (:func:`entry_clear`: no footprint on the road,
+a wreck included, within delta of theirs, bumper to bumper; otherwise the entry waits, with the
+plan not re-timed), leave (status EXITED) when ``p`` passes the end of
 the route, and stop for good (status CRASHED) when their footprint touches another's; a crashed
 car stays on the road as an obstacle.
 
@@ -88,7 +98,7 @@ from .group_model import DiscreteVehicle
 from .kalman_estimator import KalmanGains, design_kalman
 from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
-from .schedule import Scenario, setpoint_p
+from .schedule import Scenario, profile_eval, setpoint_p
 from .v2v_channel import (
     C_HISTORY,
     C_LITERAL,
@@ -339,7 +349,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     scratch = diagnosis_workspace()
     pose = np.zeros((N, 3))
     base = np.zeros((N, 4))
-    nearest = np.zeros(N)
+    nearest = np.full(N, np.inf)
     kind, gamma, thresh, hold_time, f_max = int(par[P_ESTIMATOR]), par[P_GAMMA], par[P_THRESH], par[P_HOLD], \
         par[P_FMAX]
     lam = par[P_LAMBDA]
@@ -359,8 +369,6 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 j = pred[b, i]
                 if j >= 0 and status[b, j] != DRIVING:
                     j = -1
-                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
-                r_p[i] = rn + dr[b, i, 0]
                 uc = 0.0
                 if j >= 0:
                     if not channel_on:
@@ -368,7 +376,15 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     elif literal:  # (20): rho_ij C_ij X_j(t - tau_ij), and the diagonal term always
                         uc = kc * ((rx_y[b, i, j, 2] if rx_new[b, i, j] else 0.0) - Y[b, i, 2])
                     elif rx_s[b, i, j] >= 0 and (k - rx_s[b, i, j]) * dt <= max_age:  # hold the newest
-                        uc = kc * (rx_y[b, i, j, 2] - Y[b, i, 2])
+                        v_j = rx_y[b, i, j, 2]
+                        if rx_s[b, i, j] < k:  # carried to t along j's plan (exact while j keeps it)
+                            v_j += (profile_eval(phases[b, j], t)[1]
+                                    - profile_eval(phases[b, j], rx_s[b, i, j] * dt)[1])
+                        uc = kc * (v_j - Y[b, i, 2])
+                    else:  # nothing fresh from j: autonomous following of the plan, no feedforward
+                        j = -1
+                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
+                r_p[i] = rn + dr[b, i, 0]
                 a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
                 f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
                                          fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
@@ -471,12 +487,13 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             leaving[i] = acc[b, i, A_EXITED_NOW] > 0.0
             fresh[i] = moved[i] and status[b, i] != CRASHED  # a car stopped by a collision is no data
             if status[b, i] == WAITING and present[b, i] and kn >= start_step[b, i]:
-                status[b, i] = DRIVING  # enter at (s_0, 0, v_0, 0)
-                X[b, i, 0] = phases[b, i, 0, 1]
-                X[b, i, 1] = 0.0
-                X[b, i, 2] = phases[b, i, 0, 2]
-                X[b, i, 3] = 0.0
-                fresh[i] = True
+                if entry_clear(b, i, table, route, phases, status, pose, hl + 0.5 * delta, hw, nearest, acc):
+                    status[b, i] = DRIVING  # enter at (s_0, 0, v_0, 0)
+                    X[b, i, 0] = phases[b, i, 0, 1]
+                    X[b, i, 1] = 0.0
+                    X[b, i, 2] = phases[b, i, 0, 2]
+                    X[b, i, 3] = 0.0
+                    fresh[i] = True
             on_road = status[b, i] == DRIVING or status[b, i] == CRASHED
             if not (on_road or fresh[i]):
                 if channel_on:  # a vehicle that left during this env step still listens, where it left
@@ -535,6 +552,33 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 if status[b, i] != WAITING:  # where it is, or where it left the road
                     x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
                     rec[m, b, i, R_POSE], rec[m, b, i, R_POSE + 1], rec[m, b, i, R_POSE + 2] = x, y, h
+
+
+@njit(cache=True, inline="always")
+def entry_clear(b, i, table, route, phases, status, pose, half_length, half_width, nearest, acc):
+    """May vehicle i of scenario b enter now?  Only if its footprint at the entry point,
+    lengthened to ``half_length`` [m] each way (half a car + delta / 2), touches no vehicle on
+    the road (driving or a wreck; the others lengthened the same, so bumpers stay delta
+    apart; a car in the next lane does not count).  If it enters, its pose goes into ``pose``
+    and the centre distances into ``nearest`` and the accumulator ``acc``, so that the
+    distance metrics see the step it entered on."""
+    x0, y0, h0 = route_pose(table, route[b, i], phases[b, i, 0, 1], 0.0)
+    d_min = np.inf
+    for j in range(status.shape[1]):
+        if j != i and (status[b, j] == DRIVING or status[b, j] == CRASHED):
+            if rectangles_overlap(x0, y0, h0, pose[j, 0], pose[j, 1], pose[j, 2], half_length, half_width):
+                return False
+            d_min = min(d_min, np.sqrt((pose[j, 0] - x0) ** 2 + (pose[j, 1] - y0) ** 2))
+    pose[i, 0], pose[i, 1], pose[i, 2] = x0, y0, h0
+    nearest[i] = d_min
+    acc[b, i, A_NEAREST] = d_min
+    acc[b, i, A_MIN_DIST] = min(acc[b, i, A_MIN_DIST], d_min)
+    for j in range(status.shape[1]):
+        if j != i and (status[b, j] == DRIVING or status[b, j] == CRASHED):
+            d = np.sqrt((pose[j, 0] - x0) ** 2 + (pose[j, 1] - y0) ** 2)
+            nearest[j] = min(nearest[j], d)
+            acc[b, j, A_MIN_DIST] = min(acc[b, j, A_MIN_DIST], d)
+    return True
 
 
 @njit(cache=True)

@@ -18,9 +18,15 @@ by minimising the objective (12),
 
 on the closed-form prediction of :mod:`controllers.prediction` (the exact discrete group model,
 Delta r held over each sub-interval as in Sec. V.C), then :math:`\theta_{j,k} =
-\Delta r_{j,k} / (\hat f_i \hat{\dot p}_j(t_k))` from the predicted speeds.  The law then
-runs on the live :math:`\hat f_i(t_k)` and :math:`\dot p_j(t_k)` sampled at the start of each
-sub-interval and held over it, the zero-order hold the prediction assumes.
+\Delta r_{j,k} / (\hat f_i \hat{\dot p}_j(t_k))` from the predicted speeds (logged).  The law
+is evaluated on the values the optimiser used, the estimate at the re-optimisation and the
+predicted speeds at the start of each sub-interval, so the increment applied over sub-interval
+k is exactly the optimised :math:`\Delta r_{j,k}`, held over it (the zero-order hold the
+prediction assumes).  *Deviation*: evaluated on the live :math:`\hat f_i(t_k)` and
+:math:`\dot p_j(t_k)` instead, the increment would scale with a converging estimate and feed
+back the speed it changes (a car pushed ahead goes faster, so it is pushed further), and the
+prediction the constraints were checked on would no longer hold; a stopped car has no gain at
+all.
 It re-optimises every ``reopt_interval`` seconds, when :math:`\hat f_i` has changed by more
 than ``reopt_change`` (relative; at most every ``reopt_min_interval``, 0.5 s, while the estimate
 converges) and at once
@@ -36,6 +42,36 @@ Variants:
   the bounds on Delta r.  This keeps the safe distance, and the car bodies apart, where the
   switch cannot.
 
+**Supervisor** (``constrained``).  Every re-optimisation compares plans on the same prediction,
+which runs ``tail`` seconds past the window with the last block held (so that a plan cannot
+leave a conflict just beyond its window).  A plan's rows are the speed rooms
+:math:`M - \dot p` of the vehicles [m/s] and the gap margins :math:`d - d_{ref}` of the
+footprint covers [m] (every pair that can meet, every sample, :meth:`_pair_references`), and
+the speeds themselves (:math:`\dot p \ge 0`: the linear prediction holds only while the
+plant's speed floor does not act; a plan that would stop a car and "reverse" it is not
+predicted right, and used to be accepted); its
+*shortfall* is the sum of the squared negative rows (the penalty's measure).  The fallback z_fb
+is whichever of two plans has the smaller shortfall: the status quo z_keep (the plan applied
+now, continued: its blocks still ahead, then its last block held; the receding-horizon
+fallback, predicted feasible when it was accepted) and the nominal set-points z = 0.  Applied
+is the first of
+
+.. math:: z_{fb} + \alpha\,(z^{opt} - z_{fb}),\qquad \alpha = 1, \tfrac12, \tfrac14,
+
+that is feasible (every row at least :math:`-\epsilon`, :math:`\epsilon` = ``ACCEPT_TOL``, the
+one tolerance the penalty loop also stops at), or else
+
+* brings no pair of footprint covers closer than touching (+ 0.1 m) where z_fb keeps them
+  apart, nor closer than z_fb where it does not (each row, within :math:`\epsilon`): a plan
+  may eat into the clearance ``margin`` to win elsewhere, never into contact; and
+* has no larger shortfall than z_fb;
+
+and z_fb itself if none is.  The status quo matters: once the FTC has moved cars, z = 0 is a
+jump of the set-point by up to ``max_delta_r`` and not the nominal run any more.  The rule holds
+in the prediction, which is the plant's own model (exact without noise, drag and channel
+effects: :mod:`controllers.prediction`) with the fault estimates held over the window; while an
+estimate converges, the 25 % re-optimisation rule (``reopt_change``) replans.
+
 Several faulty vehicles: all are excluded from tuning (17b) and all their estimates enter the
 prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
 """
@@ -46,6 +82,7 @@ import functools
 
 import numpy as np
 from numba import njit
+from threadpoolctl import ThreadpoolController
 
 from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.controller import ControllerInput
@@ -55,6 +92,15 @@ from cavenv.schedule import profile_eval
 from .prediction import WindowPrediction, predict_window
 
 VARIANTS = ("paper", "constrained")
+# one tolerance [m, m/s] for "feasible": where the penalty loop stops and what the supervisor accepts
+ACCEPT_TOL = 0.01
+
+
+@functools.lru_cache(maxsize=1)
+def _blas() -> ThreadpoolController:
+    """The process's BLAS pools: the optimiser's dense solves are small (tens of unknowns), so
+    extra BLAS threads only cost (9-20 s against 1.5 s per episode on a loaded 2-core machine)."""
+    return ThreadpoolController()
 
 
 class CollaborativeFTC:
@@ -69,26 +115,29 @@ class CollaborativeFTC:
     :param margin: clearance [m] kept between the footprint covers of two cars.
     :param speed_stride: every how many prediction samples the speed constraint is imposed.
     :param penalty: weight [1/(m^2 s)] of the squared constraint violations (``constrained``).
+    :param tail: the prediction (J, constraints, supervisor) goes on this long [s] after the
+        window with the last block held: a plan must not leave a conflict just past its window.
     """
 
     def __init__(self, variant: str = "constrained", window: float = 10.0, n_blocks: int = 5,
                  reopt_interval: float = 2.0, reopt_change: float = 0.25, margin: float = 1.0,
-                 speed_stride: int = 5, penalty: float = 1e3, reopt_min_interval: float = 0.5):
+                 speed_stride: int = 1, penalty: float = 1e3, reopt_min_interval: float = 0.5,
+                 tail: float = 5.0):
         if variant not in VARIANTS:
             raise ValueError(f"variant: {variant!r} is not one of {list(VARIANTS)}")
         if window <= 0 or n_blocks < 1 or reopt_interval <= 0 or reopt_change <= 0 or margin < 0 \
-                or speed_stride < 1 or reopt_min_interval < 0:
+                or speed_stride < 1 or reopt_min_interval < 0 or tail < 0:
             raise ValueError("window, reopt_interval, reopt_change must be > 0, n_blocks and speed_stride >= 1, "
                              f"margin >= 0; got window={window}, n_blocks={n_blocks}, "
                              f"reopt_interval={reopt_interval}, reopt_change={reopt_change}, margin={margin}, "
-                             f"speed_stride={speed_stride}")
+                             f"speed_stride={speed_stride}, tail={tail} (>= 0)")
         self.variant = variant
         self.name = "ftc" if variant == "constrained" else "ftc_paper"
         self.window, self.n_blocks = window, n_blocks
         self.reopt_interval, self.reopt_change = reopt_interval, reopt_change
         self.reopt_min_interval = reopt_min_interval
         self.margin, self.speed_stride = margin, speed_stride
-        self.penalty = penalty
+        self.penalty, self.tail = penalty, tail
         self.cfg: CAVConfig | None = None
         self.log: list[dict] = []
 
@@ -99,6 +148,7 @@ class CollaborativeFTC:
         self.inter = Intersection(config.intersection)
         self._can_meet = routes_can_meet(config.intersection, config.vehicle.width + 0.5)
         self._theta: np.ndarray | None = None   # (K, N) gains of the current window
+        self._plan: np.ndarray | None = None    # (K, N) the increments [m] of the accepted plan
         self._t_opt = -np.inf
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
@@ -117,7 +167,7 @@ class CollaborativeFTC:
         # back to a stale r*
         faulty = obs.detected.copy()
         if not faulty.any():
-            self._theta = None
+            self._theta = self._plan = None
             self._hold[:] = 0.0
             return dr  # (17): no fault declared, no tuning: exactly zero
         primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
@@ -128,16 +178,17 @@ class CollaborativeFTC:
                    and since >= self.reopt_min_interval - 1e-9)
         stale = (self._theta is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
         if stale:
-            self._optimise(obs, faulty, f)
+            with _blas().limit(limits=1, user_api="blas"):
+                self._optimise(obs, faulty, f)
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
             self._block = -1
         k = int((obs.t - self._t_opt + 1e-9) // self._block_dt)
-        if k != self._block:  # a new sub-interval: sample theta f_hat X_j and hold it (Sec. V.C)
+        if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
             self._block = k
             self._hold[:] = 0.0
             if k < self.n_blocks:
                 healthy = obs.active & ~faulty
-                self._hold[healthy] = self._theta[k, healthy] * f * obs.X[healthy, 2]
+                self._hold[healthy] = self._plan[k, healthy]
         dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
         return np.clip(dr, -self._bound, self._bound)
 
@@ -145,11 +196,11 @@ class CollaborativeFTC:
     def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float) -> None:
         cfg = self.cfg
         P = predict_window(cfg, obs.t, obs.X, obs.active, obs.pred, obs.plan, obs.f_hat, faulty,
-                           self.window, self.n_blocks)
+                           self.window, self.n_blocks, route=obs.route, tail=self.tail)
         self._block_dt = P.block_dt
         theta = np.zeros((self.n_blocks, obs.X.shape[0]))
         if len(P.tuned) == 0:
-            self._theta = theta
+            self._theta, self._plan = theta, np.zeros_like(theta)
             return
         if self.variant == "paper":
             z_ls = self._least_squares(P)
@@ -157,35 +208,48 @@ class CollaborativeFTC:
             z = z_ls if ok else np.zeros_like(z_ls)
             info = {"switch_on": bool(ok)}
         else:
-            z, info = self._constrained(P, obs)
+            z, info = self._constrained(P, obs, self._status_quo(obs.t, P))
         X = P.states(z)
-        per = (len(P.t) - 1) // self.n_blocks
         Z = z.reshape(self.n_blocks, len(P.tuned))
         for k in range(self.n_blocks):
-            speed = X[k * per, P.tuned, 2]
-            denom = f * speed
-            ok = np.abs(speed) > 0.5
-            theta[k, P.idx[P.tuned[ok]]] = Z[k, ok] / denom[ok]
+            speed = X[k * P.per, P.tuned, 2]
+            ok = np.abs(speed) > 0.5  # (17a) has no gain for a stopped car; its increment is applied as planned
+            theta[k, P.idx[P.tuned[ok]]] = Z[k, ok] / (f * speed[ok])
         self._theta = theta
+        self._plan = np.zeros_like(theta)
+        self._plan[:, P.idx[P.tuned]] = Z
         self.log.append({"t": obs.t, "f_hat": f, "J_pred": self._J(P, z), "J_pred_zero": self._J(P, 0 * z), **info})
 
-    def _weights(self, P: WindowPrediction) -> tuple[float, float]:
+    def _status_quo(self, t: float, P: WindowPrediction) -> np.ndarray:
+        """The plan applied now, continued: the blocks of the last accepted plan that are still
+        ahead (shifted to start now), its last block held after them; stacked like z.  The
+        receding-horizon fallback: it was predicted feasible when it was accepted."""
+        K = self.n_blocks
+        if self._plan is None:
+            return np.zeros(K * len(P.tuned))
+        shift = int((t - self._t_opt + 1e-9) // self._block_dt)
+        rows = np.minimum(np.arange(K) + shift, K - 1)
+        return self._plan[rows][:, P.idx[P.tuned]].ravel()
+
+    def _weights(self, P: WindowPrediction) -> tuple[float, np.ndarray]:
+        """The sample length h [s] and the weight vartheta x (time each entry of z is held) of
+        every entry of z in J (the last block also holds over the tail)."""
         h = self.cfg.decision_dt
-        per = (len(P.t) - 1) // self.n_blocks
-        return h, self.cfg.reward.setpoint_weight * h * per
+        held = np.bincount(P.block[:-1], minlength=self.n_blocks) * h
+        return h, np.repeat(self.cfg.reward.setpoint_weight * held, len(P.tuned))
 
     def _J(self, P: WindowPrediction, z: np.ndarray) -> float:
         """J of (12) over the window [m^2/s] for stacked increments z."""
         h, w = self._weights(P)
         e = self.cfg.speed_limit - P.states(z)[1:, :, 2]
-        return float(h * np.sum(e ** 2) + w * np.sum(z ** 2))
+        return float(h * np.sum(e ** 2) + np.sum(w * z ** 2))
 
     def _least_squares(self, P: WindowPrediction) -> np.ndarray:
         """Unconstrained minimiser of J: the normal equations (h Gv^T Gv + w I) z = h Gv^T e0."""
         h, w = self._weights(P)
         Gv = P.G[1:, :, 2, :].reshape(-1, P.G.shape[-1])
         e0 = (self.cfg.speed_limit - P.x_nom[1:, :, 2]).ravel()
-        z = np.linalg.solve(h * Gv.T @ Gv + w * np.eye(Gv.shape[1]), h * Gv.T @ e0)
+        z = np.linalg.solve(h * Gv.T @ Gv + np.diag(w), h * Gv.T @ e0)
         return np.clip(z, -self._bound, self._bound)
 
     def _poses(self, P: WindowPrediction, X: np.ndarray, route: np.ndarray) -> np.ndarray:
@@ -212,8 +276,8 @@ class CollaborativeFTC:
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
-        Every pair of predicted (driving) vehicles at every sample, except pairs whose
-        routes never come within a car width + 0.5 m of each other (parallel lanes: with
+        Every pair of predicted (driving) vehicles at every sample while both are on their
+        routes, except pairs whose routes never come within a car width + 0.5 m of each other (parallel lanes: with
         Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
         footprint covers the reference ``max(min(2 r + margin, planned distance - 0.1 m), 2 r + 0.1 m)``.
         """
@@ -221,7 +285,7 @@ class CollaborativeFTC:
         plan_p = np.array([[profile_eval(obs.plan[g], t)[0] for g in P.idx] for t in P.t])
         ia, ib = np.triu_indices(n, 1)
         ra, rb = obs.route[P.idx[ia]], obs.route[P.idx[ib]]
-        sel = np.broadcast_to(self._can_meet[ra, rb][None], (len(P.t), len(ia))).copy()
+        sel = self._can_meet[ra, rb][None] & P.on_road[:, ia] & P.on_road[:, ib]  # a car that left is gone
         sel[0] = False
         s_idx, p_idx = np.nonzero(sel)
         rows = np.repeat(np.arange(len(s_idx)), 9)
@@ -235,8 +299,9 @@ class CollaborativeFTC:
         ref = np.maximum(np.minimum(2.0 * radius + self.margin, d_plan - 0.1), 2.0 * radius + 0.1)
         return a, b, s, ca, cb, ref
 
-    def _constrained(self, P: WindowPrediction, obs: ControllerInput):
-        """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z.
+    def _constrained(self, P: WindowPrediction, obs: ControllerInput, z_keep: np.ndarray):
+        """min J + rho (sum max(0, ref - d)^2 + sum max(0, v - M)^2) within the bounds on z,
+        then the supervisor of the module docstring.
 
         ``d`` are the distances between the circles of the footprint covers (3 circles of radius
         r per car) of every pair-sample of :meth:`_pair_references`: keeping every circle pair
@@ -244,23 +309,29 @@ class CollaborativeFTC:
         An exterior quadratic penalty rather than hard constraints: it stays well posed when the
         fault has already eaten into a gap that no set-point change can restore at once.  J and
         the penalties are sums of squares, so the problem is solved as a bounded nonlinear least
-        squares (:func:`_levenberg_marquardt`), constraining the pair-samples
-        that come within 5 m (growing that set with what the solution brings near) and raising
-        the penalty until the predicted violations are below 5 cm.
+        squares (:func:`_levenberg_marquardt`) started from the status quo ``z_keep``,
+        constraining the pair-samples that come within 5 m (growing that set with what the
+        solution brings near) and raising the penalty until the predicted violations are below
+        ``ACCEPT_TOL``.
         """
         cfg = self.cfg
         a_all, b_all, s_all, ca_all, cb_all, ref_all = self._pair_references(P, obs)
         h, w = self._weights(P)
         Gp, Gv = P.G[:, :, 0, :], P.G[:, :, 2, :]
         stride = np.arange(1, len(P.t), self.speed_stride)
-        Gs = Gv[stride][:, P.tuned].reshape(-1, Gv.shape[-1])
-        v_room = (cfg.speed_limit + cfg.speed_tolerance - P.x_nom[stride][:, P.tuned, 2]).ravel()
-        # J = |e0 - Jv z|^2 + w |z|^2 = |U z - c|^2 + const with U^T U = Jv^T Jv + w I: a small
+        # speed rows of every predicted vehicle on the road (a faulty car's too, which the others
+        # change through the coupling): M - p_dot >= 0 (8), and p_dot >= 0, so that the plant's
+        # speed floor (a car braked to a stop stays there) never acts inside the linear prediction
+        Gv_s = Gv[stride].reshape(-1, Gv.shape[-1])
+        Gs = np.vstack([Gv_s, -Gv_s])
+        v_nom = np.where(P.on_road[stride], P.x_nom[stride][:, :, 2], np.nan).ravel()
+        v_room = np.nan_to_num(np.concatenate([cfg.speed_limit - v_nom, v_nom]), nan=np.inf)
+        # J = |e0 - Jv z|^2 + z^T W z = |U z - c|^2 + const with U^T U = Jv^T Jv + W: a small
         # residual instead of one per predicted speed keeps the least-squares steps cheap
         Jv = np.sqrt(h) * Gv[1:].reshape(-1, Gv.shape[-1])
         e0 = np.sqrt(h) * (cfg.speed_limit - P.x_nom[1:, :, 2]).ravel()
         nz = Gv.shape[-1]
-        Lc = np.linalg.cholesky(Jv.T @ Jv + w * np.eye(nz))
+        Lc = np.linalg.cholesky(Jv.T @ Jv + np.diag(w))
         U, c = Lc.T, np.linalg.solve(Lc, Jv.T @ e0)
         rho = [self.penalty]
         sel = [np.zeros(len(ref_all), dtype=bool)]
@@ -276,53 +347,88 @@ class CollaborativeFTC:
             return _circle_gaps(table, route_idx, p, offsets, a_all[mask], b_all[mask], s_all[mask], ca_all[mask],
                                 cb_all[mask])
 
+        # residuals and Jacobian keep only the violated rows (the others are 0 in both), of the
+        # same masks: both are evaluated at the same z by the solver
+        last: list = [None, None]  # the solver asks for the Jacobian where it just took residuals
+
+        def active_rows(z):
+            key = (z.tobytes(), rho[0], sel[0].tobytes())
+            if last[0] != key:
+                m_ = sel[0]
+                gaps = distances(z, m_)
+                speed = Gs @ z - v_room
+                last[:] = key, (m_, gaps, speed > 0.0, (ref_all[m_] - gaps[0]) > 0.0, speed)
+            return last[1]
+
         def residuals(z):
-            m_ = sel[0]
-            d, *_ = distances(z, m_)
-            return np.concatenate([U @ z - c, np.sqrt(rho[0]) * np.maximum(Gs @ z - v_room, 0.0),
-                                   np.sqrt(rho[0]) * np.maximum(ref_all[m_] - d, 0.0)])
+            m_, (d, *_), over, short, speed = active_rows(z)
+            return np.concatenate([U @ z - c, np.sqrt(rho[0]) * speed[over],
+                                   np.sqrt(rho[0]) * (ref_all[m_][short] - d[short])])
 
         def jacobian(z):
-            m_ = sel[0]
-            d, dx, dy, ha, hb = distances(z, m_)
-            a, b, s = a_all[m_], b_all[m_], s_all[m_]
-            over = (Gs @ z - v_room) > 0.0
-            short = (ref_all[m_] - d) > 0.0
+            m_, (d, dx, dy, ha, hb), over, short, _ = active_rows(z)
+            a, b, s = a_all[m_][short], b_all[m_][short], s_all[m_][short]
+            d, dx, dy, ha, hb = d[short], dx[short], dy[short], ha[short], hb[short]
             dd = np.maximum(d, 1e-9)
             # circle centres move with p along the heading (curvature neglected: Gauss-Newton)
             ta = (dx * np.cos(ha) + dy * np.sin(ha)) / dd
             tb = (dx * np.cos(hb) + dy * np.sin(hb)) / dd
             dd_dz = ta[:, None] * Gp[s, a] - tb[:, None] * Gp[s, b]
-            return np.vstack([U, np.sqrt(rho[0]) * Gs * over[:, None], -np.sqrt(rho[0]) * dd_dz * short[:, None]])
+            return np.vstack([U, np.sqrt(rho[0]) * Gs[over], -np.sqrt(rho[0]) * dd_dz])
 
         everything = np.ones(len(ref_all), dtype=bool)
+        n_speed = len(v_room)
+
+        def rows(z):
+            """Every constraint's margin: speed rooms [m/s], then circle pair-samples [m]."""
+            return np.concatenate([v_room - Gs @ z, distances(z, everything)[0] - ref_all])
 
         def margins(z):
             """Smallest speed room [m/s] and the margin of every circle pair-sample [m]."""
-            v = np.min(v_room - Gs @ z) if len(v_room) else np.inf
-            return v, distances(z, everything)[0] - ref_all
+            r = rows(z)
+            return r[:n_speed].min(initial=np.inf), r[n_speed:]
 
-        def worst(z):
-            v, d = margins(z)
-            return float(min(v, d.min(initial=np.inf)))
+        def shortfall(r):
+            """Squared violations summed (the penalty's measure of a plan)."""
+            return float(np.sum(np.minimum(r, 0.0) ** 2))
+
+        touch = 2.0 * self._circles()[1] + 0.1 - ref_all  # circles touching (+ 0.1 m), as a margin row
+
+        def acceptable(r, r_fb):
+            """Feasible; or no pair closer than touching where the fallback keeps it apart (nor
+            closer than the fallback where it does not) and no larger squared shortfall."""
+            if np.all(r >= -ACCEPT_TOL):
+                return True
+            gap, gap_fb = r[n_speed:], r_fb[n_speed:]
+            return bool(np.all(gap >= np.minimum(gap_fb, touch) - ACCEPT_TOL)) and shortfall(r) <= shortfall(r_fb)
 
         m = self._bound
-        z0 = np.zeros(nz)
-        z, status = z0, 0
-        sel[0] = margins(z0)[1] < 5.0
+        r_keep, r_zero = rows(z_keep), rows(np.zeros(nz))
+        fallback, r_fallback = (z_keep, r_keep) if shortfall(r_keep) <= shortfall(r_zero) else (np.zeros(nz), r_zero)
+        z, status = fallback, 0
+        sel[0] = margins(fallback)[1] < 5.0
         for _ in range(5):
             z, status = _levenberg_marquardt(residuals, jacobian, z, -m, m)
             v_margin, d_margin = margins(z)
             grown = sel[0] | (d_margin < 5.0)
-            if min(v_margin, d_margin.min(initial=np.inf)) >= -0.05 and (grown == sel[0]).all():
+            if min(v_margin, d_margin.min(initial=np.inf)) >= -ACCEPT_TOL and (grown == sel[0]).all():
                 break
             if (grown == sel[0]).all():
                 rho[0] *= 10.0
             sel[0] = grown
-        if worst(z) < min(worst(z0), 0.0) - 1e-6:
-            z = z0
-        return z, {"solver_status": status, "worst_margin": worst(z), "worst_margin_zero": worst(z0),
-                   "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}
+        # the optimum, else the largest step towards it from the fallback that is acceptable
+        for share in (1.0, 0.5, 0.25):
+            candidate = fallback + share * (z - fallback)
+            r_cand = rows(candidate)
+            if acceptable(r_cand, r_fallback):
+                break
+        else:
+            candidate, share, r_cand = fallback, 0.0, r_fallback
+        low = {name: float(r.min(initial=np.inf)) for name, r in (("worst_margin", r_cand),
+                                                                  ("worst_margin_keep", r_keep),
+                                                                  ("worst_margin_zero", r_zero))}
+        return candidate, {"solver_status": status, "accepted": share, **low,
+                           "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}
 
 
 @functools.lru_cache(maxsize=16)

@@ -3,8 +3,63 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+
+
+def _int_from(lo: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``lo``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value} is below {lo}; expected an integer >= {lo}")
+        return value
+    return parse
+
+
+def _config_file(text: str) -> Path:
+    """An argparse type: a YAML file holding a valid config (checked here, loaded by the command)."""
+    from cavenv.config import CAVConfig
+
+    try:
+        CAVConfig.from_yaml(text)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: {exc.strerror}; expected a YAML config file") from None
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return Path(text)
+
+
+def _writable(folder: Path, text: str) -> None:
+    """Raise ``ArgumentTypeError`` unless ``folder`` is, or can be made as, a writable folder."""
+    base = next(p for p in (folder, *folder.absolute().parents) if os.path.exists(p))
+    if not os.path.isdir(base):
+        raise argparse.ArgumentTypeError(f"{text}: {base} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text}: the folder {base} is not writable")
+
+
+def _out_folder(text: str) -> Path:
+    """An argparse type: an output folder that exists or can be made, and is writable."""
+    path = Path(text)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    _writable(path, text)
+    return path
+
+
+def _out_file(text: str) -> Path:
+    """An argparse type: an output file in a folder that exists or can be made, and is writable."""
+    path = Path(text)
+    if os.path.isdir(path):
+        raise argparse.ArgumentTypeError(f"{text} is a folder; expected a file name")
+    _writable(path.parent, text)
+    return path
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -13,31 +68,49 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run the paper's example (Sec. VI) and save a summary and pictures")
-    run.add_argument("--config", type=Path, default=None, help="YAML config (default: the paper's example)")
-    run.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
-    run.add_argument("--out", type=Path, default=Path("out/run"), help="output folder (default out/run)")
+    run.add_argument("--config", type=_config_file, default=None, help="YAML config (default: the paper's example)")
+    run.add_argument("--seed", type=_int_from(0), default=0, help="scenario seed (default 0)")
+    run.add_argument("--out", type=_out_folder, default=Path("out/run"), help="output folder (default out/run)")
     run.add_argument("--gif", action="store_true", help="also save the episode as an animated GIF")
 
     rep = sub.add_parser("reproduce", help="the paper's example with and without FTC: figures 5-8 and a summary")
-    rep.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output folder (default out/reproduce)")
-    rep.add_argument("--config", type=Path, default=None, help="YAML config (default configs/reproduce.yaml)")
-    rep.add_argument("--seed", type=int, default=None, help="scenario seed (default 688)")
+    rep.add_argument("--out", type=_out_folder, default=Path("out/reproduce"),
+                     help="output folder (default out/reproduce)")
+    rep.add_argument("--config", type=_config_file, default=None, help="YAML config (default configs/reproduce.yaml)")
+    rep.add_argument("--seed", type=_int_from(0), default=None, help="scenario seed (default 688)")
 
     unc = sub.add_parser("uncertainty", help="diagnosis and FTC safety against V2V packet drops and delays")
-    unc.add_argument("--out", type=Path, default=Path("out/uncertainty"),
+    unc.add_argument("--out", type=_out_folder, default=Path("out/uncertainty"),
                      help="output folder; runs already in it are reused (default out/uncertainty)")
-    unc.add_argument("--config", type=Path, default=None, help="YAML config (default configs/uncertainty.yaml)")
-    unc.add_argument("--seeds", type=int, default=5, help="noise and channel draws per point (default 5)")
+    unc.add_argument("--config", type=_config_file, default=None,
+                     help="YAML config (default configs/uncertainty.yaml)")
+    unc.add_argument("--seeds", type=_int_from(1), default=5, help="noise and channel draws per point (default 5)")
+    unc.add_argument("--workers", type=_int_from(1), default=2, help="worker processes (default 2)")
+
+    saf = sub.add_parser("safety", help="FTC against no FTC on fresh random fault draws: collisions, speeding, "
+                         "false alarms with 95 %% intervals")
+    saf.add_argument("--draws", type=_int_from(1), default=1000, help="random draws, each run with and without FTC "
+                     "(default 1000)")
+    saf.add_argument("--root-seed", type=_int_from(0), default=4242, help="root seed of the draws (default 4242, fixed "
+                     "before any tuning)")
+    saf.add_argument("--out", type=_out_folder, default=Path("out/safety"),
+                     help="output folder; cells already in it are reused (default out/safety)")
+    saf.add_argument("--workers", type=_int_from(1), default=2, help="worker processes (default 2)")
 
     bench = sub.add_parser("bench", help="measure simulator speed and compare with other simulators")
-    bench.add_argument("--out", type=Path, default=Path("out/bench.json"), help="JSON output (default out/bench.json)")
+    bench.add_argument("--out", type=_out_file, default=Path("out/bench.json"),
+                       help="JSON output (default out/bench.json)")
     bench.add_argument("--quick", action="store_true", help="shorter measurements (for tests)")
     bench.add_argument("--skip-external", action="store_true", help="do not measure highway-env and SUMO")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    """Run ``cavftc argv``; return the exit status (2, with a message, for bad input)."""
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse printed the usage and the error (or the help)
+        return int(exc.code or 0)
     try:
         if args.command == "run":
             from .run_example import run_example
@@ -51,12 +124,16 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "uncertainty":
             from .uncertainty_sweep import run_uncertainty
 
-            run_uncertainty(out_dir=args.out, config=args.config, seeds=args.seeds)
+            run_uncertainty(out_dir=args.out, config=args.config, seeds=args.seeds, workers=args.workers)
+        elif args.command == "safety":
+            from .safety_sweep import run_safety
+
+            run_safety(draws=args.draws, root_seed=args.root_seed, out_dir=args.out, workers=args.workers)
         elif args.command == "bench":
             from .bench import run_bench
 
             run_bench(out=args.out, quick=args.quick, external=not args.skip_external)
-    except ValueError as exc:  # bad input: say what was wrong, no traceback
+    except (ValueError, OSError) as exc:  # bad input or an unusable path: say what was wrong, no traceback
         print(f"cavftc {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import re
+
 import numpy as np
 import pytest
 
 from cavenv import cavftc_v0, rollout
+from cavenv.centralised import CentralisedEnv
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
 
@@ -65,6 +69,42 @@ def test_bad_action_raises_value_error_and_leaves_env_unchanged(env, kind):
     with pytest.raises(ValueError, match="actions"):
         env.step(BAD_ACTIONS[kind](_first(env)))
     assert_unchanged_then_usable(env, before)
+
+
+PER_AGENT_BAD = {
+    "shape3": np.zeros(3),
+    "shape1x2": np.zeros((1, 2)),
+    "scalar": 1.0,
+    "none": None,
+    "ragged": [1.0, [2.0]],
+    "string": "ab",
+    "numeric_strings": ["1.0", "2.0"],
+    "complex": np.array([1.0 + 1.0j, 0.0]),
+    "object": np.array([1.0, 2.0], dtype=object),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(PER_AGENT_BAD))
+def test_bad_action_names_the_agent_the_shape_and_the_bounds(env, kind):
+    agent = env.agents[-1]
+    before = snapshot(env)
+    with pytest.raises(ValueError) as info:
+        env.step({**zeros(env), agent: PER_AGENT_BAD[kind]})
+    msg = str(info.value)
+    assert f"actions[{agent!r}]" in msg and "(2,)" in msg and "[-30.0, 30.0] m" in msg, msg
+    assert_unchanged_then_usable(env, before)
+
+
+@pytest.mark.parametrize("action", [[1, -2], (0.5, 0.25), np.array([1.0, 2.0], dtype=np.float16)])
+def test_other_real_number_actions_are_accepted(env, action):
+    agent = env.agents[0]
+    a = cavftc_v0.parallel_env(SHORT)
+    a.reset(seed=0)
+    a.step(zeros(a))
+    oa, ra, *_ = a.step({**zeros(a), agent: np.asarray(action, dtype=np.float64)})
+    ob, rb, *_ = env.step({**zeros(env), agent: action})
+    assert ra == rb
+    np.testing.assert_array_equal(oa[agent], ob[agent])
 
 
 def test_one_bad_action_among_good_ones(env):
@@ -134,6 +174,113 @@ def test_step_before_reset():
     e.step(zeros(e))
 
 
+def test_step_after_the_episode_is_over_raises_until_reset():
+    e = cavftc_v0.parallel_env(SHORT)
+    e.reset(seed=0)
+    while e.agents:
+        e.step(zeros(e))
+    k = e._state.k
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match=r"episode is over.*reset\(\)"):
+            e.step({})
+    assert e._state.k == k <= e.config.n_steps  # not advanced any further
+    e.reset(seed=1)
+    e.step(zeros(e))
+
+
+# ---------------------------------------------------------------------- the AEC view
+AEC_BAD = {"nan": np.array([np.nan, 0.0]), "shape3": np.zeros(3), "none": None, "string": "1.0",
+           "numeric_strings": ["1.0", "2.0"]}
+
+
+@pytest.mark.parametrize("kind", sorted(AEC_BAD))
+@pytest.mark.parametrize("turn", ["first", "last"])
+def test_aec_bad_action_raises_at_that_agents_turn_and_the_env_stays_usable(kind, turn):
+    e = cavftc_v0.env(SHORT)
+    e.reset(seed=0)
+    agents = list(e.agents)
+    assert len(agents) > 1
+    ok = np.zeros(2, dtype=np.float32)
+    if turn == "last":
+        for _ in agents[:-1]:
+            e.step(ok)
+    agent = e.agent_selection
+    with pytest.raises(ValueError, match=re.escape(f"actions[{agent!r}]")):
+        e.step(AEC_BAD[kind])
+    assert e.agent_selection == agent and e.unwrapped._state.k == 0  # nothing stored, nothing stepped
+    e.step(ok)  # the same agent, now with a valid action
+    if turn == "first":
+        for _ in agents[1:]:
+            e.step(ok)
+    assert e.unwrapped._state.k == e.unwrapped.config.substeps  # one parallel step, the cycle completed
+    for _agent in e.agent_iter(max_iter=10 * len(agents)):  # and the episode runs on
+        _, reward, term, trunc, _ = e.last()
+        assert np.isfinite(reward)
+        e.step(None if term or trunc else ok)
+    assert e.unwrapped._state.k > e.unwrapped.config.substeps
+
+
+def test_aec_action_for_an_agent_that_is_done():
+    e = cavftc_v0.env(SHORT)
+    e.reset(seed=0)
+    for _agent in e.agent_iter(max_iter=20_000):
+        _, _, term, trunc, _ = e.last()
+        if term or trunc:
+            break
+        e.step(np.zeros(2, dtype=np.float32))
+    else:
+        pytest.fail("no agent finished")
+    agent = e.agent_selection
+    with pytest.raises(ValueError, match=re.escape(f"actions[{agent!r}]: the agent is done")):
+        e.step(np.zeros(2))
+    assert e.agent_selection == agent
+    e.step(None)  # the dead step PettingZoo expects works afterwards
+    assert agent not in e.agents
+
+
+# ---------------------------------------------------------------------- render before reset
+@pytest.mark.parametrize("make", [lambda: cavftc_v0.parallel_env(SHORT, render_mode="rgb_array"),
+                                  lambda: CentralisedEnv(SHORT, render_mode="rgb_array")],
+                         ids=["parallel", "centralised"])
+def test_render_before_reset_says_to_call_reset(make):
+    e = make()
+    with pytest.raises(RuntimeError, match=r"render\(\) before reset\(\)"):
+        e.render()
+    e.reset(seed=0)
+    assert e.render().ndim == 3
+
+
+def test_aec_render_before_reset_says_to_call_reset():
+    e = cavftc_v0.env(SHORT, render_mode="rgb_array")
+    with pytest.raises(AssertionError, match=r"reset\(\)"):  # PettingZoo's OrderEnforcingWrapper
+        e.render()
+    e.reset(seed=0)
+    assert e.render().ndim == 3
+
+
+# ---------------------------------------------------------------------- the centralised view
+def test_centralised_time_limit_is_a_truncation_and_stepping_after_the_end_raises():
+    env = CentralisedEnv(horizon=3.0, demand={"n_min": 4, "n_max": 4})
+    env.reset(seed=0)
+    zero = np.zeros(env.action_space.shape)
+    ends = [env.step(zero)[2:4] for _ in range(30)]
+    assert ends[:-1] == [(False, False)] * 29 and ends[-1] == (False, True)  # truncated, not terminated
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match=r"episode is over.*reset\(\)"):
+            env.step(zero)
+    env.reset(seed=0)
+    assert env.step(zero)[2:4] == (False, False)
+
+
+@pytest.mark.parametrize("action", [np.full(20, "0"), np.zeros(20, dtype=complex), [None] * 20])
+def test_centralised_refuses_actions_that_are_not_real_numbers(action):
+    env = CentralisedEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="real numbers"):
+        env.step(action)
+    env.step(np.zeros(env.action_space.shape))
+
+
 @pytest.mark.parametrize("mode", ["rgb", "ansi", "", 3])
 def test_bad_render_mode(mode):
     with pytest.raises(ValueError, match="render_mode"):
@@ -172,6 +319,69 @@ def test_unknown_agent_in_space_lookup(env):
         env.observation_space("cav_99")
     with pytest.raises(ValueError, match="unknown agent"):
         env.action_space("robot")
+
+
+# ---------------------------------------------------------------------- config values
+def test_yaml_exponent_floats_are_floats(tmp_path):
+    path = tmp_path / "cfg.yaml"
+    path.write_text("dt: 1e-2\ndecision_dt: 1E-1\nhorizon: 2.0e1\nvehicle: {kp: +5e-1, kd: 2e0}\n")
+    assert CAVConfig.from_yaml(path) == CAVConfig(dt=0.01, decision_dt=0.1, horizon=20.0,
+                                                  vehicle={"kp": 0.5, "kd": 2.0})
+
+
+@pytest.mark.parametrize("text", ["dt: '1e-2'\n", "dt: 1e-2s\n", "dt: one\n"])
+def test_yaml_strings_stay_strings(tmp_path, text):
+    path = tmp_path / "cfg.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match="dt: expected a number"):
+        CAVConfig.from_yaml(path)
+
+
+def test_numpy_scalars_count_as_the_python_numbers_they_stand_for():
+    cfg = CAVConfig(dt=np.float32(0.01), horizon=np.int64(50), n_neighbors=np.int32(3),
+                    vehicle={"air_drag": np.bool_(True), "kp": np.float16(0.5)},
+                    demand={"n_min": np.int64(2), "n_max": np.uint8(5),
+                            "turn_probs": tuple(np.array([0.6, 0.2, 0.2], dtype=np.float32))},
+                    faults=[{"vehicle": np.int64(1), "onset": np.float64(2.5)}])
+    plain = CAVConfig(dt=0.01, horizon=50.0, n_neighbors=3, vehicle={"air_drag": True, "kp": 0.5},
+                      demand={"n_min": 2, "n_max": 5, "turn_probs": (0.6, 0.2, 0.2)},
+                      faults=[{"vehicle": 1, "onset": 2.5}])
+    assert cfg == plain and cfg.config_hash() == plain.config_hash()
+    assert type(cfg.horizon) is float and type(cfg.n_neighbors) is int and type(cfg.vehicle.air_drag) is bool
+    assert json.loads(json.dumps(cfg.to_dict())) == plain.to_dict()
+
+
+@pytest.mark.parametrize(("data", "field"), [
+    ({"dt": np.bool_(True)}, "dt"),
+    ({"n_neighbors": np.float64(3.0)}, "n_neighbors"),
+    ({"n_neighbors": np.float32(3.0)}, "n_neighbors"),
+    ({"dt": np.complex128(0.01)}, "dt"),
+    ({"vehicle": {"air_drag": np.int64(1)}}, "vehicle.air_drag"),
+    ({"dt": np.float32("nan")}, "dt"),
+])
+def test_numpy_scalars_follow_the_same_type_rules(data, field):
+    with pytest.raises(ValueError, match=f"^{re.escape(field)}: "):
+        CAVConfig.from_dict(data)
+
+
+@pytest.mark.parametrize(("text", "problem"), [
+    ("dt: [0.01, 0.02\nhorizon: 10\n", "line 2"),
+    ("dt: !!python/object/apply:os.system ['true']\n", "no tags such as !!python"),
+    ("vehicle:\n\tkp: 1\n", "line 2"),
+])
+def test_invalid_yaml_names_the_file_and_the_place(tmp_path, text, problem):
+    path = tmp_path / "cfg.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: not valid YAML") as info:
+        CAVConfig.from_yaml(path)
+    assert problem in str(info.value)
+
+
+def test_config_errors_in_a_yaml_file_name_the_file(tmp_path):
+    path = tmp_path / "cfg.yaml"
+    path.write_text("dt: -1\n")
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: dt: -1.0 s is out of range"):
+        cavftc_v0.parallel_env(path)
 
 
 # ---------------------------------------------------------------------- rollout controllers

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -43,4 +45,56 @@ def test_bad_config_path_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("dt: -1\n")
     assert main(["run", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
-    assert "dt: -1.0 s is out of range" in capsys.readouterr().err
+    assert f"cavftc run: error: argument --config: {bad}: dt: -1.0 s is out of range" in capsys.readouterr().err
+
+
+def test_help_returns_0(capsys):
+    assert main(["run", "--help"]) == 0
+    assert "--config" in capsys.readouterr().out
+
+
+BAD_ARGUMENTS = {  # name: (argv from the tmp folder, what stderr must say after "cavftc <cmd>: error: ")
+    "missing_config": (lambda d: ["run", "--config", str(d / "nope.yaml")],
+                       "argument --config: {d}/nope.yaml: No such file or directory"),
+    "config_is_a_folder": (lambda d: ["reproduce", "--config", str(d)], "argument --config: {d}: Is a directory"),
+    "malformed_yaml": (lambda d: ["run", "--config", str(d / "bad.yaml")],
+                       "argument --config: {d}/bad.yaml: not valid YAML at line 3"),
+    "python_tag": (lambda d: ["uncertainty", "--config", str(d / "tag.yaml"), "--out", str(d / "o")],
+                   "argument --config: {d}/tag.yaml: not valid YAML at line 1"),
+    "out_is_a_file": (lambda d: ["run", "--out", str(d / "file.txt")],
+                      "argument --out: {d}/file.txt exists and is not a folder"),
+    "out_under_a_file": (lambda d: ["reproduce", "--out", str(d / "file.txt" / "sub")],
+                         "argument --out: {d}/file.txt/sub: {d}/file.txt is a file, not a folder"),
+    "bench_out_is_a_folder": (lambda d: ["bench", "--quick", "--skip-external", "--out", str(d)],
+                              "argument --out: {d} is a folder; expected a file name"),
+    "negative_seed": (lambda d: ["run", "--seed", "-5"], "argument --seed: -5 is below 0"),
+    "seed_not_a_number": (lambda d: ["reproduce", "--seed", "1.5"], "argument --seed: '1.5' is not an integer"),
+    "no_seeds": (lambda d: ["uncertainty", "--seeds", "0", "--out", str(d / "o")], "argument --seeds: 0 is below 1"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_ARGUMENTS))
+def test_bad_arguments_exit_2_naming_the_argument(tmp_path, capsys, case):
+    (tmp_path / "bad.yaml").write_text("dt: 0.01\nhorizon: [1, 2\nseed: 3\n")
+    (tmp_path / "tag.yaml").write_text(f"dt: !!python/object/apply:os.system ['touch {tmp_path}/pwned']\n")
+    (tmp_path / "file.txt").write_text("not a folder\n")
+    argv, said = BAD_ARGUMENTS[case]
+    argv = argv(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"cavftc {argv[0]}: error: {said.format(d=tmp_path)}" in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "pwned").exists() and not (tmp_path / "o").exists()
+
+
+def test_unwritable_out_folder(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    if os.access(locked, os.W_OK):  # root may write anywhere: use a folder even root cannot write to
+        locked = Path("/proc/1")
+        if not locked.is_dir() or os.access(locked, os.W_OK):
+            pytest.skip("no unwritable folder available")
+    assert main(["run", "--out", str(locked / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"cavftc run: error: argument --out: {locked}/run: the folder {locked} is not writable" in err

@@ -127,21 +127,22 @@ def _state_at(cfg, seed, k):
     return params, sc, batch, st
 
 
-def test_prediction_matches_the_simulator_over_a_short_window():
+def test_prediction_matches_the_simulator_over_the_window():
     cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}]})
     params, sc, batch, st = _state_at(cfg, 0, 300)
     active = st.status[0] == DRIVING
     faulty = np.zeros(cfg.max_vehicles, dtype=bool)
     faulty[1] = True
     P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.full(10, -0.5), faulty,
-                       2.0, 2)
+                       10.0, 5, route=sc.route)
     sim = st
     for s in range(1, len(P.t)):
         sim, _, _ = advance(params, batch, sim, np.zeros((1, 10, 2)), cfg.substeps)
-        # exact ZOH at decision_dt vs the 0.01 s plant, r* sampled at mid-interval in both: a few
-        # cm and cm/s over 2 s (a planned acceleration switch inside a 0.1 s interval costs most)
-        np.testing.assert_allclose(P.x_nom[s, :, 0], sim.X[0, P.idx, 0], atol=0.05)
-        np.testing.assert_allclose(P.x_nom[s, :, 2], sim.X[0, P.idx, 2], atol=0.1)
+        # the plant's model, r* at every physics mid-step: exact up to rounding and the exits
+        driving = sim.status[0, P.idx] == DRIVING
+        assert P.on_road[s][driving].all()  # on_road: may still be on the road under some plan
+        np.testing.assert_allclose(P.x_nom[s, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
+        np.testing.assert_allclose(P.x_nom[s, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
 
 
 def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
@@ -149,20 +150,22 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
     params, sc, batch, st = _state_at(cfg, 1, 200)
     active = st.status[0] == DRIVING
     P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10),
-                       np.zeros(10, dtype=bool), 4.0, 4)
+                       np.zeros(10, dtype=bool), 4.0, 4, route=sc.route)
     z = np.zeros(P.G.shape[-1])
     z[len(P.tuned) + 2] = 1.0  # a unit increment for the third tuned vehicle in block 1
-    # recompute by hand with the group model: x_{s+1} = Ad x_s + Bd (r* + S dz)
+    # recompute by hand with the plant's group model, physics step by physics step:
+    # x_{k+1} = Ad x_k + Bd (r* + S dz), dz held over its block
     Ad, Bd, _ = group_discrete(cfg.vehicle, np.array([list(P.idx).index(p) if p in P.idx else -1
-                                                       for p in sc.pred[P.idx]]), cfg.decision_dt)
+                                                       for p in sc.pred[P.idx]]), cfg.dt)
     per = (len(P.t) - 1) // 4
     x = np.zeros(4 * len(P.idx))
     for s in range(len(P.t) - 1):
         u = np.zeros(2 * len(P.idx))
         if s // per == 1:
             u[2 * P.tuned[2]] = 1.0
-        x = Ad @ x + Bd @ u
-        np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-12)
+        for _ in range(cfg.substeps):
+            x = Ad @ x + Bd @ u
+        np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-10)
 
 
 # ---------------------------------------------------------------------- bad input

@@ -29,6 +29,7 @@ def test_predict_and_update_are_the_textbook_equations():
     A = rng.normal(size=(5, 5))
     P = A @ A.T + np.eye(5)
     z = rng.normal(size=5)
+    z[2] = 5.0  # driving: the speed floor (tested below) does not act
     Pp, zp = P.copy(), z.copy()
     kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, zp, Pp, 3.0, 0.5, -0.2, np.empty((6, 5)))
     u = np.concatenate([m.Gamma_r @ [3.0, 0.5] + m.Gamma_u * -0.2, [0.0]])
@@ -135,3 +136,14 @@ def test_the_steady_state_covariance_is_what_the_filter_reaches():
     st, _, _ = advance(params, batch, SimState.initial(params, batch), np.zeros((1, cfg.max_vehicles, 2)), 500)
     on = st.status[0] == DRIVING
     np.testing.assert_allclose(np.sqrt(st.P[0, on, 4, 4]), params.kalman.steady_fault_std(), rtol=1e-4)
+
+
+def test_predict_keeps_the_speed_floor():
+    """A car braking at a standstill is predicted standing, as the plant holds it (issue 8)."""
+    cfg = CAVConfig.from_dict({"noise": NOISY, "diagnosis": {"estimator": "kalman"}})
+    m = _model(cfg)
+    kf = design_kalman(cfg, m)
+    z = np.array([50.0, 0.0, 0.0, 0.0, 0.0])
+    P = np.eye(5)
+    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, z, P, 20.0, 0.0, 0.0, np.empty((6, 5)))  # r behind
+    assert z[2] == 0.0 and z[0] == 50.0

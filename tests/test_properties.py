@@ -30,17 +30,21 @@ def env_configs(draw, faults=True):
     # kd keeps the loop stable (any kd > 0) and bounded in its response: 0.3 .. 3 times critical
     kd = draw(st.floats(0.3, 3.0)) * 2.0 * math.sqrt(kp)
     # the horizon is a multiple of decision_dt, at least 0.5 s
+    speed_limit = draw(st.floats(5.0, 20.0))
+    # long enough to brake from the speed limit to a turn at the default comfort_accel (2 m/s^2):
+    # shorter approaches are refused (cavenv.schedule.check_demand)
+    approach = max(draw(st.floats(50.0, 120.0)), speed_limit ** 2 / 4.0 + 10.0)
     data = {
         "dt": dt,
         "decision_dt": round(sub * dt, 10),
         "horizon": round(draw(st.integers(0, 60).map(lambda k: k + math.ceil(0.5 / (sub * dt)))) * sub * dt, 10),
-        "speed_limit": draw(st.floats(5.0, 20.0)),
+        "speed_limit": speed_limit,
         "n_neighbors": draw(st.integers(0, 6)),
         "max_delta_r": draw(st.floats(0.5, 10.0)),
         "v2v_range": draw(st.floats(20.0, 400.0)),
         "vehicle": {"kp": kp, "kd": min(kd, 20.0), "kc": draw(st.floats(0.0, 2.0))},
         "intersection": {"lanes": draw(st.integers(1, 3)),
-                         "approach_length": draw(st.floats(50.0, 120.0)),
+                         "approach_length": approach,
                          "exit_length": draw(st.floats(10.0, 40.0)),
                          "corner_radius": draw(st.floats(0.0, 12.0))},
         "demand": {"mode": draw(st.sampled_from(["batch", "poisson"])), "n_min": 1, "n_max": n,

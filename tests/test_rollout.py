@@ -3,7 +3,10 @@ the controller interface, and summarize() with hand-computed answers."""
 
 from __future__ import annotations
 
+import importlib
 import json
+import tracemalloc
+import zipfile
 from dataclasses import fields
 
 import numpy as np
@@ -17,6 +20,7 @@ from controllers.nominal import NominalController
 
 CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1, "n_max": 8}, "horizon": 8.0,
                            "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})
+rollout_module = importlib.import_module("cavenv.rollout")  # the package's ``rollout`` is the function
 SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
                 "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "max_decel_mps2", "J",
                 "energy_kJ", "energy_kJ_per_km", "duration_s", "J27_mean"}
@@ -106,6 +110,61 @@ def test_load_rejects_other_files(tmp_path):
         Trajectory.load(p)
 
 
+
+def _saved(traj, path, **changes):
+    """Save ``traj``'s fields to ``path`` with some of them replaced."""
+    np.savez(path, **{**{f.name: np.asarray(getattr(traj, f.name)) for f in fields(Trajectory)}, **changes})
+    return path
+
+
+def _flip_inside(path, member):
+    """Corrupt the compressed bytes of one member of a .npz in place."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    raw = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    mid = start + info.compress_size // 2
+    raw[mid:mid + 64] = bytes(b ^ 0xFF for b in raw[mid:mid + 64])
+    path.write_bytes(bytes(raw))
+
+
+def test_load_names_the_path_of_a_corrupt_file(traj, tmp_path):
+    good = traj.save(tmp_path / "good").read_bytes()
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    corrupt = {"truncated": good[:len(good) // 2], "junk": b"not a trajectory at all", "empty": b"",
+               "array": (tmp_path / "array.npy").read_bytes()}
+    for name, data in corrupt.items():
+        p = tmp_path / f"{name}.npz"
+        p.write_bytes(data)
+        with pytest.raises(ValueError, match=f"{name}.npz: not a readable cavftc trajectory"):
+            Trajectory.load(p)
+    p = traj.save(tmp_path / "flipped")
+    _flip_inside(p, "X.npy")  # zlib.error or a bad CRC, found only when X is read
+    with pytest.raises(ValueError, match="flipped.npz: not a readable cavftc trajectory"):
+        Trajectory.load(p)
+
+
+def test_load_checks_shapes_and_kinds(traj, tmp_path):
+    T, N = traj.X.shape[:2]
+    bad = {"X": (np.zeros((T, N, 3)), rf"field X has shape \({T}, {N}, 3\), expected \({T}, {N}, 4\)"),
+           "nearest": (np.zeros((T - 1, N)), rf"field nearest has shape \({T - 1}, {N}\), expected \({T}, {N}\)"),
+           "route": (np.zeros(N + 1, dtype=np.int64), rf"field route has shape \({N + 1},\), expected \({N},\)"),
+           "t": (np.zeros((T, 1)), "field t has shape"),
+           "active": (np.zeros((T, N)), "field active holds float64 values, expected boolean ones"),
+           "config_json": (np.asarray("{not json"), "field config_json is not a valid configuration")}
+    for name, (value, match) in bad.items():
+        p = _saved(traj, tmp_path / f"bad_{name}.npz", **{name: value})
+        with pytest.raises(ValueError, match=f"bad_{name}.npz: {match}"):
+            Trajectory.load(p)
+    # every (T, N) field one vehicle short, consistently: N no longer matches the saved config
+    short = {name: getattr(traj, name)[..., :N - 1] if getattr(traj, name).ndim == 1 else getattr(traj, name)[:, :N - 1]
+             for name in ("X", "r", "r_nominal", "f", "f_hat", "xy", "heading", "active", "status", "nearest",
+                          "power", "detected_at", "route", "present")}
+    p = _saved(traj, tmp_path / "short.npz", **short)
+    with pytest.raises(ValueError, match=f"short.npz: .*{N - 1} vehicle slots.*demand.n_max = {N}"):
+        Trajectory.load(p)
+
+
 def test_same_seed_identical_and_seeds_differ(traj):
     again = rollout(CFG, None, seed=3, stop_when_done=False)
     for f in fields(Trajectory):
@@ -140,6 +199,51 @@ def test_stop_when_done_ends_when_everyone_has_left(alone_cfg):
     full = rollout(alone_cfg, None, 0, scenario=sc, stop_when_done=False)
     assert len(full.t) == alone_cfg.n_steps
     np.testing.assert_array_equal(full.X[:len(tr.t)], tr.X)
+
+
+# ---------------------------------------------------------------------- memory
+def test_a_recording_over_the_budget_is_refused_before_it_runs():
+    with pytest.raises(ValueError, match="max_record_bytes"):
+        rollout(CFG, None, 0, max_record_bytes=1000)
+    # issue 8, case 10: one hour of 100 slots is 4.4 GB at 122 bytes per vehicle-step
+    big = CFG.replace(horizon=3600.0, demand={"n_max": 100})
+    assert rollout_module.record_bytes(big) == 360_000 * (100 * 122 + 8)
+    with pytest.raises(ValueError, match=r"4\.39 GB .*horizon, lower demand\.n_max, or pass a larger max_record_bytes"):
+        rollout(big, None, 0)
+
+
+def test_the_record_bytes_count_every_recorded_array(traj):
+    arrays = [getattr(traj, f.name) for f in fields(Trajectory)
+              if isinstance(getattr(traj, f.name), np.ndarray) and getattr(traj, f.name).ndim >= 2]
+    # xy and heading are views of one pose array
+    nbytes = sum(a.nbytes for a in arrays) + traj.t.nbytes
+    assert nbytes == rollout_module.record_bytes(CFG)
+
+
+def test_an_episode_that_ends_early_holds_only_what_it_ran(short_roads):
+    # 64 slots for 600 s would be 469 MB; the batch has left after about 50 s
+    cfg = CAVConfig.from_dict({**short_roads, "demand": {"n_min": 1, "n_max": 64}, "horizon": 600.0})
+    full = rollout_module.record_bytes(cfg)
+    rollout(cfg.replace(horizon=10.0, demand={"n_max": 1}), None, 0)  # compile outside the measurement
+    tracemalloc.start()
+    try:
+        tr = rollout(cfg, None, 0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(tr.t) < cfg.n_steps // 5
+    assert peak < full / 4, (peak, full)
+
+
+def test_recording_in_chunks_changes_nothing(monkeypatch):
+    whole = rollout(CFG, NominalController(), seed=3, stop_when_done=False)
+    monkeypatch.setattr(rollout_module, "CHUNK_BYTES", 1)  # one decision step a chunk
+    chunked = rollout(CFG, NominalController(), seed=3, stop_when_done=False)
+    for f in fields(Trajectory):
+        a, b = getattr(whole, f.name), getattr(chunked, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and a.shape == b.shape, f.name
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
 
 
 # ---------------------------------------------------------------------- controllers
@@ -254,9 +358,9 @@ def test_summarize_known_answers():
     assert m["controller"] == "hand" and m["seed"] == 7
     assert m["vehicles"] == 2
     assert m["exited"] == 1 and m["collisions"] == 1
-    assert m["min_distance_m"] == 1.0  # 0.5 is after vehicle 1 crashed
-    assert m["delta_violation_steps"] == 2  # both vehicles at row 1
-    assert m["delta_violation_s"] == 0.5  # one time step with a violation
+    assert m["min_distance_m"] == 0.5  # the step vehicle 1 crashed on counts (issue 8, case 5)
+    assert m["delta_violation_steps"] == 3  # both vehicles at row 1, vehicle 1 at its crash row 2
+    assert m["delta_violation_s"] == 1.0  # two time steps with a violation
     speeds = np.array([10.0, 8.0, 10.2, 6.0, 9.0])
     assert m["mean_speed_ratio"] == pytest.approx(speeds.mean() / 10.0)
     assert m["speeding_s"] == 0.5  # 10.2 > 10 + 0.05 once

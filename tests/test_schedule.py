@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import math
+import time
+import warnings
 
 import numpy as np
 import pytest
 from conftest import planned_s, planned_v, single_vehicle
 
+from cavenv import schedule
 from cavenv.config import CAVConfig
 from cavenv.geometry import C_LIN, C_LTOT, Intersection
 from cavenv.safety import overlap_matrix
 from cavenv.schedule import (
     FAULT_NONE,
     N_PHASES,
+    UnmetDemandWarning,
     build_scenario,
     draw_demand,
     make_phases,
@@ -288,3 +292,86 @@ def test_no_vehicle_is_reserved_to_enter_after_the_horizon():
     for seed in range(3):
         sc = build_scenario(cfg, inter, np.random.default_rng(seed))
         assert np.all(sc.start_step[sc.present] < cfg.n_steps)
+
+
+# ---------------------------------------------------------------------- demand that cannot be met
+SLOW_BRAKES = {"speed_limit": 60.0, "vehicle": {"comfort_accel": 0.1}, "intersection": {"approach_length": 50.0}}
+HEAVY = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 2.0, "n_max": 100}, "horizon": 60.0})
+
+
+def test_turns_that_cannot_slow_to_their_box_speed_are_refused():
+    # 18 km of braking from 60 m/s at 0.1 m/s^2 on a 50 m approach: no turning vehicle can be planned
+    cfg = CAVConfig.from_dict(SLOW_BRAKES)
+    inter = Intersection(cfg.intersection)
+    for fields_named in ("speed_limit", "vehicle.comfort_accel", "intersection.approach_length", "demand.turn_probs"):
+        with pytest.raises(ValueError, match=fields_named.replace(".", r"\.")):
+            build_scenario(cfg, inter, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="turning left"):  # also for given vehicles
+        build_scenario(cfg, inter, None, vehicles=[(inter.route_index("S", "left"), 0.0, 0.0)])
+    # straight vehicles need not slow, so a lone one is fine
+    build_scenario(cfg, inter, None, vehicles=[(inter.route_index("S", "straight"), 0.0, 0.0)])
+
+
+@pytest.mark.parametrize(("demand", "field"), [({"mode": "poisson", "rate": 2.0, "n_max": 256}, "demand.rate"),
+                                               ({"n_min": 256, "n_max": 256}, "demand.n_min")])
+def test_more_vehicles_than_can_enter_within_the_horizon_are_refused(demand, field):
+    # at 1 m/s a lane admits a car every 7 s: at most 15 per lane enter within 100 s
+    cfg = CAVConfig.from_dict({"speed_limit": 1.0, "demand": demand, "horizon": 100.0})
+    with pytest.raises(ValueError, match=rf"{field}.*at most \d+ vehicles can enter within the horizon"):
+        build_scenario(cfg, Intersection(cfg.intersection), np.random.default_rng(0))
+
+
+def test_unmet_demand_warns_with_the_counts():
+    # straight only, but no vehicle can brake on the approach: conflicts are solved only by waiting
+    cfg = CAVConfig.from_dict({**SLOW_BRAKES, "horizon": 20.0,
+                               "demand": {"turn_probs": [1.0, 0.0, 0.0], "n_min": 100, "n_max": 100}})
+    inter = Intersection(cfg.intersection)
+    with pytest.warns(UnmetDemandWarning) as record:
+        sc = build_scenario(cfg, inter, np.random.default_rng(0))
+    assert sc.n_present < 100
+    msg = str(record[0].message)
+    assert f"only {sc.n_present} of the 100 vehicles" in msg
+    for name in ("horizon", "demand.n_min", "vehicle.comfort_accel", "intersection.approach_length"):
+        assert name in msg, name
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnmetDemandWarning)
+        build_scenario(BATCH, Intersection(BATCH.intersection), np.random.default_rng(0))  # met: silent
+
+
+def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out(monkeypatch):
+    # 100 arrivals in about 12 s, more than the box serves in 60 s: it used to take 2,575 scheduling
+    # attempts (40 s); behind a car that cannot enter before the horizon nobody is tried again
+    calls = []
+    inner = schedule._first_feasible
+
+    def counted(*args):
+        calls.append(args[0])
+        assert len(calls) <= 600, "too many scheduling attempts"
+        return inner(*args)
+
+    monkeypatch.setattr(schedule, "_first_feasible", counted)
+    inter = Intersection(HEAVY.intersection)
+    start = time.perf_counter()
+    with pytest.warns(UnmetDemandWarning, match="of the 100 vehicles"):
+        sc = build_scenario(HEAVY, inter, np.random.default_rng(0))
+    assert time.perf_counter() - start < 30.0
+    M = HEAVY.speed_limit
+    passes = sc.phases[:, 0, 0] - sc.phases[:, 0, 1] / M  # when each vehicle passes the map start
+    idx = np.flatnonzero(sc.present)
+    assert np.all(sc.start_step[idx] < HEAVY.n_steps)
+    for i in idx:  # no vehicle enters before the one ahead of it in its lane
+        if sc.pred[i] >= 0:
+            assert passes[sc.pred[i]] <= passes[i], i
+    _check_scenario(HEAVY, sc, inter)
+    _check_plan_is_conflict_free(HEAVY, sc, inter)
+
+
+def test_progress_bar_only_when_scheduling_many(monkeypatch, capsys):
+    monkeypatch.setattr(schedule, "PROGRESS_DELAY", 0.0)
+    cfg = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.1, "n_max": 60}, "horizon": 400.0})
+    inter = Intersection(cfg.intersection)
+    sc = build_scenario(cfg, inter, np.random.default_rng(0))
+    assert sc.n_present > schedule.PROGRESS_MIN_VEHICLES
+    assert "scheduling" in capsys.readouterr().err
+    build_scenario(BATCH, Intersection(BATCH.intersection), np.random.default_rng(0))
+    assert capsys.readouterr().err == ""
