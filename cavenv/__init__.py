@@ -4,6 +4,8 @@
 environment; :func:`rollout` runs one closed-loop episode for research code.
 """
 
+import gymnasium
+
 from . import cavftc_v0
 from .config import CAVConfig, FaultConfig, make_config
 from .controller import Controller, ControllerInput
@@ -13,3 +15,6 @@ from .rollout import Trajectory, rollout
 __all__ = ["cavftc_v0", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
            "Trajectory", "rollout", "summarize", "per_vehicle_objective"]
 __version__ = "0.1.0"
+
+# the single-agent Gymnasium view: gymnasium.make("cavftc/Centralised-v0", **config overrides)
+gymnasium.register("cavftc/Centralised-v0", entry_point="cavenv.centralised:CentralisedEnv")

@@ -162,6 +162,9 @@ class CAVFTCEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
+        if seed is not None:  # every possible agent's, also those that join later (own streams)
+            for k, agent in enumerate(self.possible_agents):
+                self._act_space[agent].seed(int(np.random.SeedSequence([seed, k]).generate_state(1)[0]))
         options = dict(options or {})
         scenario = options.pop("scenario", None)
         if options:  # PettingZoo's API test passes arbitrary options: warn, do not fail
@@ -234,7 +237,8 @@ class CAVFTCEnv(ParallelEnv):
         t = self._state.k * self.config.dt
         return np.concatenate([X.ravel(), driving, [t]]).astype(np.float32)
 
-    def render(self):
+    def render(self, mode: str | None = None):
+        """The frame of ``render_mode``; ``mode`` (older callers, e.g. RLlib) is accepted and ignored."""
         if self.render_mode is None:
             gymnasium.logger.warn("render() without render_mode: pass render_mode='rgb_array' or 'human'")
             return None

@@ -23,7 +23,7 @@ from .simulator import DRIVING, WAITING
 class CentralisedEnv(gymnasium.Env):
     """``gymnasium.Env`` over all vehicles of one :class:`~cavenv.cavftc_v0.CAVFTCEnv`."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(self, config=None, render_mode: str | None = None, **overrides: Any):
         self.env = CAVFTCEnv(config, render_mode=render_mode, **overrides)

@@ -359,3 +359,39 @@ def test_neighbour_slot_known_answer(v2v, visible):
         else:
             np.testing.assert_array_equal(slot, 0.0)
         np.testing.assert_array_equal(obs[a][19:], 0.0)  # the second slot is empty
+
+
+def test_pettingzoo_seed_test_over_joins():
+    """Issue 9: seed_test failed ('Incorrect actions' at step 32) because the action spaces of
+    agents that join after reset were not seeded; 120 cycles see every join of seed 0's episode."""
+    from pettingzoo.test import seed_test
+
+    seed_test(lambda: cavftc_v0.env(), num_cycles=120)
+    parallel_seed_test(lambda: cavftc_v0.parallel_env(), num_cycles=120)
+
+
+def test_every_possible_agents_action_space_is_seeded_at_reset():
+    samples = []
+    for _ in range(2):
+        env = cavftc_v0.parallel_env()
+        env.reset(seed=3)
+        samples.append([env.action_space(a).sample() for a in env.possible_agents])
+    np.testing.assert_array_equal(samples[0], samples[1])
+    assert len({tuple(s) for s in samples[0]}) == len(samples[0])  # each agent its own stream
+
+
+def test_render_accepts_and_ignores_a_mode():
+    env = cavftc_v0.parallel_env(render_mode="rgb_array", horizon=2.0)
+    env.reset(seed=0)
+    assert np.array_equal(env.render("human"), env.render())
+
+
+def test_the_centralised_env_is_registered_with_gymnasium():
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make("cavftc/Centralised-v0", horizon=3.0, demand={"n_min": 4, "n_max": 4})
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert "human" in env.unwrapped.metadata["render_modes"]
