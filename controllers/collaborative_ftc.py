@@ -147,7 +147,6 @@ class CollaborativeFTC:
         self._bound = config.max_delta_r
         self.inter = Intersection(config.intersection)
         self._can_meet = routes_can_meet(config.intersection, config.vehicle.width + 0.5)
-        self._theta: np.ndarray | None = None   # (K, N) gains of the current window
         self._plan: np.ndarray | None = None    # (K, N) the increments [m] of the accepted plan
         self._t_opt = -np.inf
         self._f_opt = 0.0
@@ -167,7 +166,7 @@ class CollaborativeFTC:
         # back to a stale r*
         faulty = obs.detected.copy()
         if not faulty.any():
-            self._theta = self._plan = None
+            self._plan = None
             self._hold[:] = 0.0
             return dr  # (17): no fault declared, no tuning: exactly zero
         primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
@@ -176,7 +175,7 @@ class CollaborativeFTC:
         since = obs.t - self._t_opt
         changed = (abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3)
                    and since >= self.reopt_min_interval - 1e-9)
-        stale = (self._theta is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
+        stale = (self._plan is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
         if stale:
             with _blas().limit(limits=1, user_api="blas"):
                 self._optimise(obs, faulty, f)
@@ -198,9 +197,8 @@ class CollaborativeFTC:
         P = predict_window(cfg, obs.t, obs.X, obs.active, obs.pred, obs.plan, obs.f_hat, faulty,
                            self.window, self.n_blocks, route=obs.route, tail=self.tail)
         self._block_dt = P.block_dt
-        theta = np.zeros((self.n_blocks, obs.X.shape[0]))
         if len(P.tuned) == 0:
-            self._theta, self._plan = theta, np.zeros_like(theta)
+            self._plan = np.zeros((self.n_blocks, obs.X.shape[0]))
             return
         if self.variant == "paper":
             z_ls = self._least_squares(P)
@@ -209,16 +207,15 @@ class CollaborativeFTC:
             info = {"switch_on": bool(ok)}
         else:
             z, info = self._constrained(P, obs, self._status_quo(obs.t, P))
-        X = P.states(z)
         Z = z.reshape(self.n_blocks, len(P.tuned))
-        for k in range(self.n_blocks):
-            speed = X[k * P.per, P.tuned, 2]
-            ok = np.abs(speed) > 0.5  # (17a) has no gain for a stopped car; its increment is applied as planned
-            theta[k, P.idx[P.tuned[ok]]] = Z[k, ok] / (f * speed[ok])
-        self._theta = theta
-        self._plan = np.zeros_like(theta)
+        self._plan = np.zeros((self.n_blocks, obs.X.shape[0]))
         self._plan[:, P.idx[P.tuned]] = Z
-        self.log.append({"t": obs.t, "f_hat": f, "J_pred": self._J(P, z), "J_pred_zero": self._J(P, 0 * z), **info})
+        # the paper's gains of (17a), theta = Delta r / (f_hat p_dot) at each block start (reported;
+        # NaN where the car is nearly stopped and (17a) has no gain: its increment applies as planned)
+        speed = P.states(z)[np.arange(self.n_blocks) * P.per][:, P.tuned, 2]
+        theta = np.where(np.abs(speed) > 0.5, Z / np.where(np.abs(speed) > 0.5, f * speed, 1.0), np.nan)
+        self.log.append({"t": obs.t, "f_hat": f, "theta": theta, "J_pred": self._J(P, z),
+                         "J_pred_zero": self._J(P, 0 * z), **info})
 
     def _status_quo(self, t: float, P: WindowPrediction) -> np.ndarray:
         """The plan applied now, continued: the blocks of the last accepted plan that are still
