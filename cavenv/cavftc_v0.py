@@ -89,18 +89,18 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .config import CAVConfig, make_config
 from .geometry import C_LTOT
+from .objective import reward_scale
 from .observations import build_observations, obs_bounds, obs_dim
 from .schedule import Scenario, build_scenario
 from .simulator import (
     A_CRASHED_NOW,
     A_DELTA_TIME,
-    A_DR2,
     A_ENERGY,
     A_EXITED_NOW,
     A_FAULT,
     A_MIN_DIST,
     A_NEAREST,
-    A_SPEED_ERR,
+    A_OBJECTIVE,
     A_SPEEDING_TIME,
     CRASHED,
     DRIVING,
@@ -195,12 +195,13 @@ class CAVFTCEnv(ParallelEnv):
         self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps, inplace=True)
         acc = acc[0]
         w = cfg.reward
+        scale = reward_scale(w.objective_weight, cfg.speed_limit)
         rewards, terms, truncs, accs = {}, {}, {}, {}
         truncate = self._state.k >= cfg.n_steps
         rows = acc.tolist()
         for a in self.agents:
             r = rows[self._index[a]]
-            rewards[a] = -(w.speed_weight * r[A_SPEED_ERR] + w.setpoint_weight * r[A_DR2]
+            rewards[a] = -(scale * r[A_OBJECTIVE]
                            + w.delta_penalty * r[A_DELTA_TIME] + w.speeding_penalty * r[A_SPEEDING_TIME]
                            + w.collision_penalty * r[A_CRASHED_NOW] + w.energy_weight * 1e-3 * r[A_ENERGY])
             done = r[A_EXITED_NOW] > 0 or r[A_CRASHED_NOW] > 0

@@ -197,8 +197,9 @@ class EnergyConfig(_Validated):
 class RewardConfig(_Validated):
     """Weights of the per-agent reward built from J of (12) plus safety penalties."""
 
-    speed_weight: float = _f(1.0, 0.0, 1e6, "1/s", "weight of the integral of ((M - p_dot)/M)^2")
-    setpoint_weight: float = _f(0.01, 0.0, 1e6, "1/(m^2 s)", "vartheta of (12): weight of the integral of |dr|^2")
+    objective_weight: float = _f(1.0, 0.0, 1e6, "", "weight of J of (12) divided by M^2 (cavenv.objective): "
+                                 "at this weight the speed term is the integral of ((M - p_dot)/M)^2")
+    setpoint_weight: float = _f(0.01, 0.0, 1e6, "1/s^2", "vartheta of (12): weight of |dr|^2 against (M - p_dot)^2")
     delta_penalty: float = _f(10.0, 0.0, 1e6, "1/s", "penalty per second closer than delta to another vehicle")
     collision_penalty: float = _f(100.0, 0.0, 1e6, "", "one-off penalty when the footprint hits another")
     speeding_penalty: float = _f(1.0, 0.0, 1e6, "1/s", "penalty per second faster than M + speed_tolerance")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .objective import objective_rate
 from .rollout import Trajectory
 from .simulator import CRASHED, EXITED
 
@@ -32,7 +33,8 @@ def summarize(traj: Trajectory) -> dict:
     n = int(traj.present.sum())
     accel = np.diff(speed, axis=0) / dt
     moving = act[1:] & act[:-1]
-    J = float(np.sum(np.where(act, (M - speed) ** 2 + cfg.reward.setpoint_weight * np.sum(dr ** 2, -1), 0.0)) * dt)
+    J = float(np.sum(np.where(act, objective_rate(speed, np.sum(dr ** 2, -1), M, cfg.reward.setpoint_weight), 0.0))
+              * dt)
     return {
         "controller": traj.controller,
         "seed": traj.seed,

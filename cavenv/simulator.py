@@ -96,6 +96,7 @@ from .faults import fault_accel, sensor_offset
 from .geometry import C_LTOT, Intersection, route_elevation, route_pose
 from .group_model import DiscreteVehicle
 from .kalman_estimator import KalmanGains, design_kalman
+from .objective import objective_rate
 from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
 from .schedule import Scenario, profile_eval, setpoint_p
@@ -120,14 +121,15 @@ from .v2v_channel import (
 WAITING, DRIVING, EXITED, CRASHED = 0, 1, 2, 3
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
-A_SPEED_ERR, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
+# A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].
+A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
     A_FAULT, A_RNOM, A_NEAREST, A_ENERGY = range(11)
 N_ACC = 11
 
 # Layout of the scalar parameter vector passed to the kernel.
 P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_ESTIMATOR, P_GAMMA, P_THRESH, \
     P_HOLD, P_FMAX, P_LAMBDA, P_MASS, P_AERO, P_ROLL, P_ETA, P_REGEN, P_DRAG, P_CHANNEL, P_NOISE, \
-    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = range(28)
+    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT, P_VARTHETA = range(29)
 
 _ESTIMATOR_CODES = {"none": EST_NONE, "adaptive_observer": EST_OBSERVER, "kalman": EST_KALMAN}
 
@@ -169,7 +171,7 @@ class SimParams:
                             e.regeneration_efficiency if e.regeneration else 0.0,
                             aero / e.mass if v.air_drag else 0.0, float(not cfg.channel_ideal),
                             float(nz.process_accel > 0.0), nz.position, nz.speed, cfg.intersection.grade,
-                            e.mass * e.gravity])
+                            e.mass * e.gravity, cfg.reward.setpoint_weight])
         return cls(cfg, Intersection(cfg.intersection), model, observer, kalman,
                    diagnosis_matrices(model, observer, kalman, noise_L), scalars, channel_parameters(cfg))
 
@@ -331,7 +333,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
-    grade, weight = par[P_GRADE], par[P_WEIGHT]
+    grade, weight, vartheta = par[P_GRADE], par[P_WEIGHT], par[P_VARTHETA]
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
     max_age = cpar[C_MAX_AGE] + 1e-9
@@ -460,9 +462,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             # 4. integrals for the reward, (12)
             for i in range(N):
                 if moved[i]:
-                    e = (M - X[b, i, 2]) / M
-                    acc[b, i, A_SPEED_ERR] += e * e * dt
-                    acc[b, i, A_DR2] += (dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2) * dt
+                    dr2 = dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2
+                    acc[b, i, A_OBJECTIVE] += objective_rate(X[b, i, 2], dr2, M, vartheta) * dt
+                    acc[b, i, A_DR2] += dr2 * dt
                     if nearest[i] < delta:
                         acc[b, i, A_DELTA_TIME] += dt
                     if X[b, i, 2] > M + tol:

@@ -225,8 +225,9 @@ def test_known_first_observation_and_lateral_reward():
     for _ in range(30):  # run in first so that the speed has settled
         env.step({"cav_0": np.array([0.0, 0.0], np.float32)})
     _, rew, _, _, infos = env.step({"cav_0": np.array([0.0, 1.0], np.float32)})
-    # only vartheta * |dr|^2 * decision_dt = 0.01 * 1 * 0.1 is paid; the speed term is ~ 1e-11
-    assert rew["cav_0"] == pytest.approx(-cfg.reward.setpoint_weight * 1.0 * cfg.decision_dt, rel=1e-4)
+    # only (12)'s vartheta |dr|^2 decision_dt = 0.01 * 1 * 0.1 [m^2/s] is paid, scaled by 1 / M^2
+    # (cavenv.objective); the speed term is ~ 1e-9
+    assert rew["cav_0"] == pytest.approx(-cfg.reward.setpoint_weight * 1.0 * cfg.decision_dt / M ** 2, rel=1e-4)
     info = infos["cav_0"]
     assert info["speed"] == pytest.approx(M, abs=0.02)
     assert not info["collided"] and not info["exited"] and info["delta_violation_s"] == 0.0
