@@ -88,12 +88,20 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .config import CAVConfig, make_config
+from .episode import (
+    add_carry,
+    carry_partial_step,
+    empty_carry,
+    entered_during,
+    episode_over,
+    horizon_reached,
+    step_rewards,
+    step_terminated,
+)
 from .geometry import C_LTOT
-from .objective import reward_scale
 from .observations import build_observations, obs_bounds, obs_dim
 from .schedule import Scenario, build_scenario
 from .simulator import (
-    A_CRASHED_NOW,
     A_DELTA_TIME,
     A_ENERGY,
     A_EXITED_NOW,
@@ -104,6 +112,7 @@ from .simulator import (
     A_SPEEDING_TIME,
     CRASHED,
     DRIVING,
+    EXITED,
     WAITING,
     BatchScenario,
     SimParams,
@@ -121,19 +130,30 @@ class CAVFTCEnv(ParallelEnv):
                 "is_parallelizable": True}
 
     def __init__(self, config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
+                 fixed_agents: bool = False, normalize_actions: bool = False, max_cycles: int | None = None,
                  **overrides: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} or None")
+        for name, flag in (("fixed_agents", fixed_agents), ("normalize_actions", normalize_actions)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"{name}: expected True or False, got {flag!r}")
+        if max_cycles is not None and (isinstance(max_cycles, bool)
+                                       or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1):
+            raise ValueError(f"max_cycles: expected None or a positive integer (env steps), got {max_cycles!r}")
         self.config = make_config(config, **overrides)
         self.render_mode = render_mode
+        self.fixed_agents = bool(fixed_agents)
+        self.normalize_actions = bool(normalize_actions)
+        self.max_cycles = None if max_cycles is None else int(max_cycles)
         self.params = SimParams.from_config(self.config)
         n = self.config.max_vehicles
         self.possible_agents = [f"cav_{i}" for i in range(n)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         lo, hi = obs_bounds(self.config, float(self.params.inter.table[:, C_LTOT].max()))
-        self._obs_space = {a: gymnasium.spaces.Box(lo, hi, (obs_dim(self.config),), np.float32)
-                           for a in self.possible_agents}
-        m = np.float32(self.config.max_delta_r)
+        if self.fixed_agents:  # the presence flag
+            lo, hi = np.append(lo, np.float32(0.0)), np.append(hi, np.float32(1.0))
+        self._obs_space = {a: gymnasium.spaces.Box(lo, hi, (len(lo),), np.float32) for a in self.possible_agents}
+        m = np.float32(1.0 if self.normalize_actions else self.config.max_delta_r)
         self._act_space = {a: gymnasium.spaces.Box(-m, m, (2,), np.float32) for a in self.possible_agents}
         big = np.float32(1e6)
         self.state_space = gymnasium.spaces.Box(-big, big, (5 * n + 1,), np.float32)
@@ -143,10 +163,12 @@ class CAVFTCEnv(ParallelEnv):
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
         self.scenario: Scenario | None = None
-        self._obs_buf = np.zeros((n, obs_dim(self.config)))
+        self._obs_buf = np.zeros((n, obs_dim(self.config) + self.fixed_agents))
         self._pose_buf = np.zeros((n, 3))
         self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
         self._finished: set[str] = set()
+        self._carry = empty_carry((1, n))
+        self._cycles = 0
         self._viewer = None
 
     # ------------------------------------------------------------------ spaces
@@ -178,9 +200,14 @@ class CAVFTCEnv(ParallelEnv):
         self._batch = BatchScenario.stack([scenario])
         self._state = SimState.initial(self.params, self._batch)
         self._finished = set()
-        self._run_until_someone_drives()
-        self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
-        self._live = set(self.agents)
+        self._cycles = 0
+        self._carry = empty_carry((1, self.config.max_vehicles))
+        if self.fixed_agents:
+            self.agents = list(self.possible_agents)
+        else:
+            self._run_until_someone_drives()
+            self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
+        self._live = self._driving()
         obs = self._observations(self.agents)
         return obs, self._infos(dict.fromkeys(self.agents))
 
@@ -192,22 +219,19 @@ class CAVFTCEnv(ParallelEnv):
                                "to start a new one")
         dr = self._actions_to_array(actions)
         cfg = self.config
-        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], cfg.substeps, inplace=True)
-        acc = acc[0]
-        w = cfg.reward
-        scale = reward_scale(w.objective_weight, cfg.speed_limit)
-        rewards, terms, truncs, accs = {}, {}, {}, {}
-        truncate = self._state.k >= cfg.n_steps
+        acc = self._advance(dr)
+        self._cycles += 1
+        truncate = bool(horizon_reached(cfg, self._state.k)) or (self.max_cycles is not None
+                                                                  and self._cycles >= self.max_cycles)
+        if self.fixed_agents:
+            return self._step_fixed(acc, truncate)
+        rew = step_rewards(cfg, acc[None])[0].tolist()
+        term = step_terminated(acc[None])[0].tolist()
         rows = acc.tolist()
+        rewards, terms, truncs, accs = {}, {}, {}, {}
         for a in self.agents:
-            r = rows[self._index[a]]
-            rewards[a] = -(scale * r[A_OBJECTIVE]
-                           + w.delta_penalty * r[A_DELTA_TIME] + w.speeding_penalty * r[A_SPEEDING_TIME]
-                           + w.collision_penalty * r[A_CRASHED_NOW] + w.energy_weight * 1e-3 * r[A_ENERGY])
-            done = r[A_EXITED_NOW] > 0 or r[A_CRASHED_NOW] > 0
-            terms[a] = done
-            truncs[a] = truncate and not done
-            accs[a] = r
+            i = self._index[a]
+            rewards[a], terms[a], truncs[a], accs[a] = rew[i], term[i], truncate and not term[i], rows[i]
         leaving = {a for a in self.agents if terms[a] or truncs[a]}
         self._finished |= leaving
         staying = [a for a in self.agents if a not in leaving]
@@ -221,7 +245,7 @@ class CAVFTCEnv(ParallelEnv):
         if joined:  # after a run-on, their first observations are of the later time they enter
             obs.update(self._observations(joined))
             infos.update(self._infos(dict.fromkeys(joined)))
-        for a in joined:
+        for a in joined:  # their partial first step is carried into their first full one
             rewards[a], terms[a], truncs[a] = 0.0, False, False
         self.agents = sorted(staying + joined, key=self._index.__getitem__)
         self._live = set(self.agents)
@@ -277,8 +301,10 @@ class CAVFTCEnv(ParallelEnv):
             if unknown:
                 raise ValueError(f"actions: unknown agent(s) {unknown}; agents are "
                                  f"cav_0 .. cav_{len(self.possible_agents) - 1}")
-            raise ValueError(f"actions: agent(s) {extra} are not on the road (they have left or not "
-                             f"entered yet); live agents are {self.agents}")
+            if not self.fixed_agents:
+                raise ValueError(f"actions: agent(s) {extra} are not on the road (they have left or not "
+                                 f"entered yet); live agents are {self.agents}")
+            actions = {a: v for a, v in actions.items() if a in self._live}  # absent agents: ignored
         dr = np.zeros((self.config.max_vehicles, 2))
         if not actions:
             return dr
@@ -288,21 +314,24 @@ class CAVFTCEnv(ParallelEnv):
             stacked = None
         if stacked is None or stacked.dtype.kind not in "biuf" or stacked.shape != (len(actions), 2):
             stacked = np.array([self._action_row(a, v) for a, v in actions.items()])
-        m = self.config.max_delta_r
+        m = float(self._act_space[self.possible_agents[0]].high[0])
         if not (np.abs(stacked) <= m).all():  # one check in the common case; NaN fails it too
             if not np.isfinite(stacked).all():
                 bad = ", ".join(f"actions[{a!r}]" for a, row in zip(actions, stacked, strict=True)
                                 if not np.isfinite(row).all())
                 raise ValueError(f"{bad}: NaN or infinite set-point increment; expected finite values in "
-                                 f"[-{m}, {m}] m")
+                                 f"[-{m}, {m}]{' (normalised)' if self.normalize_actions else ' m'}")
             stacked = np.clip(stacked, -m, m)
+        if self.normalize_actions:
+            stacked = stacked * self.config.max_delta_r
         dr[[self._index[a] for a in actions]] = stacked
         return dr
 
     def _action_row(self, agent: str, action: Any) -> np.ndarray:
         """``action`` as a float row of shape (2,); ``ValueError`` naming ``agent`` if it is not one."""
-        m = self.config.max_delta_r
-        expected = f"expected real numbers (Delta r_p, Delta r_q) in [-{m}, {m}] m, shape (2,)"
+        m = float(self._act_space[agent].high[0])
+        unit = " (normalised, times max_delta_r)" if self.normalize_actions else " m"
+        expected = f"expected real numbers (Delta r_p, Delta r_q) in [-{m}, {m}]{unit}, shape (2,)"
         if action is None:
             raise ValueError(f"actions[{agent!r}]: got None; {expected}")
         try:
@@ -315,15 +344,53 @@ class CAVFTCEnv(ParallelEnv):
             raise ValueError(f"actions[{agent!r}]: got shape {row.shape}; {expected}")
         return row.astype(np.float64)
 
+    def _advance(self, dr: np.ndarray) -> np.ndarray:
+        """One env step of the kernel with the increments ``dr`` (N, 2) [m]; returns the
+        accumulator (N, N_ACC) with the carried partial step of vehicles that entered during
+        the step before (:mod:`cavenv.episode`) added."""
+        status_before = self._state.status.copy()
+        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], self.config.substeps,
+                                      inplace=True)
+        add_carry(acc, self._carry)
+        carry_partial_step(acc, entered_during(status_before, self._state.status), self._carry)
+        return acc[0]
+
+    def _step_fixed(self, acc: np.ndarray, truncate: bool):
+        """The rest of :meth:`step` with ``fixed_agents``: every agent stays until the episode ends."""
+        cfg = self.config
+        over = truncate or bool(episode_over(self._batch, self._state)[0])
+        rew = step_rewards(cfg, acc[None])[0].tolist()
+        status = self._state.status[0]
+        live = self._live
+        rewards = {a: rew[i] if a in live else 0.0 for a, i in self._index.items()}
+        if over:  # a vehicle still due or driving is cut short; the others are done for good
+            finished = ((status == EXITED) | (status == CRASHED) | ~self.scenario.present).tolist()
+            terms = {a: finished[i] for a, i in self._index.items()}
+        else:
+            terms = dict.fromkeys(self.possible_agents, False)
+        truncs = {a: over and not terms[a] for a in self.possible_agents}
+        rows = acc.tolist()
+        obs = self._observations(self.possible_agents)
+        infos = self._infos({a: rows[i] if a in live else None for a, i in self._index.items()})
+        self._live = self._driving()
+        self.agents = [] if over else list(self.possible_agents)
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terms, truncs, infos
+
+    def _driving(self) -> set[str]:
+        status = self._state.status[0]
+        return {a for a, i in self._index.items() if status[i] == DRIVING}
+
     def _run_until_someone_drives(self) -> None:
         """With nobody driving but vehicles still due, advance until one enters (or the horizon)."""
         cfg = self.config
-        zero = np.zeros((1, cfg.max_vehicles, 2))
+        zero = np.zeros((cfg.max_vehicles, 2))
         while self._state.k < cfg.n_steps:
             status = self._state.status[0]
             if (status == DRIVING).any() or not ((status == WAITING) & self.scenario.present).any():
                 return
-            self._state, _, _ = advance(self.params, self._batch, self._state, zero, cfg.substeps, inplace=True)
+            self._advance(zero)
 
     def _observations(self, agents: list[str]) -> dict:
         """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
@@ -334,6 +401,10 @@ class CAVFTCEnv(ParallelEnv):
                            st.f_hat[0], st.detected[0], st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            rx_s, rx_y, cfg.channel.max_age, self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
+        if self.fixed_agents:  # absent agents: zeros and the presence flag 0
+            driving = st.status[0] == DRIVING
+            buf = np.concatenate([np.where(driving[:, None], buf, np.float32(0.0)),
+                                  driving[:, None].astype(np.float32)], axis=1)
         return {a: buf[self._index[a]] for a in agents}
 
     def _infos(self, accs: dict) -> dict:
@@ -348,14 +419,16 @@ class CAVFTCEnv(ParallelEnv):
             i = self._index[a]
             if acc is None:
                 out[a] = {"nearest_distance": float("inf"), "min_distance": float("inf"), "delta_violation_s": 0.0,
-                          "collided": False, "exited": False, "speed": X[i][2], "true_fault": 0.0,
-                          "energy_J": 0.0, "x": pose[i][0], "y": pose[i][1]}
-                continue
-            out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
-                      "delta_violation_s": acc[A_DELTA_TIME], "collided": status[i] == CRASHED,
-                      "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2], "true_fault": acc[A_FAULT],
-                      "energy_J": acc[A_ENERGY],
-                      "x": pose[i][0], "y": pose[i][1]}
+                          "speeding_s": 0.0, "collided": status[i] == CRASHED, "exited": False, "speed": X[i][2],
+                          "true_fault": 0.0, "energy_J": 0.0, "objective": 0.0, "x": pose[i][0], "y": pose[i][1]}
+            else:
+                out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
+                          "delta_violation_s": acc[A_DELTA_TIME], "speeding_s": acc[A_SPEEDING_TIME],
+                          "collided": status[i] == CRASHED, "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
+                          "true_fault": acc[A_FAULT], "energy_J": acc[A_ENERGY], "objective": acc[A_OBJECTIVE],
+                          "x": pose[i][0], "y": pose[i][1]}
+            if self.fixed_agents:
+                out[a]["present"] = status[i] == DRIVING
         return out
 
     def _poses(self) -> np.ndarray:
@@ -413,3 +486,13 @@ def parallel_env(config: CAVConfig | dict | str | None = None, render_mode: str 
 def env(config: CAVConfig | dict | str | None = None, render_mode: str | None = None, **overrides: Any):
     """The AEC (agent-by-agent) view of the same environment."""
     return OrderEnforcingWrapper(_AECView(parallel_env(config, render_mode=render_mode, **overrides)))
+
+
+def vector_env(num_envs: int, seed: int | None = None, config: CAVConfig | dict | str | None = None,
+               **overrides: Any):
+    """The vectorised training view: ``num_envs`` scenarios in one kernel call, arrays
+    (num_envs, n_max, ...) (:class:`cavenv.vector_env.CAVFTCVectorEnv`; keywords
+    ``scenario_pool``, ``normalize_actions``, ``max_cycles`` and config overrides)."""
+    from .vector_env import CAVFTCVectorEnv
+
+    return CAVFTCVectorEnv(num_envs, config, seed=seed, **overrides)

@@ -6,7 +6,9 @@ vehicle's distances include wrecks and the step it entered on.  ``energy_kJ`` is
 of all vehicles and ``energy_kJ_per_km`` that over the distance they drove.  ``max_decel_mps2`` is the hardest braking
 [m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``).  ``J`` is the objective of (12),
 :math:`\\int (\\tilde x^T \\tilde x + \\vartheta \\Delta r^T \\Delta r) dt` with
-:math:`\\tilde x_i = M - \\dot p_i`, in [m^2/s]; ``mean_speed_ratio`` is the mean of
+:math:`\\tilde x_i = M - \\dot p_i`, in [m^2/s] (:mod:`cavenv.objective`), over the steps the kernel integrates
+it on (:func:`driven_rows`: the steps a vehicle drove, including the one it crashed or left the road on),
+so that it equals the sum of the env's ``info["objective"]``; ``mean_speed_ratio`` is the mean of
 :math:`\\dot p_i / M`.
 """
 
@@ -33,7 +35,7 @@ def summarize(traj: Trajectory) -> dict:
     n = int(traj.present.sum())
     accel = np.diff(speed, axis=0) / dt
     moving = act[1:] & act[:-1]
-    J = float(np.sum(np.where(act, objective_rate(speed, np.sum(dr ** 2, -1), M, cfg.reward.setpoint_weight), 0.0))
+    J = float(np.sum(np.where(driven_rows(traj), objective_rate(speed, np.sum(dr ** 2, -1), M, cfg.reward.setpoint_weight), 0.0))
               * dt)
     return {
         "controller": traj.controller,
@@ -54,6 +56,18 @@ def summarize(traj: Trajectory) -> dict:
         "duration_s": float(traj.t[-1]) if len(traj.t) else 0.0,
         "J27_mean": float(np.nanmean(per_vehicle_objective(traj)["J"])) if act.any() else float("nan"),
     }
+
+
+def driven_rows(traj: Trajectory) -> np.ndarray:
+    """(T, N) bool: the rows the objective integrates, as the kernel does (every physics step a
+    vehicle starts driving: those it drove, and the ones it crashed or left the road on); the
+    row a vehicle is placed on the road also counts, which adds nothing as it enters at M."""
+    out = traj.active.copy()
+    for code in (CRASHED, EXITED):
+        now = traj.status == code
+        out[0] |= now[0]
+        out[1:] |= now[1:] & ~now[:-1]
+    return out
 
 
 def contact_rows(traj: Trajectory) -> np.ndarray:
@@ -88,8 +102,9 @@ def per_vehicle_objective(traj: Trajectory) -> dict[str, np.ndarray]:
     first = np.where(drove, np.argmax(act, axis=0), 0)
     duration = np.where(drove, steps * dt, np.nan)
     T1 = np.where(drove, traj.t[first] - dt, np.nan)
-    speed_err = np.where(act, (M - traj.X[..., 2]) ** 2, 0.0).sum(axis=0) * dt
-    dr2 = np.where(act, np.sum((traj.r - traj.r_nominal) ** 2, axis=-1), 0.0).sum(axis=0) * dt
+    driven = driven_rows(traj)
+    speed_err = np.where(driven, objective_rate(traj.X[..., 2], 0.0, M, 0.0), 0.0).sum(axis=0) * dt
+    dr2 = np.where(driven, np.sum((traj.r - traj.r_nominal) ** 2, axis=-1), 0.0).sum(axis=0) * dt
     with np.errstate(invalid="ignore", divide="ignore"):
         tracking, setpoint = speed_err / duration, dr2 / duration
     energy = np.where(drove, traj.power.sum(axis=0) * dt / 1e3, np.nan)

@@ -7,6 +7,7 @@ import pytest
 from conftest import single_vehicle
 
 from cavenv import CAVConfig, per_vehicle_objective, rollout, summarize
+from cavenv.metrics import driven_rows
 
 
 def test_a_lone_cruise_at_the_limit_costs_only_its_energy():
@@ -33,8 +34,9 @@ def test_each_vehicle_is_averaged_over_its_own_interval():
     J = per_vehicle_objective(tr)
     assert J["T1_s"][1] == pytest.approx(12.0, abs=cfg.dt)
     for i in range(2):
-        on = tr.active[:, i]
-        expected = np.sum((cfg.speed_limit - tr.X[on, i, 2]) ** 2) * cfg.dt / (on.sum() * cfg.dt)
+        on, driven = tr.active[:, i], driven_rows(tr)[:, i]
+        assert driven.sum() == on.sum() + 1  # the step it leaves the road on is integrated too
+        expected = np.sum((cfg.speed_limit - tr.X[driven, i, 2]) ** 2) * cfg.dt / (on.sum() * cfg.dt)
         assert J["tracking"][i] == pytest.approx(expected)
         assert J["T2_s"][i] - J["T1_s"][i] == pytest.approx(on.sum() * cfg.dt)
 

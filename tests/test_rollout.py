@@ -341,7 +341,7 @@ def _hand_made():
     r_nom = np.zeros((T, N, 2))
     r = r_nom.copy()
     r[0, 0] = [1.0, 2.0]  # |dr|^2 = 5 while active
-    r[2, 1] = [3.0, 0.0]  # vehicle 1 crashed there: not counted
+    r[2, 1] = [3.0, 0.0]  # vehicle 1 crashed there: only J counts it
     zeros = np.zeros((T, N))
     return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros,
                            xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
@@ -367,7 +367,9 @@ def test_summarize_known_answers():
     assert m["max_decel_mps2"] == pytest.approx(4.0)  # vehicle 1: 8 -> 6 m/s in 0.5 s
     assert m["energy_kJ"] == pytest.approx(5 * 1000.0 * 0.5 / 1e3)  # 5 driving vehicle-steps at 1 kW
     assert m["energy_kJ_per_km"] == pytest.approx(2.5 / (speeds.sum() * 0.5 / 1e3))
-    J = (np.sum((10.0 - speeds) ** 2) + cfg.reward.setpoint_weight * 5.0) * 0.5
+    # J also integrates the step vehicle 1 crashed on (speed 0, |dr|^2 = 9) and the one vehicle 0
+    # left the road on (speed 9), as the kernel does (metrics.driven_rows)
+    J = (np.sum((10.0 - speeds) ** 2) + 10.0 ** 2 + 1.0 + cfg.reward.setpoint_weight * (5.0 + 9.0)) * 0.5
     assert m["J"] == pytest.approx(J)
     assert m["duration_s"] == 2.0
     json.dumps(m)  # ready for JSON

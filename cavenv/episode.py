@@ -1,0 +1,163 @@
+r"""The batched episode layer: what one env step makes of the kernel's output, for a batch.
+
+The kernel (:func:`cavenv.simulator.advance`) moves B scenarios of N vehicle slots by one env
+step and returns per-slot accumulators ``acc`` (B, N, N_ACC).  Everything an env needs on top of
+it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
+(:mod:`cavenv.cavftc_v0`, a batch of one), the vectorised training view
+(:mod:`cavenv.vector_env`) and :func:`cavenv.rollout.rollout` share one definition:
+
+* :func:`step_rewards`: the reward of every slot over the step,
+
+  .. math::
+
+      R_i = -\Big(\frac{w_J}{M^2}\int \big[(M - \dot p_i)^2 + \vartheta |\Delta r_i|^2\big] dt
+      + c_\delta\, t_{\delta,i} + c_v\, t_{v,i} + c_c\, [\text{collided}_i] + w_E E_i\Big),
+
+  the integrand of J of (12) (:mod:`cavenv.objective`, the same :math:`\vartheta` the controllers
+  use) scaled by :math:`w_J / M^2` (``reward.objective_weight``), plus the penalties of the
+  constraints: :math:`t_\delta` [s] closer than delta to another vehicle (6), :math:`t_v` [s]
+  above M + tolerance (8), a one-off collision penalty, and the battery energy E [kJ] of
+  (23)-(24) weighted by ``reward.energy_weight`` (the objective (26));
+* :func:`step_terminated`: a slot ends when its vehicle passes the end of its route or collides;
+* :func:`horizon_reached` and :func:`episode_over`: truncation at the horizon, and the end of
+  a scenario once no vehicle is waiting or driving;
+* :func:`entered_during` and :func:`carry_partial_step`: a vehicle that enters between two
+  decision instants drives part of the step before it has an observation.  That partial step
+  (its objective, time closer than delta, speeding time, energy and closest distance) is carried
+  into its first full step (:func:`add_carry`), so no part of an episode is lost from the
+  rewards and infos;
+* :func:`step_info_arrays`: the per-slot info of the step as (B, N) arrays;
+* :func:`controller_input`: what a :class:`~cavenv.controller.Controller` sees of one scenario;
+* :func:`reset_rows`: new scenarios in some rows of a batch (per-scenario resets).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import CAVConfig
+from .controller import ControllerInput
+from .objective import reward_scale
+from .schedule import Scenario
+from .simulator import (
+    A_CRASHED_NOW,
+    A_DELTA_TIME,
+    A_DR2,
+    A_ENERGY,
+    A_EXITED_NOW,
+    A_FAULT,
+    A_MIN_DIST,
+    A_NEAREST,
+    A_OBJECTIVE,
+    A_SPEEDING_TIME,
+    CRASHED,
+    DRIVING,
+    N_ACC,
+    WAITING,
+    BatchScenario,
+    SimParams,
+    SimState,
+    current_setpoints,
+    received_states,
+)
+
+#: accumulator columns that are integrals over the step (summed when a partial step is carried)
+ADDITIVE = np.array([A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_ENERGY])
+
+
+def step_rewards(cfg: CAVConfig, acc: np.ndarray) -> np.ndarray:
+    """(B, N) rewards of the step from the accumulators ``acc`` (B, N, N_ACC) (module docstring)."""
+    w = cfg.reward
+    return -(reward_scale(w.objective_weight, cfg.speed_limit) * acc[..., A_OBJECTIVE]
+             + w.delta_penalty * acc[..., A_DELTA_TIME] + w.speeding_penalty * acc[..., A_SPEEDING_TIME]
+             + w.collision_penalty * acc[..., A_CRASHED_NOW] + w.energy_weight * 1e-3 * acc[..., A_ENERGY])
+
+
+def step_terminated(acc: np.ndarray) -> np.ndarray:
+    """(B, N) bool: the slot's vehicle reached the end of its route or collided during the step."""
+    return (acc[..., A_EXITED_NOW] > 0.0) | (acc[..., A_CRASHED_NOW] > 0.0)
+
+
+def horizon_reached(cfg: CAVConfig, k: int | np.ndarray) -> bool | np.ndarray:
+    """Whether the physics step ``k`` (a scalar or per scenario (B,)) is at the horizon."""
+    return k >= cfg.n_steps
+
+
+def episode_over(batch: BatchScenario, state: SimState) -> np.ndarray:
+    """(B,) bool: no vehicle of the scenario is waiting to enter or driving any more."""
+    return ~np.any((state.status <= DRIVING) & batch.present, axis=1)
+
+
+def entered_during(status_before: np.ndarray, status_after: np.ndarray) -> np.ndarray:
+    """(B, N) bool: slots whose vehicle entered the road during the step (it drove part of it)."""
+    return (status_before == WAITING) & (status_after != WAITING)
+
+
+def carry_partial_step(acc: np.ndarray, entered: np.ndarray, carry: np.ndarray) -> None:
+    """Store in ``carry`` (B, N, N_ACC) the partial step of the slots that ``entered`` during it:
+    their additive columns and their closest distance; other slots get an empty carry."""
+    carry[..., ADDITIVE] = np.where(entered[..., None], acc[..., ADDITIVE], 0.0)
+    carry[..., A_MIN_DIST] = np.where(entered, acc[..., A_MIN_DIST], np.inf)
+
+
+def add_carry(acc: np.ndarray, carry: np.ndarray) -> None:
+    """Add a carried partial step (:func:`carry_partial_step`) to the step's ``acc``, in place."""
+    acc[..., ADDITIVE] += carry[..., ADDITIVE]
+    np.minimum(acc[..., A_MIN_DIST], carry[..., A_MIN_DIST], out=acc[..., A_MIN_DIST])
+
+
+def empty_carry(shape: tuple[int, int]) -> np.ndarray:
+    """A carry (B, N, N_ACC) holding nothing."""
+    carry = np.zeros((*shape, N_ACC))
+    carry[..., A_MIN_DIST] = np.inf
+    return carry
+
+
+def step_info_arrays(acc: np.ndarray, state: SimState) -> dict[str, np.ndarray]:
+    """Per-slot info of the step as (B, N) arrays: ``nearest_distance`` [m] now, ``min_distance``
+    [m] over the step, ``delta_violation_s`` [s], ``speeding_s`` [s], ``collided``, ``exited``,
+    ``speed`` [m/s], ``true_fault`` [m/s^2], ``energy_J`` [J] battery energy, ``objective``
+    [m^2/s] the step's part of J of (12)."""
+    return {"nearest_distance": acc[..., A_NEAREST], "min_distance": acc[..., A_MIN_DIST],
+            "delta_violation_s": acc[..., A_DELTA_TIME], "speeding_s": acc[..., A_SPEEDING_TIME],
+            "collided": state.status == CRASHED, "exited": acc[..., A_EXITED_NOW] > 0.0,
+            "speed": state.X[..., 2], "true_fault": acc[..., A_FAULT], "energy_J": acc[..., A_ENERGY],
+            "objective": acc[..., A_OBJECTIVE]}
+
+
+def controller_input(params: SimParams, batch: BatchScenario, state: SimState, b: int = 0,
+                     f_true: np.ndarray | None = None) -> ControllerInput:
+    """What a controller sees of scenario ``b`` at the state's time: the newest received states
+    (zero rows for vehicles not heard from), the plan, the diagnosis; ``f_true`` only for
+    privileged controllers."""
+    cfg = params.cfg
+    k = int(np.broadcast_to(state.k, batch.present.shape[:1])[b])
+    Xr, age = received_states(state, cfg.dt)
+    driving = state.status[b] == DRIVING
+    heard = driving & np.isfinite(age[b])
+    return ControllerInput(t=k * cfg.dt, X=np.where(heard[:, None], Xr[b], 0.0), active=driving,
+                           r_nominal=current_setpoints(params, batch, state)[b], f_hat=state.f_hat[b].copy(),
+                           detected=state.detected[b].copy(), route=batch.route[b], pred=batch.pred[b],
+                           plan=batch.phases[b], f_true=f_true, age=age[b])
+
+
+def reset_rows(params: SimParams, batch: BatchScenario, state: SimState, rows: np.ndarray,
+               scenarios: list[Scenario]) -> None:
+    """Start ``scenarios`` in ``rows`` of ``batch`` and ``state``, in place (per-scenario resets).
+
+    The rows get the initial state of their new scenario (:meth:`SimState.initial`: step 0,
+    the vehicles due at t = 0 on the road) and their own step counter; the other rows are
+    untouched.  ``state.k`` must be an array (B,) of per-scenario steps.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    if len(rows) != len(scenarios):
+        raise ValueError(f"reset_rows: {len(rows)} rows but {len(scenarios)} scenarios")
+    if not len(rows):
+        return
+    fresh = BatchScenario.stack(scenarios)
+    for name in ("present", "route", "phases", "start_step", "pred", "fault", "key"):
+        getattr(batch, name)[rows] = getattr(fresh, name)
+    start = SimState.initial(params, fresh)
+    for mine, new in zip(state.arrays(), start.arrays(), strict=True):
+        mine[rows] = new
+    state.k[rows] = 0
