@@ -29,9 +29,22 @@ Agents
     road (terminated) or collides (terminated; the wreck stays on the road as an obstacle).
     If no agent is on the road while vehicles are still due, the env runs on until one enters.
 
+Fixed agents (``fixed_agents=True``)
+    For RL libraries that expect the same agents at every step (SuperSuit's vector envs,
+    TorchRL's ``PettingZooWrapper``, RLlib's ``ParallelPettingZooEnv``): ``agents`` is
+    ``possible_agents`` from ``reset()`` until the episode ends.  The observation gets one more
+    element, a presence flag (1 while the agent's vehicle drives); an agent whose vehicle has not
+    entered yet, has left or never takes part (``n_min < n_max``) gets a zero observation with
+    flag 0, reward 0 and no termination, and its action is ignored.  All agents end together:
+    they terminate when no vehicle is waiting or driving any more and truncate at the horizon or
+    after ``max_cycles`` steps (RLlib ends an episode only when every agent terminates or every
+    agent truncates).  There is no run-on: steps with nobody on the road are returned like the
+    others.
+
 Action space
     ``Box(-max_delta_r, max_delta_r, (2,), float32)``: Delta r = (Delta r_p, Delta r_q) [m],
-    held for ``decision_dt``.  Finite values outside the box are clipped to it; NaN or
+    held for ``decision_dt``; with ``normalize_actions=True`` ``Box(-1, 1, (2,))``, scaled to
+    +-``max_delta_r``.  Finite values outside the box are clipped to it; NaN or
     infinite values, wrong shapes, values that are not real numbers (strings, complex, None),
     unknown agents and agents that have left raise ``ValueError`` naming the agent and leave the
     env unchanged.  A live agent without an action gets 0.  The AEC view (``env()``)
@@ -44,12 +57,16 @@ Observation space
     their fault estimates, detection flags, message ages and a mask).
 
 Rewards
-    Per agent and env step, from the objective (12) and the constraints (6), (8):
-    ``-(w_v * int ((M - p_dot)/M)^2 dt + vartheta * int |Delta r|^2 dt
+    Per agent and env step, from the objective (12) and the constraints (6), (8)
+    (:mod:`cavenv.episode`): ``-(w_J / M^2 * int [(M - p_dot)^2 + vartheta |Delta r|^2] dt
     + c_delta * (seconds closer than delta) + c_speed * (seconds above M + tol)
-    + c_collision * [collided] + w_E * E)``, weights in config ``reward``; E [kJ] is the battery
-    energy of (23)-(24) over the step, so ``reward.energy_weight`` > 0 gives the objective (26)
-    (default 0: (12) alone).
+    + c_collision * [collided] + w_E * E)``, weights in config ``reward``: the integral is J of
+    (12) with the controllers' vartheta (:mod:`cavenv.objective`), scaled by one factor
+    ``w_J / M^2``; E [kJ] is the battery energy of (23)-(24) over the step, so
+    ``reward.energy_weight`` > 0 gives the objective (26) (default 0: (12) alone).  A vehicle that
+    enters between two decision instants drives part of a step before its first observation;
+    that partial step is added to its first reward, so the rewards and ``info["objective"]`` /
+    ``info["energy_J"]`` of an episode sum to J and the energy of :func:`cavenv.metrics.summarize`.
 
 Starting state
     Drawn from the seed: the number of vehicles (``demand.n_min .. n_max``), their routes and
@@ -57,11 +74,13 @@ Starting state
 
 Episode end
     Termination per agent: exit reached or collision.  Truncation: all live agents at
-    ``horizon`` (default 100 s).  Once no agent is left, ``step()`` raises ``RuntimeError``
+    ``horizon`` (default 100 s) or after ``max_cycles`` env steps (PettingZoo's keyword; None:
+    no limit).  Once no agent is left, ``step()`` raises ``RuntimeError``
     until ``reset()``.
 
 Arguments
-    ``parallel_env(config=None, render_mode=None, **overrides)``: ``config`` a
+    ``parallel_env(config=None, render_mode=None, fixed_agents=False, normalize_actions=False,
+    max_cycles=None, **overrides)``: ``config`` a
     :class:`~cavenv.config.CAVConfig`, a mapping or a YAML path; keyword overrides of
     fields (e.g. ``decision_dt=0.01``, or ``channel={"drop_rate": 0.2, "drop_model": "bernoulli"}``:
     a partial group merges into the defaults).  ``reset(seed, options)`` accepts
@@ -69,12 +88,20 @@ Arguments
 
 Info
     ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
-    ``delta_violation_s`` [s], ``collided``, ``exited``, ``speed`` [m/s], ``true_fault``
-    [m/s^2], ``energy_J`` [J] battery energy over the step, ``x``, ``y`` [m] (the measured
-    position: offset by a ``sensor_bias`` fault and by sensor noise).
+    ``delta_violation_s`` [s], ``speeding_s`` [s], ``collided``, ``exited``, ``speed`` [m/s],
+    ``true_fault`` [m/s^2], ``energy_J`` [J] battery energy over the step, ``objective``
+    [m^2/s] the step's part of J of (12), ``x``, ``y`` [m] (the measured position: offset by a
+    ``sensor_bias`` fault and by sensor noise); with ``fixed_agents``, ``present``.
+
+Vectorised view
+    ``vector_env(num_envs, seed)``: B scenarios stepped in one kernel call, arrays
+    (B, n_max, ...) (:mod:`cavenv.vector_env`).
 
 Version History
-    * v0: initial release.
+    * v0: initial release.  Within v0: the reward's Delta r term is now (12)'s vartheta scaled
+      by 1 / M^2 like the speed term (it was vartheta alone, 180 times heavier than in J), the
+      partial first step of a joining vehicle is counted, ``fixed_agents``,
+      ``normalize_actions`` and ``max_cycles`` were added.
 """
 
 from __future__ import annotations
@@ -112,7 +139,6 @@ from .simulator import (
     A_SPEEDING_TIME,
     CRASHED,
     DRIVING,
-    EXITED,
     WAITING,
     BatchScenario,
     SimParams,
@@ -163,7 +189,7 @@ class CAVFTCEnv(ParallelEnv):
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
         self.scenario: Scenario | None = None
-        self._obs_buf = np.zeros((n, obs_dim(self.config) + self.fixed_agents))
+        self._obs_buf = np.zeros((n, obs_dim(self.config)))
         self._pose_buf = np.zeros((n, 3))
         self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
         self._finished: set[str] = set()
@@ -360,15 +386,11 @@ class CAVFTCEnv(ParallelEnv):
         cfg = self.config
         over = truncate or bool(episode_over(self._batch, self._state)[0])
         rew = step_rewards(cfg, acc[None])[0].tolist()
-        status = self._state.status[0]
         live = self._live
         rewards = {a: rew[i] if a in live else 0.0 for a, i in self._index.items()}
-        if over:  # a vehicle still due or driving is cut short; the others are done for good
-            finished = ((status == EXITED) | (status == CRASHED) | ~self.scenario.present).tolist()
-            terms = {a: finished[i] for a, i in self._index.items()}
-        else:
-            terms = dict.fromkeys(self.possible_agents, False)
-        truncs = {a: over and not terms[a] for a in self.possible_agents}
+        # all agents end together (RLlib ends an episode only when all terminate or all truncate)
+        terms = dict.fromkeys(self.possible_agents, over and not truncate)
+        truncs = dict.fromkeys(self.possible_agents, truncate)
         rows = acc.tolist()
         obs = self._observations(self.possible_agents)
         infos = self._infos({a: rows[i] if a in live else None for a, i in self._index.items()})
