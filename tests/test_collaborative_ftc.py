@@ -15,7 +15,9 @@ from controllers.prediction import predict_window
 from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
 REPRO = make_config(REPRODUCE_CONFIG)
-N_FAULTS = 50
+N_FAULTS = 50  # the random faults of the full sweep (marked slow: ~150 rollouts)
+N_PER_GROUP = 3  # the default suite's sample: this many faults of the sweep that break safety without FTC,
+# and as many that do not (sample_of_the_sweep)
 
 
 def random_faults(n: int, seed: int = 0) -> list[tuple[CAVConfig, int]]:
@@ -30,22 +32,55 @@ def random_faults(n: int, seed: int = 0) -> list[tuple[CAVConfig, int]]:
     return out
 
 
-@pytest.fixture(scope="module")
-def fault_runs():
-    """Summaries of nominal, fixed-theta and constrained-FTC runs over the random faults."""
-    runs = []
-    for cfg, seed in random_faults(N_FAULTS):
-        runs.append({name: summarize(rollout(cfg, c, seed))
-                     for name, c in (("nominal", NominalController()), ("fixed", FixedTheta()),
-                                     ("ftc", CollaborativeFTC()))})
-    return runs
+def _unsafe(summary: dict) -> bool:
+    return bool(summary["collisions"] or summary["delta_violation_steps"])
+
+
+def sample_of_the_sweep(faults: list[tuple[CAVConfig, int]], per_group: int) -> list[tuple[CAVConfig, int, dict]]:
+    """(config, seed, nominal summary) of the first ``per_group`` faults, in the sweep's order,
+    that break safety without FTC and the first ``per_group`` that do not.
+
+    The rule looks at the nominal runs alone (the premise of the claims below), never at the
+    FTC's: it stops scanning once both groups are full, so at most ``len(faults)`` cheap
+    nominal runs decide it, and the FTC and fixed-theta runs are only made on the sample.
+    """
+    groups: dict[bool, list] = {True: [], False: []}
+    for cfg, seed in faults:
+        nominal = summarize(rollout(cfg, NominalController(), seed))
+        group = groups[_unsafe(nominal)]
+        if len(group) < per_group:
+            group.append((cfg, seed, nominal))
+        if all(len(g) == per_group for g in groups.values()):
+            break
+    return groups[True] + groups[False]
+
+
+@pytest.fixture(scope="module", params=[pytest.param("sample", id="sample"),
+                                        pytest.param("sweep", id="sweep", marks=pytest.mark.slow)])
+def fault_runs(request):
+    """Summaries of nominal, fixed-theta and constrained-FTC runs over the random faults:
+    ``sweep``, all N_FAULTS of them (slow: ``scripts/test_slow.sh``); ``sample``, the default
+    suite's stratified sample of the same sweep (:func:`sample_of_the_sweep`)."""
+    faults = random_faults(N_FAULTS)
+    if request.param == "sweep":
+        cases = [(cfg, seed, summarize(rollout(cfg, NominalController(), seed))) for cfg, seed in faults]
+    else:
+        cases = sample_of_the_sweep(faults, N_PER_GROUP)
+    return [{"nominal": nominal, **{name: summarize(rollout(cfg, c, seed))
+                                    for name, c in (("fixed", FixedTheta()), ("ftc", CollaborativeFTC()))}}
+            for cfg, seed, nominal in cases]
 
 
 @pytest.fixture(scope="module")
-def reproduce_runs():
-    return {c.name: rollout(REPRO, c, REPRODUCE_SEED) for c in
-            (NominalController(), CollaborativeFTC("paper"), CollaborativeFTC(), FixedTheta(), LocalAccommodation(),
-             OracleFTC())}
+def reproduce_controllers():
+    """The controllers of ``reproduce_runs`` by name, with the logs of those runs."""
+    return {c.name: c for c in (NominalController(), CollaborativeFTC("paper"), CollaborativeFTC(), FixedTheta(),
+                                LocalAccommodation(), OracleFTC())}
+
+
+@pytest.fixture(scope="module")
+def reproduce_runs(reproduce_controllers):
+    return {name: rollout(REPRO, c, REPRODUCE_SEED) for name, c in reproduce_controllers.items()}
 
 
 # ---------------------------------------------------------------------- the headline results
@@ -57,8 +92,9 @@ def test_reproduce_scenario_fault_breaks_safety_without_ftc_and_not_with_it(repr
 
 
 def test_random_small_faults_ftc_is_safe_where_nominal_is_not(fault_runs):
-    unsafe = [r for r in fault_runs if r["nominal"]["collisions"] or r["nominal"]["delta_violation_steps"]]
+    unsafe = [r for r in fault_runs if _unsafe(r["nominal"])]
     assert len(unsafe) >= 3  # the sample does contain faults that break safety without FTC
+    assert len(fault_runs) - len(unsafe) >= 3  # and faults that do not
     for r in unsafe:
         assert r["ftc"]["collisions"] == 0 and r["ftc"]["delta_violation_steps"] == 0, r
     # and FTC never makes a safe run unsafe
@@ -88,9 +124,8 @@ def test_faulty_vehicle_is_not_tuned(reproduce_runs):
         assert np.all(tr.r[:, i] == tr.r_nominal[:, i]), name  # (17b)
 
 
-def test_paper_variant_switches_off_when_its_constraints_fail(reproduce_runs):
-    c = CollaborativeFTC("paper")
-    rollout(REPRO, c, REPRODUCE_SEED)
+def test_paper_variant_switches_off_when_its_constraints_fail(reproduce_runs, reproduce_controllers):
+    c = reproduce_controllers["ftc_paper"]  # its log is of the run reproduce_runs["ftc_paper"]
     assert c.log and all("switch_on" in entry for entry in c.log)
     tr = reproduce_runs["ftc_paper"]
     if not any(entry["switch_on"] for entry in c.log):

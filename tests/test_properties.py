@@ -7,12 +7,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
 from cavenv import cavftc_v0
 from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.geometry import C_LTOT, Intersection
+from cavenv.schedule import check_demand
 
 SETTINGS = settings(max_examples=25, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -63,6 +64,13 @@ def env_configs(draw, faults=True):
                              "threshold": 1.0}
         data["vehicle"]["air_drag"] = draw(st.booleans())
         data["intersection"]["grade"] = draw(st.floats(-0.1, 0.1))
+    # only demand the scheduler can meet: poisson demand asking for more arrivals than the entry
+    # lanes admit within a short horizon is refused at reset, by design (cavenv.schedule.check_demand)
+    cfg = CAVConfig.from_dict(data)
+    try:
+        check_demand(cfg, Intersection(cfg.intersection))
+    except ValueError:
+        reject()
     if faults and draw(st.booleans()):
         kind = draw(st.sampled_from(["bias", "ramp", "loss_of_effectiveness", "sensor_bias"]))
         mag = draw(st.floats(0.0, 1.0)) if kind == "loss_of_effectiveness" else draw(st.floats(-3.0, 3.0))
