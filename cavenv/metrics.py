@@ -18,7 +18,7 @@ import numpy as np
 
 from .objective import objective_rate
 from .rollout import Trajectory
-from .simulator import CRASHED, EXITED
+from .status import CRASHED, EXITED
 
 
 def summarize(traj: Trajectory) -> dict:
@@ -35,8 +35,8 @@ def summarize(traj: Trajectory) -> dict:
     n = int(traj.present.sum())
     accel = np.diff(speed, axis=0) / dt
     moving = act[1:] & act[:-1]
-    J = float(np.sum(np.where(driven_rows(traj), objective_rate(speed, np.sum(dr ** 2, -1), M, cfg.reward.setpoint_weight), 0.0))
-              * dt)
+    rate = objective_rate(speed, np.sum(dr ** 2, -1), M, cfg.reward.setpoint_weight)
+    J = float(np.sum(np.where(driven_rows(traj), rate, 0.0)) * dt)
     return {
         "controller": traj.controller,
         "seed": traj.seed,

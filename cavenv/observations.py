@@ -32,15 +32,15 @@ Neighbours are the vehicles on the road (driving or crashed) whose newest messag
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .config import CAVConfig
 from .geometry import C_LIN, C_LTOT, route_pose
 from .schedule import setpoint_p
+from .status import CRASHED, DRIVING, WAITING, coupled_predecessor
 
 OWN_DIM = 11
 NEIGHBOUR_DIM = 8
-_DRIVING, _CRASHED = 1, 3
 
 
 def obs_dim(cfg: CAVConfig) -> int:
@@ -92,22 +92,20 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
     on_road = np.zeros(N, dtype=np.bool_)
     own = np.zeros((N, 5))  # x, y, vx, vy, age 0 of each vehicle as it measures itself
     for i in range(N):
-        if status[i] != 0:  # entered: pose of a finished vehicle is where it left the road
-            on_road[i] = status[i] == _DRIVING or status[i] == _CRASHED
+        if status[i] != WAITING:  # entered: pose of a finished vehicle is where it left the road
+            on_road[i] = status[i] == DRIVING or status[i] == CRASHED
             x, y, h = route_pose(table, route[i], Y[i, 0], Y[i, 1])
             pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
             _plane_state(x, y, h, Y[i, 2], Y[i, 3], own, i)
     dist = np.empty(N)
     nb = own.copy() if ideal else np.zeros((N, 5))  # the neighbours as received (ideal: measured)
     for i in range(N):
-        if status[i] == 0:
+        if status[i] == WAITING:
             continue
         row = out[i]
         for c in range(4):
             row[c] = Y[i, c]
-        j = pred[i]
-        if j >= 0 and status[j] != _DRIVING:
-            j = -1
+        j = coupled_predecessor(pred, status, i)
         row[4] = setpoint_p(phases, i, j, t, kp, kd, kc) - Y[i, 0]
         row[5] = -Y[i, 1]
         row[6] = table[route[i], C_LIN] - Y[i, 0]
@@ -131,13 +129,17 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             d = np.sqrt(dx * dx + dy * dy)
             if d <= v2v_range:
                 dist[j] = d
-        order = np.argsort(dist)
         c, s = np.cos(pose[i, 2]), np.sin(pose[i, 2])
         vxi, vyi = own[i, 2], own[i, 3]
-        for k2 in range(n_neighbors):
-            j = order[k2] if k2 < N else -1
-            if j < 0 or not np.isfinite(dist[j]):
+        for k2 in range(n_neighbors):  # the K nearest, nearest first (a selection: K << N, no sort)
+            j = -1
+            best = np.inf
+            for m in range(N):
+                if dist[m] < best:
+                    best, j = dist[m], m
+            if j < 0:
                 break
+            dist[j] = np.inf
             base = OWN_DIM + NEIGHBOUR_DIM * k2
             dx, dy = nb[j, 0] - pose[i, 0], nb[j, 1] - pose[i, 1]
             dvx, dvy = nb[j, 2] - vxi, nb[j, 3] - vyi
@@ -149,3 +151,23 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             row[base + 5] = 1.0 if detected[j] else 0.0
             row[base + 6] = nb[j, 4]
             row[base + 7] = 1.0
+
+
+@njit(cache=True, parallel=True)
+def build_observations_batch(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
+                             v2v_range, rx_s, rx_y, max_age, rows, out, pose):
+    """:func:`build_observations` for the scenarios b with ``rows[b]`` of a batch, in parallel:
+    ``Y`` (B, N, 4), ``status`` ... ``detected`` (B, N), ``k`` (B,) per-scenario steps, ``rx_s``
+    (B, N + 1, N) / ``rx_y`` (B, N + 1, N, 4) the channel state (row N the coordinator, not
+    used; empty arrays (B, 0, 0): the ideal channel), ``out`` (B, N, obs_dim) (float32 is fine)
+    and ``pose`` (B, N, 3)."""
+    ideal = rx_s.shape[1] == 0
+    for b in prange(Y.shape[0]):
+        if not rows[b]:
+            continue
+        if ideal:
+            rs, ry = rx_s[b], rx_y[b]
+        else:
+            rs, ry = rx_s[b, :-1], rx_y[b, :-1]
+        build_observations(Y[b], status[b], route[b], table, phases[b], pred[b], f_hat[b], detected[b], k[b], dt,
+                           kp, kd, kc, n_neighbors, v2v_range, rs, ry, max_age, out[b], pose[b])

@@ -21,9 +21,10 @@ import numpy as np
 
 from .atomic_io import atomic_write
 from .config import CAVConfig, make_config
-from .controller import Controller, ControllerInput
+from .controller import Controller
+from .episode import controller_input, episode_over
 from .schedule import Scenario, build_scenario
-from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance, current_setpoints, received_states
+from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance
 
 DEFAULT_MAX_RECORD_BYTES = 2 * 1024 ** 3  # [B] largest recording rollout makes unless told otherwise
 CHUNK_BYTES = 64 * 1024 ** 2  # [B] the recording grows by chunks of whole decision steps of about this size
@@ -233,13 +234,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         if controller is None:
             dr = zero
         else:
-            Xr, age = received_states(state, cfg.dt)
-            heard = (state.status[0] == DRIVING) & np.isfinite(age[0])
-            view = ControllerInput(
-                t=state.k * cfg.dt, X=np.where(heard[:, None], Xr[0], 0.0),
-                active=state.status[0] == DRIVING, r_nominal=current_setpoints(params, batch, state)[0],
-                f_hat=state.f_hat[0].copy(), detected=state.detected[0].copy(), route=sc.route, pred=sc.pred,
-                plan=sc.phases, f_true=f_now.copy() if privileged else None, age=age[0])
+            view = controller_input(params, batch, state, 0, f_now.copy() if privileged else None)
             dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
         state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
         k = d * n_sub % rows
@@ -255,7 +250,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         f_now = rec.f[-1, 0]
         moved = rec.r_nominal_p[:, 0] != 0.0  # r*_p > 0 on the road (it leads p), 0 off it
         r[sl] = rn[sl] + np.where(moved[..., None], dr[None], 0.0)
-        if stop_when_done and not np.any((state.status[0] <= DRIVING) & sc.present):
+        if stop_when_done and episode_over(batch, state)[0]:
             end = (d + 1) * n_sub
             break
     X, r, rn, f, fh, pose, status, nearest, power = _join(chunks, end)

@@ -14,7 +14,8 @@ with f_i the fault of (2) (:mod:`cavenv.faults`), :math:`y_i` the vehicle's meas
 and :math:`\hat{\dot p}_j` its same-lane predecessor's speed as received over V2V
 (:mod:`cavenv.v2v_channel`: the newest message, or in (20) read literally only a message
 arriving now; the ideal channel of (4) by default, where it is j's measurement now).  The
-coupling is on while the predecessor is on the road.  With the newest message held
+coupling is on while the predecessor is DRIVING (:func:`cavenv.status.coupled_predecessor`;
+status codes: :mod:`cavenv.status`).  With the newest message held
 (``channel.coupling: hold``) a message sent at :math:`t_s < t` is carried to t along j's
 plan, :math:`\hat{\dot p}_j = y_{\dot p, j}(t_s) + \dot s_j(t) - \dot s_j(t_s)` (exact
 while j keeps its plan, so a delay alone changes nothing), and when nothing from j is newer
@@ -54,12 +55,27 @@ rolling terms at the mean speed).  All of it is compiled with numba;
 the batch loop runs in parallel threads for large batches.  Random draws (noise, drops, delays)
 are counter-based (:mod:`cavenv.counter_rng`): a pure function of the scenario's key, the step and
 the vehicle, so results do not depend on the batch size or on how an episode is split into calls.
+
+The kernel (``_advance_scenario``) runs each physics step from t = k dt as these phases, in order:
+
+1. ``inputs``: r, u^c, a^cmd and the fault f of every driving vehicle at t (and r* at t + dt/2);
+2. ``zoh_update``: the exact ZOH step with drag and process noise, the speed floor, exits;
+3. ``pairwise_safety``: poses, nearest distances (6), crashes;
+4. ``integrals``: the accumulators of (12) and the energy (23)-(24);
+5. ``enter_and_broadcast``: entries, then measurements y and messages at t + dt;
+6. the channel (:func:`cavenv.v2v_channel.channel_step`) delivers what arrives at t + dt;
+7. ``diagnose_received``: the estimators on the messages that reached the coordinator;
+8. ``record_step``: a row of the :class:`Recording`, when asked for.
+
+Its scalar parameters are packed by name (:class:`KernelScalars`, read through the ``P_*``
+indices), those of the channel likewise (:class:`~cavenv.v2v_channel.ChannelParameters`, ``C_*``).
 """
 
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -100,6 +116,7 @@ from .objective import objective_rate
 from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
 from .schedule import Scenario, profile_eval, setpoint_p
+from .status import CRASHED, DRIVING, EXITED, WAITING, coupled_predecessor, on_road
 from .v2v_channel import (
     C_HISTORY,
     C_LITERAL,
@@ -118,18 +135,62 @@ from .v2v_channel import (
     ring_length,
 )
 
-WAITING, DRIVING, EXITED, CRASHED = 0, 1, 2, 3
-
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 # A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].
 A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
     A_FAULT, A_RNOM, A_NEAREST, A_ENERGY = range(11)
 N_ACC = 11
 
-# Layout of the scalar parameter vector passed to the kernel.
-P_DT, P_KP, P_KD, P_KC, P_M, P_TOL, P_DELTA, P_HL, P_HW, P_EDEC, P_ESTIMATOR, P_GAMMA, P_THRESH, \
-    P_HOLD, P_FMAX, P_LAMBDA, P_MASS, P_AERO, P_ROLL, P_ETA, P_REGEN, P_DRAG, P_CHANNEL, P_NOISE, \
-    P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT, P_VARTHETA = range(29)
+
+class KernelScalars(NamedTuple):
+    """The kernel's scalar parameters, by name; :meth:`SimParams.from_config` packs them, in
+    field order, into the float64 vector ``SimParams.scalars`` the kernel reads through the
+    ``P_*`` indices."""
+
+    dt: float               # physics step [s]
+    kp: float               # position gain k_p [1/s^2]
+    kd: float               # speed gain k_d [1/s]
+    kc: float               # coupling gain k_c [1/s]
+    speed_limit: float      # M [m/s]
+    speed_tolerance: float  # speeding above M + this [m/s]
+    delta: float            # safety distance delta [m]
+    half_length: float      # half the vehicle length [m]
+    half_width: float       # half the vehicle width [m]
+    emergency_decel: float  # braking of a "stop" fault [m/s^2]
+    estimator: float        # EST_NONE, EST_OBSERVER or EST_KALMAN (cavenv.diagnosis)
+    gamma: float            # the observer's adaptation gain Gamma_f dt (cavenv.adaptive_observer)
+    threshold: float        # detection threshold h on |f_hat| [m/s^2]
+    hold: float             # |f_hat| > h this long declares a fault [s]
+    f_max: float            # estimates saturate at +-f_max [m/s^2]
+    observer_pole: float    # lambda of Phi - L_d (per step)
+    mass: float             # vehicle mass M_i [kg]
+    aero: float             # 1/2 sigma C_D H [kg/m]
+    rolling: float          # rolling resistance C_r M g [N]
+    efficiency: float       # drivetrain efficiency eta
+    regeneration: float     # share of braking energy recovered (0: none)
+    drag: float             # air drag in the dynamics, 1/2 sigma C_D H / M [1/m] (0: off)
+    channel: float          # 1: the lossy / delayed channel, 0: the ideal one of (4)
+    process_noise: float    # 1: process noise on
+    sigma_p: float          # sensor noise on p and q [m]
+    sigma_v: float          # sensor noise on the speeds [m/s]
+    grade: float            # road grade (rise over run)
+    weight: float           # M g [N]
+    vartheta: float         # weight of |Delta r|^2 in (12) [1/s^2]
+
+
+# indices into the scalar parameter vector, by name; every field must have exactly one
+_P = {name: i for i, name in enumerate(KernelScalars._fields)}
+P_DT, P_KP, P_KD, P_KC = _P["dt"], _P["kp"], _P["kd"], _P["kc"]
+P_M, P_TOL, P_DELTA = _P["speed_limit"], _P["speed_tolerance"], _P["delta"]
+P_HL, P_HW, P_EDEC = _P["half_length"], _P["half_width"], _P["emergency_decel"]
+P_ESTIMATOR, P_GAMMA, P_THRESH, P_HOLD = _P["estimator"], _P["gamma"], _P["threshold"], _P["hold"]
+P_FMAX, P_LAMBDA = _P["f_max"], _P["observer_pole"]
+P_MASS, P_AERO, P_ROLL, P_ETA = _P["mass"], _P["aero"], _P["rolling"], _P["efficiency"]
+P_REGEN, P_DRAG, P_CHANNEL, P_NOISE = _P["regeneration"], _P["drag"], _P["channel"], _P["process_noise"]
+P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = _P["sigma_p"], _P["sigma_v"], _P["grade"], _P["weight"]
+P_VARTHETA = _P["vartheta"]
+if sorted(v for n, v in globals().items() if n.startswith("P_")) != list(range(len(_P))):
+    raise ImportError("cavenv.simulator: every field of KernelScalars needs exactly one P_* index")
 
 _ESTIMATOR_CODES = {"none": EST_NONE, "adaptive_observer": EST_OBSERVER, "kalman": EST_KALMAN}
 
@@ -163,17 +224,19 @@ class SimParams:
                           "never counts as settled and declares no fault; raise the threshold above "
                           f"{3.0 * sigma_f:.3g} m/s^2 or lower diagnosis.fault_walk", stacklevel=2)
         aero = 0.5 * e.air_density * e.drag_coefficient * e.frontal_area
-        scalars = np.array([cfg.dt, v.kp, v.kd, v.kc, cfg.speed_limit, cfg.speed_tolerance,
-                            cfg.delta, 0.5 * v.length, 0.5 * v.width, v.emergency_decel,
-                            _ESTIMATOR_CODES[d.estimator], observer.gamma,
-                            d.threshold, d.hold, d.f_max, d.observer_pole, e.mass, aero,
-                            e.rolling_resistance * e.mass * e.gravity, e.drivetrain_efficiency,
-                            e.regeneration_efficiency if e.regeneration else 0.0,
-                            aero / e.mass if v.air_drag else 0.0, float(not cfg.channel_ideal),
-                            float(nz.process_accel > 0.0), nz.position, nz.speed, cfg.intersection.grade,
-                            e.mass * e.gravity, cfg.reward.setpoint_weight])
+        scalars = KernelScalars(
+            dt=cfg.dt, kp=v.kp, kd=v.kd, kc=v.kc, speed_limit=cfg.speed_limit, speed_tolerance=cfg.speed_tolerance,
+            delta=cfg.delta, half_length=0.5 * v.length, half_width=0.5 * v.width, emergency_decel=v.emergency_decel,
+            estimator=_ESTIMATOR_CODES[d.estimator], gamma=observer.gamma, threshold=d.threshold, hold=d.hold,
+            f_max=d.f_max, observer_pole=d.observer_pole, mass=e.mass, aero=aero,
+            rolling=e.rolling_resistance * e.mass * e.gravity, efficiency=e.drivetrain_efficiency,
+            regeneration=e.regeneration_efficiency if e.regeneration else 0.0,
+            drag=aero / e.mass if v.air_drag else 0.0, channel=float(not cfg.channel_ideal),
+            process_noise=float(nz.process_accel > 0.0), sigma_p=nz.position, sigma_v=nz.speed,
+            grade=cfg.intersection.grade, weight=e.mass * e.gravity, vartheta=cfg.reward.setpoint_weight)
         return cls(cfg, Intersection(cfg.intersection), model, observer, kalman,
-                   diagnosis_matrices(model, observer, kalman, noise_L), scalars, channel_parameters(cfg))
+                   diagnosis_matrices(model, observer, kalman, noise_L), np.array(scalars, dtype=np.float64),
+                   channel_parameters(cfg))
 
 
 @dataclass(frozen=True)
@@ -212,7 +275,7 @@ class SimState:
     ``rx_new``, and the links' Gilbert-Elliott ``ge``.
     """
 
-    k: int
+    k: int | np.ndarray  # the physics step: shared by the batch, or (B,) per scenario (cavenv.vector_env)
     X: np.ndarray
     status: np.ndarray
     Y: np.ndarray
@@ -295,7 +358,8 @@ class Recording:
 
 
 def _kernel_args(params: SimParams, batch: BatchScenario, st: SimState) -> tuple:
-    return (st.k, params.scalars, params.channel, params.matrices, params.inter.table, batch.route, batch.phases,
+    k0 = np.ascontiguousarray(np.broadcast_to(np.asarray(st.k, dtype=np.int64), batch.present.shape[:1]))
+    return (k0, params.scalars, params.channel, params.matrices, params.inter.table, batch.route, batch.phases,
             batch.start_step, batch.pred, batch.fault, batch.present, batch.key, st.X, st.status, st.Y, st.est, st.P,
             st.ring, st.arrivals, st.rx_s, st.rx_y, st.rx_new, st.ge)
 
@@ -326,8 +390,21 @@ _EMPTY_RECORD = np.zeros((0, 0, 0, N_REC))
 @njit(cache=True)
 def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
                       present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
-    """Advance scenario b of the batch by n_sub physics steps (the module docstring), in place;
-    ``rec`` (n_sub, B, N, N_REC) records every step unless it is empty."""
+    r"""Advance scenario b of the batch by n_sub physics steps (the module docstring), in place;
+    ``rec`` (n_sub, B, N, N_REC) records every step unless it is empty.  With ``start``, first
+    the end of a step for step k0[b] alone (the initial state: :meth:`SimState.initial`);
+    ``k0`` (B,) holds each scenario's physics step (they differ after per-scenario resets).
+
+    A step is the sequence of phases in the loop at the end, like the steps of VMAS's
+    ``World.step``; each phase is an inner function whose docstring says what it reads and
+    writes.  They are closures rather than module-level functions with array arguments: numba
+    inlines both, but it counts the references to every array argument of an inlined function,
+    and in a phase that calls :func:`~cavenv.schedule.setpoint_p`, :func:`entry_clear` or an
+    estimator its pruner cannot remove that counting (two atomic operations per array and call),
+    which made the kernel 1.4 to 3 times slower; a closure reads this function's arrays.  For
+    the same reason the phases branch on scalars read before the branch (``drove = moved[i]``)
+    rather than on array elements read in the condition.
+    """
     N = X.shape[1]
     record = rec.shape[0] > 0
     dt, kp, kd, kc, M = par[P_DT], par[P_KP], par[P_KD], par[P_KC], par[P_M]
@@ -336,159 +413,212 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     grade, weight, vartheta = par[P_GRADE], par[P_WEIGHT], par[P_VARTHETA]
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
-    max_age = cpar[C_MAX_AGE] + 1e-9
-    acc[b, :, A_MIN_DIST] = np.inf
-    v_old = np.zeros(N)
-    p_old = np.zeros(N)
-    power = np.zeros(N)
-    r_p = np.zeros(N)
-    u = np.zeros(N)
-    u_msg = np.zeros((N, 4))
-    hold = np.zeros(N, dtype=np.bool_)
-    moved = np.zeros(N, dtype=np.bool_)
-    leaving = np.zeros(N, dtype=np.bool_)
-    fresh = np.zeros(N, dtype=np.bool_)
-    scratch = diagnosis_workspace()
-    pose = np.zeros((N, 3))
-    base = np.zeros((N, 4))
-    nearest = np.full(N, np.inf)
-    kind, gamma, thresh, hold_time, f_max = int(par[P_ESTIMATOR]), par[P_GAMMA], par[P_THRESH], par[P_HOLD], \
-        par[P_FMAX]
-    lam = par[P_LAMBDA]
     sig_p, sig_v = par[P_SIG_P], par[P_SIG_V]
+    max_age = cpar[C_MAX_AGE] + 1e-9
+    kind, gamma, thresh, hold_time = int(par[P_ESTIMATOR]), par[P_GAMMA], par[P_THRESH], par[P_HOLD]
+    f_max, lam = par[P_FMAX], par[P_LAMBDA]
     history = int(cpar[C_HISTORY]) if channel_on else 0
     D = ring.shape[2]
+    pred_b, status_b = pred[b], status[b]  # this scenario's rows
+    # per-vehicle work arrays, over the steps of this call: r_p the held set-point r_p [m];
+    # base the fault-free ZOH step; u the input that enters through Gamma_u on top of it,
+    # f + a^d [m/s^2]; u_msg the inputs a message carries (cavenv.estimator_layout U_*); hold a
+    # "stop" fault holds the car; moved drove in this step; p_old, v_old p [m] and p_dot [m/s]
+    # before it; power the battery power [W]; pose (x [m], y [m], heading [rad]) of the vehicles
+    # on the road; nearest the centre distance [m] to the nearest other one; fresh sends a
+    # diagnosable message
+    r_p, u, p_old, v_old, power = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N)
+    base, u_msg, pose, nearest = np.zeros((N, 4)), np.zeros((N, 4)), np.zeros((N, 3)), np.full(N, np.inf)
+    hold, moved = np.zeros(N, dtype=np.bool_), np.zeros(N, dtype=np.bool_)
+    fresh = np.zeros(N, dtype=np.bool_)
+    scratch = diagnosis_workspace()
     y_msg, u_in_msg = scratch[W_Y, :4], scratch[W_U, :4]  # the message diagnose reads
-    # with start, first the end of a step for step k0 alone (the initial state: SimState.initial)
-    for m in range(-1 if start else 0, n_sub):
-        k = k0 + m
+    acc[b, :, A_MIN_DIST] = np.inf
+
+    def coupling(i, k):
+        r"""The coupling input :math:`u^c_i = k_c (\hat{\dot p}_j - y_{\dot p, i})` [m/s^2] of
+        driving vehicle i at t = k dt, and the vehicle j it is coupled to (-1: none, then
+        :math:`u^c_i = 0`).  j is the driving predecessor
+        (:func:`cavenv.status.coupled_predecessor`); :math:`\hat{\dot p}_j` [m/s] is, with the
+        ideal channel, j's measured speed now; with ``channel.coupling: literal`` (20) that in a
+        message arriving now (none: 0, the term of i's own speed stays); with ``hold`` that in
+        the newest message, carried from its send time t_s to t along j's plan, and j = -1
+        (autonomous following, no feedforward either) when it is older than
+        ``channel.max_age``."""
+        j = coupled_predecessor(pred_b, status_b, i)
+        uc = 0.0
+        if j >= 0:
+            if not channel_on:
+                uc = kc * (Y[b, j, 2] - Y[b, i, 2])
+            elif literal:  # (20): rho_ij C_ij X_j(t - tau_ij), and the diagonal term always
+                uc = kc * ((rx_y[b, i, j, 2] if rx_new[b, i, j] else 0.0) - Y[b, i, 2])
+            elif rx_s[b, i, j] >= 0 and (k - rx_s[b, i, j]) * dt <= max_age:  # hold the newest
+                v_j = rx_y[b, i, j, 2]
+                if rx_s[b, i, j] < k:  # carried to t along j's plan (exact while j keeps it)
+                    v_j += (profile_eval(phases[b, j], k * dt)[1]
+                            - profile_eval(phases[b, j], rx_s[b, i, j] * dt)[1])
+                uc = kc * (v_j - Y[b, i, 2])
+            else:  # nothing fresh from j: autonomous following of the plan, no feedforward
+                j = -1
+        return uc, j
+
+    def inputs(k):
+        r"""Phase 1: the inputs of every driving vehicle, from what it measures and receives at
+        t = k dt [s], held over the step.  The coupling :math:`u^c` [m/s^2] (:func:`coupling`);
+        the set-point :math:`r_p = r^*_p(t + dt/2) + \Delta r_p` [m] (``r_p``; r*_p into
+        ``acc[A_RNOM]``), :math:`r_q = \Delta r_q` [m]; the command
+        :math:`a^{cmd} = k_p (r_p - p) - k_d \dot p + u^c` [m/s^2] and from it the fault f
+        [m/s^2] of (2) (``acc[A_FAULT]``; ``hold``: a "stop" fault holds the car); the
+        fault-free exact ZOH step :math:`\Phi X + \Gamma_r r + \Gamma_u u^c` (``base``) and the
+        input on top of it, :math:`f + a^d` (``u``, with the air drag (21) at the mid-step speed
+        of the drag-free step); the inputs the vehicle's message will carry (``u_msg``, with the
+        drag of its measured speed)."""
         t = k * dt
-        if m >= 0:
-            # 1. inputs from what the vehicle measures and receives at t (sampled and held)
-            for i in range(N):
-                if status[b, i] != DRIVING:
-                    continue
-                j = pred[b, i]
-                if j >= 0 and status[b, j] != DRIVING:
-                    j = -1
-                uc = 0.0
-                if j >= 0:
-                    if not channel_on:
-                        uc = kc * (Y[b, j, 2] - Y[b, i, 2])
-                    elif literal:  # (20): rho_ij C_ij X_j(t - tau_ij), and the diagonal term always
-                        uc = kc * ((rx_y[b, i, j, 2] if rx_new[b, i, j] else 0.0) - Y[b, i, 2])
-                    elif rx_s[b, i, j] >= 0 and (k - rx_s[b, i, j]) * dt <= max_age:  # hold the newest
-                        v_j = rx_y[b, i, j, 2]
-                        if rx_s[b, i, j] < k:  # carried to t along j's plan (exact while j keeps it)
-                            v_j += (profile_eval(phases[b, j], t)[1]
-                                    - profile_eval(phases[b, j], rx_s[b, i, j] * dt)[1])
-                        uc = kc * (v_j - Y[b, i, 2])
-                    else:  # nothing fresh from j: autonomous following of the plan, no feedforward
-                        j = -1
-                rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
-                r_p[i] = rn + dr[b, i, 0]
-                a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
-                f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2],
-                                         fault[b, i, 3], t, a_cmd, X[b, i, 2], kp, edec)
-                acc[b, i, A_FAULT] = f
-                acc[b, i, A_RNOM] = rn
-                rq = dr[b, i, 1]
-                for c in range(4):  # the fault-free exact-ZOH step
-                    acc_c = dm[D_GR, c, 0] * r_p[i] + dm[D_GR, c, 1] * rq + dm[D_GU, 0, c] * uc
-                    for n in range(4):
-                        acc_c += dm[D_PHI, c, n] * X[b, i, n]
-                    base[i, c] = acc_c
-                u[i] = f
-                if c_drag > 0.0:  # (21): drag at the mid-step speed of the drag-free step
-                    vm = 0.5 * (X[b, i, 2] + base[i, 2] + dm[D_GU, 0, 2] * f)
-                    u[i] -= c_drag * vm * abs(vm)
-                u_msg[i, U_RP], u_msg[i, U_RQ], u_msg[i, U_C] = r_p[i], rq, uc
-                u_msg[i, U_DRAG] = -c_drag * Y[b, i, 2] * abs(Y[b, i, 2])  # the drag the vehicle knows of
-            # 2. exact ZOH update (with the process noise w_k = L z_k of (20))
-            for i in range(N):
-                moved[i] = status[b, i] == DRIVING
-                if not moved[i]:
-                    continue
-                x0 = X[b, i, 0]
-                p_old[i] = x0
-                v_old[i] = X[b, i, 2]
-                if hold[i]:  # a stopped car ("stop" fault) stays where it is
-                    X[b, i, 2] = 0.0
-                    X[b, i, 3] = 0.0
-                else:
+        for i in range(N):
+            if status[b, i] != DRIVING:
+                continue
+            uc, j = coupling(i, k)
+            rn = setpoint_p(phases[b], i, j, t + 0.5 * dt, kp, kd, kc)
+            r_p[i] = rn + dr[b, i, 0]
+            a_cmd = kp * (r_p[i] - X[b, i, 0]) - kd * X[b, i, 2] + uc
+            f, hold[i] = fault_accel(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], fault[b, i, 3], t, a_cmd,
+                                     X[b, i, 2], kp, edec)
+            acc[b, i, A_FAULT] = f
+            acc[b, i, A_RNOM] = rn
+            rq = dr[b, i, 1]
+            for c in range(4):  # the fault-free exact-ZOH step
+                acc_c = dm[D_GR, c, 0] * r_p[i] + dm[D_GR, c, 1] * rq + dm[D_GU, 0, c] * uc
+                for n in range(4):
+                    acc_c += dm[D_PHI, c, n] * X[b, i, n]
+                base[i, c] = acc_c
+            u[i] = f
+            if c_drag > 0.0:  # (21): drag at the mid-step speed of the drag-free step
+                vm = 0.5 * (X[b, i, 2] + base[i, 2] + dm[D_GU, 0, 2] * f)
+                u[i] -= c_drag * vm * abs(vm)
+            u_msg[i, U_RP], u_msg[i, U_RQ], u_msg[i, U_C] = r_p[i], rq, uc
+            u_msg[i, U_DRAG] = -c_drag * Y[b, i, 2] * abs(Y[b, i, 2])  # the drag the vehicle knows of
+
+    def zoh_update(k):
+        r"""Phase 2: the exact ZOH step of every driving vehicle,
+        :math:`X^+ = \text{base} + \Gamma_u u + w_k`, with the process noise
+        :math:`w_k = L z_k` of (20) (``noise.process_accel``); a car held by a "stop" fault stays
+        where it is.  Speeds are floored at 0 (p does not go back).  A vehicle whose p [m]
+        passes the end of its route exits (``acc[A_EXITED_NOW]``).  Sets ``moved`` and
+        ``p_old``, ``v_old`` (p [m] and p_dot [m/s] before the step)."""
+        for i in range(N):
+            drives = status[b, i] == DRIVING
+            moved[i] = drives
+            if not drives:
+                continue
+            x0 = X[b, i, 0]
+            p_old[i] = x0
+            v_old[i] = X[b, i, 2]
+            held = hold[i]
+            if held:  # a stopped car ("stop" fault) stays where it is
+                X[b, i, 2] = 0.0
+                X[b, i, 3] = 0.0
+            else:
+                for c in range(4):
+                    X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
+                if noise_on:
+                    z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
+                    z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
                     for c in range(4):
-                        X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
-                    if noise_on:
-                        z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
-                        z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
-                        for c in range(4):
-                            X[b, i, c] += (dm[D_NOISE, c, 0] * z0 + dm[D_NOISE, c, 1] * z1 + dm[D_NOISE, c, 2] * z2
-                                           + dm[D_NOISE, c, 3] * z3)
-                    if X[b, i, 2] < 0.0:
-                        X[b, i, 2] = 0.0
-                        if X[b, i, 0] < x0:
-                            X[b, i, 0] = x0
-                if X[b, i, 0] >= table[route[b, i], C_LTOT]:
-                    status[b, i] = EXITED
-                    acc[b, i, A_EXITED_NOW] = 1.0
-            # 3. pairwise safety among vehicles on the road
-            for i in range(N):
-                if status[b, i] == DRIVING or status[b, i] == CRASHED:
-                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                    pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
-            nearest[:] = np.inf
-            for i in range(N):
-                si = status[b, i]
-                if si != DRIVING and si != CRASHED:
+                        X[b, i, c] += (dm[D_NOISE, c, 0] * z0 + dm[D_NOISE, c, 1] * z1 + dm[D_NOISE, c, 2] * z2
+                                       + dm[D_NOISE, c, 3] * z3)
+                if X[b, i, 2] < 0.0:
+                    X[b, i, 2] = 0.0
+                    if X[b, i, 0] < x0:
+                        X[b, i, 0] = x0
+            if X[b, i, 0] >= table[route[b, i], C_LTOT]:
+                status[b, i] = EXITED
+                acc[b, i, A_EXITED_NOW] = 1.0
+
+    def pairwise_safety():
+        """Phase 3: every pair of vehicles on the road (driving or crashed) after the step.
+        Plane poses into ``pose`` [m, m, rad], the centre distance (6) to the nearest other into
+        ``nearest`` [m]; a pair whose footprints overlap (:func:`cavenv.safety.rectangles_overlap`
+        with half length and width [m]) crashes: status CRASHED (``acc[A_CRASHED_NOW]`` for a car
+        that was driving), speeds set to 0."""
+        for i in range(N):
+            if on_road(status[b, i]):
+                x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
+        nearest[:] = np.inf
+        for i in range(N):
+            if not on_road(status[b, i]):
+                continue
+            for j in range(i + 1, N):
+                if not on_road(status[b, j]):
                     continue
-                for j in range(i + 1, N):
-                    sj = status[b, j]
-                    if sj != DRIVING and sj != CRASHED:
-                        continue
-                    dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
-                    d = np.sqrt(dx * dx + dy * dy)
-                    if d < nearest[i]:
-                        nearest[i] = d
-                    if d < nearest[j]:
-                        nearest[j] = d
-                    if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1],
-                                          pose[j, 2], hl, hw):
-                        for v in (i, j):
-                            if status[b, v] == DRIVING:
-                                status[b, v] = CRASHED
-                                acc[b, v, A_CRASHED_NOW] = 1.0
-                            X[b, v, 2] = 0.0
-                            X[b, v, 3] = 0.0
-            # 4. integrals for the reward, (12)
-            for i in range(N):
-                if moved[i]:
-                    dr2 = dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2
-                    acc[b, i, A_OBJECTIVE] += objective_rate(X[b, i, 2], dr2, M, vartheta) * dt
-                    acc[b, i, A_DR2] += dr2 * dt
-                    if nearest[i] < delta:
-                        acc[b, i, A_DELTA_TIME] += dt
-                    if X[b, i, 2] > M + tol:
-                        acc[b, i, A_SPEEDING_TIME] += dt
-                    if nearest[i] < acc[b, i, A_MIN_DIST]:
-                        acc[b, i, A_MIN_DIST] = nearest[i]
-                    acc[b, i, A_NEAREST] = nearest[i]
-                    # (23)-(24): M v a dt over the step is the change of kinetic energy exactly, M g dh
-                    # (a car stopped by a collision this step spends and recovers nothing)
-                    v_new = X[b, i, 2] if acc[b, i, A_CRASHED_NOW] == 0.0 else v_old[i]
-                    vm = 0.5 * (v_new + v_old[i])
-                    work = 0.5 * mass * (v_new * v_new - v_old[i] * v_old[i]) + (aero * vm * vm + roll) * vm * dt
-                    if grade != 0.0:  # M g dh/dt dt: the change of potential energy over the step
-                        work += weight * (route_elevation(table, route[b, i], X[b, i, 0], grade)
-                                          - route_elevation(table, route[b, i], p_old[i], grade))
-                    power[i] = (work / eta if work > 0.0 else work * regen) / dt
-                    acc[b, i, A_ENERGY] += power[i] * dt
-        # 5. vehicles whose time has come enter; everyone measures, broadcasts and is diagnosed
-        kn = k + 1
+                dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                if d < nearest[i]:
+                    nearest[i] = d
+                if d < nearest[j]:
+                    nearest[j] = d
+                if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1], pose[j, 2], hl,
+                                      hw):
+                    for v in (i, j):
+                        if status[b, v] == DRIVING:
+                            status[b, v] = CRASHED
+                            acc[b, v, A_CRASHED_NOW] = 1.0
+                        X[b, v, 2] = 0.0
+                        X[b, v, 3] = 0.0
+
+    def integrals():
+        r"""Phase 4: the integrals over the step of every vehicle that drove in it, into ``acc``:
+        the integrand of (12), :math:`(M - \dot p)^2 + \vartheta |\Delta r|^2`, times dt [m^2/s]
+        (A_OBJECTIVE, :func:`cavenv.objective.objective_rate`) and :math:`|\Delta r|^2 dt`
+        [m^2 s] (A_DR2); the time [s] closer than delta to another vehicle (A_DELTA_TIME) and
+        above M + tolerance (A_SPEEDING_TIME); the smallest and the last nearest distance [m]
+        (A_MIN_DIST, A_NEAREST); and the battery energy [J] of (23)-(24) (A_ENERGY; the power
+        [W] into ``power``) from the wheel work
+        :math:`\tfrac{1}{2} M (v_+^2 - v_-^2) + (\tfrac{1}{2}\sigma C_D H \bar v^2 + C_r M g)\,\bar v\,dt
+        + M g (h_+ - h_-)` at the mean speed :math:`\bar v` (a car stopped by a collision this
+        step spends and recovers nothing), drawn through eta or recovered at the regeneration
+        efficiency."""
+        for i in range(N):
+            drove = moved[i]
+            if not drove:
+                continue
+            dr2 = dr[b, i, 0] ** 2 + dr[b, i, 1] ** 2
+            acc[b, i, A_OBJECTIVE] += objective_rate(X[b, i, 2], dr2, M, vartheta) * dt
+            acc[b, i, A_DR2] += dr2 * dt
+            near, v_now, v_before = nearest[i], X[b, i, 2], v_old[i]
+            if near < delta:
+                acc[b, i, A_DELTA_TIME] += dt
+            if v_now > M + tol:
+                acc[b, i, A_SPEEDING_TIME] += dt
+            if near < acc[b, i, A_MIN_DIST]:
+                acc[b, i, A_MIN_DIST] = near
+            acc[b, i, A_NEAREST] = near
+            # (23)-(24): M v a dt over the step is the change of kinetic energy exactly, M g dh
+            v_new = v_now if acc[b, i, A_CRASHED_NOW] == 0.0 else v_before
+            vm = 0.5 * (v_new + v_before)
+            work = 0.5 * mass * (v_new * v_new - v_before * v_before) + (aero * vm * vm + roll) * vm * dt
+            if grade != 0.0:  # M g dh/dt dt: the change of potential energy over the step
+                work += weight * (route_elevation(table, route[b, i], X[b, i, 0], grade)
+                                  - route_elevation(table, route[b, i], p_old[i], grade))
+            power[i] = (work / eta if work > 0.0 else work * regen) / dt
+            acc[b, i, A_ENERGY] += power[i] * dt
+
+    def enter_and_broadcast(kn):
+        r"""Phase 5, at the end of the step (t = kn dt [s]): the vehicles due by step kn enter at
+        (s_0, 0, v_0, 0) if their entry is clear (:func:`entry_clear`, the footprints lengthened
+        by delta / 2 [m] each way); then every vehicle on the road, and every one that drove in
+        this step, measures its state,
+        :math:`y = X + (\text{sensor bias}, 0, 0, 0) + (\sigma_p z_0, \sigma_p z_1, \sigma_v z_2,
+        \sigma_v z_3)` into ``Y`` [m, m, m/s, m/s], and (with the channel) puts its message into
+        the send ring ``ring[b, i, kn % D]``: MSG_DRIVING (diagnosable, ``fresh``) or
+        MSG_STANDING (a wreck); a vehicle that left during this env step only listens, from
+        where it left (MSG_LISTENING)."""
         tn = kn * dt
         for i in range(N):
-            leaving[i] = acc[b, i, A_EXITED_NOW] > 0.0
-            fresh[i] = moved[i] and status[b, i] != CRASHED  # a car stopped by a collision is no data
-            if status[b, i] == WAITING and present[b, i] and kn >= start_step[b, i]:
+            left, drove, s = acc[b, i, A_EXITED_NOW] > 0.0, moved[i], status[b, i]
+            due = present[b, i] and kn >= start_step[b, i]
+            fresh[i] = drove and s != CRASHED  # a car stopped by a collision is no data
+            if s == WAITING and due:
                 if entry_clear(b, i, table, route, phases, status, pose, hl + 0.5 * delta, hw, nearest, acc):
                     status[b, i] = DRIVING  # enter at (s_0, 0, v_0, 0)
                     X[b, i, 0] = phases[b, i, 0, 1]
@@ -496,17 +626,18 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     X[b, i, 2] = phases[b, i, 0, 2]
                     X[b, i, 3] = 0.0
                     fresh[i] = True
-            on_road = status[b, i] == DRIVING or status[b, i] == CRASHED
-            if not (on_road or fresh[i]):
+            sends = fresh[i]
+            if not (on_road(status[b, i]) or sends):
                 if channel_on:  # a vehicle that left during this env step still listens, where it left
                     slot = kn % D
-                    ring[b, i, slot, M_KIND] = MSG_LISTENING if leaving[i] else MSG_NONE
+                    ring[b, i, slot, M_KIND] = MSG_LISTENING if left else MSG_NONE
                     x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
                     ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
                 continue
             for c in range(4):
                 Y[b, i, c] = X[b, i, c]
-            Y[b, i, 0] += sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], tn)
+            bias = sensor_offset(fault[b, i, 0], fault[b, i, 1], fault[b, i, 2], tn)
+            Y[b, i, 0] += bias
             if sig_p > 0.0 or sig_v > 0.0:
                 z0, z1 = normal_pair(key[b], kn, i, 0, S_SENSOR_0)
                 z2, z3 = normal_pair(key[b], kn, i, 1, S_SENSOR_0)
@@ -516,24 +647,33 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 Y[b, i, 3] += sig_v * z3
             if channel_on:
                 slot = kn % D
-                ring[b, i, slot, M_KIND] = MSG_DRIVING if fresh[i] else MSG_STANDING
+                ring[b, i, slot, M_KIND] = MSG_DRIVING if sends else MSG_STANDING
                 for c in range(4):
                     ring[b, i, slot, M_Y + c] = Y[b, i, c]
                     ring[b, i, slot, M_U + c] = u_msg[i, c]
                 x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
                 ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
-        if channel_on:
-            channel_step(b, kn, cpar, key[b], ring, arrivals, rx_s, rx_y, rx_new, ge)
-        for j in range(N):  # diagnose the messages that reached the coordinator (all, when ideal)
+
+    def diagnose_received(kn):
+        """Phase 6, after the channel has delivered step kn's messages: the diagnosing
+        coordinator (receiver row N) runs each vehicle's estimator
+        (:func:`cavenv.diagnosis.diagnose`: adaptive observer or Kalman filter, on the state y
+        and the inputs u of the message) on the diagnosable message that reached it now,
+        updating ``est`` (x_hat, f_hat [m/s^2], alarm and detection times [s]) and ``Pcov``.
+        With the ideal channel that is every fresh vehicle's measurement now."""
+        tn = kn * dt
+        for j in range(N):
             if channel_on:
                 s_msg = rx_s[b, N, j]
-                if not (rx_new[b, N, j] and ring[b, j, s_msg % D, M_KIND] == MSG_DRIVING):
+                arrived, msg_kind = rx_new[b, N, j], ring[b, j, s_msg % D, M_KIND]
+                if not (arrived and msg_kind == MSG_DRIVING):
                     continue
                 for c in range(4):
                     y_msg[c] = ring[b, j, s_msg % D, M_Y + c]
                     u_in_msg[c] = ring[b, j, s_msg % D, M_U + c]
             else:
-                if not fresh[j]:
+                sent = fresh[j]
+                if not sent:
                     continue
                 s_msg = kn
                 for c in range(4):
@@ -541,19 +681,39 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     u_in_msg[c] = u_msg[j, c]
             diagnose(kind, b, j, s_msg, tn, ring, history, dm, dt, lam, gamma, thresh, hold_time, f_max, est, Pcov,
                      scratch)
+
+    def record_step(m):
+        """Phase 7: row m of the recording (:class:`Recording`): X, the fault f [m/s^2], r*_p
+        [m], the plane pose [m, m, rad] (where it is, or where it left the road), status, the
+        nearest distance [m], f_hat [m/s^2] and the battery power [W] (f, r*_p and the power
+        are 0 for a vehicle that did not drive in the step)."""
+        for i in range(N):
+            drove, s = moved[i], status[b, i]
+            for c in range(4):
+                rec[m, b, i, R_X + c] = X[b, i, c]
+            rec[m, b, i, R_F] = acc[b, i, A_FAULT] if drove else 0.0
+            rec[m, b, i, R_RNOM] = acc[b, i, A_RNOM] if drove else 0.0
+            rec[m, b, i, R_STATUS] = s
+            rec[m, b, i, R_NEAR] = nearest[i]
+            rec[m, b, i, R_FHAT] = est[b, i, E_FHAT]
+            rec[m, b, i, R_POWER] = power[i] if drove else 0.0
+            if s != WAITING:  # where it is, or where it left the road
+                x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
+                rec[m, b, i, R_POSE], rec[m, b, i, R_POSE + 1], rec[m, b, i, R_POSE + 2] = x, y, h
+
+    for m in range(-1 if start else 0, n_sub):
+        k = k0[b] + m  # the step from t = k dt to t = (k + 1) dt (k0: each scenario's own step)
+        if m >= 0:
+            inputs(k)
+            zoh_update(k)
+            pairwise_safety()
+            integrals()
+        enter_and_broadcast(k + 1)
+        if channel_on:
+            channel_step(b, k + 1, cpar, key[b], ring, arrivals, rx_s, rx_y, rx_new, ge)
+        diagnose_received(k + 1)
         if record and m >= 0:
-            for i in range(N):
-                for c in range(4):
-                    rec[m, b, i, R_X + c] = X[b, i, c]
-                rec[m, b, i, R_F] = acc[b, i, A_FAULT] if moved[i] else 0.0
-                rec[m, b, i, R_RNOM] = acc[b, i, A_RNOM] if moved[i] else 0.0
-                rec[m, b, i, R_STATUS] = status[b, i]
-                rec[m, b, i, R_NEAR] = nearest[i]
-                rec[m, b, i, R_FHAT] = est[b, i, E_FHAT]
-                rec[m, b, i, R_POWER] = power[i] if moved[i] else 0.0
-                if status[b, i] != WAITING:  # where it is, or where it left the road
-                    x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
-                    rec[m, b, i, R_POSE], rec[m, b, i, R_POSE + 1], rec[m, b, i, R_POSE + 2] = x, y, h
+            record_step(m)
 
 
 @njit(cache=True, inline="always")
@@ -567,7 +727,7 @@ def entry_clear(b, i, table, route, phases, status, pose, half_length, half_widt
     x0, y0, h0 = route_pose(table, route[b, i], phases[b, i, 0, 1], 0.0)
     d_min = np.inf
     for j in range(status.shape[1]):
-        if j != i and (status[b, j] == DRIVING or status[b, j] == CRASHED):
+        if j != i and on_road(status[b, j]):
             if rectangles_overlap(x0, y0, h0, pose[j, 0], pose[j, 1], pose[j, 2], half_length, half_width):
                 return False
             d_min = min(d_min, np.sqrt((pose[j, 0] - x0) ** 2 + (pose[j, 1] - y0) ** 2))
@@ -576,7 +736,7 @@ def entry_clear(b, i, table, route, phases, status, pose, half_length, half_widt
     acc[b, i, A_NEAREST] = d_min
     acc[b, i, A_MIN_DIST] = min(acc[b, i, A_MIN_DIST], d_min)
     for j in range(status.shape[1]):
-        if j != i and (status[b, j] == DRIVING or status[b, j] == CRASHED):
+        if j != i and on_road(status[b, j]):
             d = np.sqrt((pose[j, 0] - x0) ** 2 + (pose[j, 1] - y0) ** 2)
             nearest[j] = min(nearest[j], d)
             acc[b, j, A_MIN_DIST] = min(acc[b, j, A_MIN_DIST], d)
@@ -605,10 +765,10 @@ def received_states(state: SimState, dt: float) -> tuple[np.ndarray, np.ndarray]
     """What the coordinator has received: states (B, N, 4) and their ages (B, N) [s] (inf:
     nothing received yet).  With the ideal channel these are the measured states, age 0."""
     if state.rx_s.shape[1] == 0:
-        age = np.where(state.status > 0, 0.0, np.inf)
+        age = np.where(state.status != WAITING, 0.0, np.inf)
         return state.Y.copy(), age
     s = state.rx_s[:, -1]
-    age = np.where(s >= 0, (state.k - s) * dt, np.inf)
+    age = np.where(s >= 0, (np.reshape(state.k, (-1, 1)) - s) * dt, np.inf)
     return state.rx_y[:, -1].copy(), age
 
 
@@ -616,7 +776,8 @@ def current_setpoints(params: SimParams, batch: BatchScenario, state: SimState) 
     """Nominal r* (B, N, 2) [m] at the state's time, with the coupling that is on now."""
     out = np.zeros(batch.present.shape + (2,))
     v = params.cfg.vehicle
-    _current_setpoints(state.k * params.cfg.dt, batch.phases, batch.pred, state.status, v.kp, v.kd, v.kc, out)
+    t = np.broadcast_to(np.asarray(state.k, dtype=np.int64), batch.present.shape[:1]) * params.cfg.dt
+    _current_setpoints(t, batch.phases, batch.pred, state.status, v.kp, v.kd, v.kc, out)
     return out
 
 
@@ -625,7 +786,5 @@ def _current_setpoints(t, phases, pred, status, kp, kd, kc, out):
     for b in range(status.shape[0]):
         for i in range(status.shape[1]):
             if status[b, i] == DRIVING:
-                j = pred[b, i]
-                if j >= 0 and status[b, j] != DRIVING:
-                    j = -1
-                out[b, i, 0] = setpoint_p(phases[b], i, j, t, kp, kd, kc)
+                j = coupled_predecessor(pred[b], status[b], i)
+                out[b, i, 0] = setpoint_p(phases[b], i, j, t[b], kp, kd, kc)

@@ -26,16 +26,45 @@ size or on how an episode is split into env steps.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from .config import CAVConfig
 from .counter_rng import S_DELAY, S_DROP, S_GE, uniform
 
-# channel parameter vector
-C_MODEL, C_RATE, C_G2B, C_B2G, C_LOSS_GOOD, C_LOSS_BAD, C_DMIN, C_DJIT, C_LITERAL, C_RANGE, C_MAX_AGE, \
-    C_PERIOD, C_HISTORY = range(13)
 DROP_NONE, DROP_BERNOULLI, DROP_GE = 0, 1, 2
+
+
+class ChannelParameters(NamedTuple):
+    """The channel's parameters, by name; :func:`channel_parameters` packs them, in field
+    order, into the float64 vector the kernel reads through the ``C_*`` indices."""
+
+    model: float      # drop model: DROP_NONE, DROP_BERNOULLI or DROP_GE
+    rate: float       # bernoulli: drop probability p
+    g2b: float        # gilbert_elliott: good-to-bad probability g per message
+    b2g: float        # gilbert_elliott: bad-to-good probability r = 1 / burst_length per message
+    loss_good: float  # gilbert_elliott: drop probability in the good state
+    loss_bad: float   # gilbert_elliott: drop probability in the bad state
+    dmin: float       # smallest delay [steps]
+    djit: float       # delay jitter [steps]: the delay is dmin + uniform{0, ..., djit}
+    literal: float    # 1: (20) read literally (coupling only on a message arriving now), 0: hold
+    v2v_range: float  # range [m] of a vehicle's radio
+    max_age: float    # a message older than this [s] is stale
+    period: float     # beacon period [steps], at least 1
+    history: float    # steps of inputs a message repeats (input_history)
+
+
+# indices into the channel parameter vector, by name; every field must have exactly one
+_C = {name: i for i, name in enumerate(ChannelParameters._fields)}
+C_MODEL, C_RATE, C_G2B, C_B2G = _C["model"], _C["rate"], _C["g2b"], _C["b2g"]
+C_LOSS_GOOD, C_LOSS_BAD = _C["loss_good"], _C["loss_bad"]
+C_DMIN, C_DJIT = _C["dmin"], _C["djit"]
+C_LITERAL, C_RANGE, C_MAX_AGE = _C["literal"], _C["v2v_range"], _C["max_age"]
+C_PERIOD, C_HISTORY = _C["period"], _C["history"]
+if sorted(v for n, v in globals().items() if n.startswith("C_")) != list(range(len(_C))):
+    raise ImportError("cavenv.v2v_channel: every field of ChannelParameters needs exactly one C_* index")
 
 # columns of a message in the send ring: kind, y (4), u (4), plane position (2)
 M_KIND, M_Y, M_U, M_XY = 0, 1, 5, 9
@@ -50,7 +79,8 @@ MSG_NONE, MSG_DRIVING, MSG_STANDING, MSG_LISTENING = 0, 1, 2, 3
 
 
 def channel_parameters(cfg: CAVConfig) -> np.ndarray:
-    """The kernel's parameter vector of the channel (module docstring)."""
+    """The kernel's parameter vector of the channel (module docstring; fields:
+    :class:`ChannelParameters`)."""
     ch = cfg.channel
     model = ("none", "bernoulli", "gilbert_elliott").index(ch.drop_model)
     g2b = b2g = 0.0
@@ -58,10 +88,12 @@ def channel_parameters(cfg: CAVConfig) -> np.ndarray:
         share_bad = (ch.drop_rate - ch.loss_good) / (ch.loss_bad - ch.loss_good)
         b2g = 1.0 / ch.burst_length
         g2b = b2g * share_bad / (1.0 - share_bad)
-    return np.array([model, ch.drop_rate, g2b, b2g, ch.loss_good, ch.loss_bad,
-                     round(ch.delay / cfg.dt), round(ch.delay_jitter / cfg.dt),
-                     float(ch.coupling == "literal"), cfg.v2v_range, ch.max_age,
-                     max(1, round(ch.beacon_period / cfg.dt)), input_history(cfg)])
+    values = ChannelParameters(
+        model=model, rate=ch.drop_rate, g2b=g2b, b2g=b2g, loss_good=ch.loss_good, loss_bad=ch.loss_bad,
+        dmin=round(ch.delay / cfg.dt), djit=round(ch.delay_jitter / cfg.dt),
+        literal=float(ch.coupling == "literal"), v2v_range=cfg.v2v_range, max_age=ch.max_age,
+        period=max(1, round(ch.beacon_period / cfg.dt)), history=input_history(cfg))
+    return np.array(values, dtype=np.float64)
 
 
 def input_history(cfg: CAVConfig) -> int:

@@ -78,9 +78,14 @@ KEY_HIGHWAY = "highway_env_steps_per_s"
 KEY_SUMO_RAW = "sumo_raw_steps_per_s"
 KEY_SUMO_SET = "sumo_setspeed_steps_per_s"
 KEY_REPRODUCE = "reproduce_seconds"
+KEY_VECTOR = "cavftc_vector_env_agent_steps_per_s"
+KEY_VECTOR_FRESH = "cavftc_vector_env_fresh_agent_steps_per_s"
+VECTOR_BATCH = 1024
+VECTOR_POOL = 1024
+VECTOR_TARGET = 1e6
 REPRODUCE_TARGET = 2.0
 INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_BATCHED_UNCERTAIN, KEY_NUMPY,
-                 KEY_RATIO, KEY_REPRODUCE)
+                 KEY_RATIO, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
 
 
@@ -404,6 +409,45 @@ def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: 
                 numba_threads=numba.get_num_threads(), load=load, threads=numba.get_num_threads())
 
 
+def _bench_vector(n_envs: int, pool: int | None, seconds: float, warmup: float) -> dict:
+    """``cavftc_v0.vector_env`` at decision_dt = 0.1 s, N = 10, zero actions, auto-resets included."""
+    from cavenv.vector_env import CAVFTCVectorEnv
+
+    t0 = time.perf_counter()
+    venv = CAVFTCVectorEnv(n_envs, seed=0, scenario_pool=pool)
+    _, info = venv.reset()
+    first_reset = time.perf_counter() - t0
+    N = venv.n_agents
+    zero = np.zeros((n_envs, N, 2), np.float32)
+    agent_steps = resets = 0
+
+    def step() -> int:
+        nonlocal info, agent_steps, resets
+        agent_steps += int(np.count_nonzero(info["alive"]))
+        _, _, _, _, info = venv.step(zero)
+        resets += int(np.count_nonzero(info["reset"]))
+        return n_envs * N
+
+    def start() -> None:
+        nonlocal agent_steps, resets
+        agent_steps = resets = 0
+
+    import numba
+
+    slot_steps, elapsed, load = _measure(step, seconds, warmup, start)
+    how = (f"a pool of {pool} scenarios built once (the first reset, {first_reset:.1f} s), each reset takes one "
+           "with a fresh noise key" if pool else "a new scenario built (FCFS reservation) at every reset")
+    note = (f"{n_envs} scenarios x {N} slots, decision_dt = {venv.config.decision_dt:g} s "
+            f"({venv.config.substeps} physics steps), zero actions, observations of all slots built, auto-reset: "
+            f"{how}; {resets} resets; agent-steps count driving vehicles ({100 * agent_steps / max(slot_steps, 1):.0f} "
+            f"% of the {slot_steps / elapsed / 1e6:.2f} M slot-steps/s); {numba.get_num_threads()} numba threads")
+    target = f">= {VECTOR_TARGET / 1e6:g} M" if pool else "—"
+    system = "cavftc_v0.vector_env" + (" (scenario pool)" if pool else " (fresh scenarios)")
+    return _row(system, agent_steps / elapsed, "agent-steps/s", target, note, agent_steps=agent_steps,
+                slot_steps=slot_steps, seconds=elapsed, batch=n_envs, vehicles=N, resets=resets, pool=pool,
+                load=load, threads=numba.get_num_threads())
+
+
 def _bench_numpy(Phi: np.ndarray, n_vehicles: int, seconds: float, warmup: float) -> dict:
     B, N = NUMPY_BATCH, n_vehicles
     Ad = np.kron(np.eye(N), Phi)  # (4N, 4N): the vehicles' ZOH matrix, block-diagonal
@@ -633,7 +677,8 @@ def _judge(results: dict) -> None:
               KEY_KERNEL: lambda v: v >= reference,
               KEY_BATCHED: lambda v: v >= BATCHED_TARGET and (ratio is None or ratio >= RATIO_TARGET),
               KEY_RATIO: lambda v: v >= RATIO_TARGET,
-              KEY_REPRODUCE: lambda v: v <= REPRODUCE_TARGET}
+              KEY_REPRODUCE: lambda v: v <= REPRODUCE_TARGET,
+              KEY_VECTOR: lambda v: v >= VECTOR_TARGET}
     for key, check in checks.items():
         row = results.get(key)
         if row is None or row["value"] is None:
@@ -688,7 +733,7 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     started = time.perf_counter()
     machine = _machine()
     results: dict[str, dict] = {}
-    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "uncertain", "reproduce"] + (
+    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "uncertain", "vector", "reproduce"] + (
         ["highway-env", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
@@ -722,6 +767,9 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
                 SimParams.from_config(params.cfg.replace(**UNCERTAIN)), batch, build_seconds, seconds, warmup,
                 "cavftc batched kernel, Sec. VII on (lossy delayed 10 Hz V2V, noise, Kalman, drag)", "—")
             built = None
+        elif name == "vector":
+            results[KEY_VECTOR] = _bench_vector(n_batch, VECTOR_POOL, seconds, warmup)
+            results[KEY_VECTOR_FRESH] = _bench_vector(n_batch, None, seconds, warmup)
         elif name == "reproduce":
             results[KEY_REPRODUCE] = _bench_reproduce(1 if quick else 3)
         elif name == "highway-env":

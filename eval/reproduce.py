@@ -27,6 +27,7 @@ from cavenv import make_config, rollout, summarize
 from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig
 from cavenv.rollout import Trajectory
+from cavenv.status import CRASHED, DRIVING
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.nominal import NominalController
@@ -66,14 +67,14 @@ def diagnosis_metrics(traj: Trajectory, cfg: CAVConfig) -> dict:
 def closest_healthy(traj: Trajectory, i: int) -> int:
     """The vehicle that collides with vehicle i, or else comes closest to it (in the plane,
     while both are on the road)."""
-    on = (traj.status == 1) | (traj.status == 3)
+    on = (traj.status == DRIVING) | (traj.status == CRASHED)
     d = np.linalg.norm(traj.xy - traj.xy[:, i:i + 1], axis=-1)
     d = np.where(on & on[:, i:i + 1], d, np.inf)
     d[:, i] = np.inf
-    crashed = np.flatnonzero(traj.status[:, i] == 3)
+    crashed = np.flatnonzero(traj.status[:, i] == CRASHED)
     if len(crashed):  # the partner crashed at the same step, nearest to i
         k = crashed[0]
-        partners = np.flatnonzero((traj.status[k] == 3) & (traj.status[k - 1] != 3))
+        partners = np.flatnonzero((traj.status[k] == CRASHED) & (traj.status[k - 1] != CRASHED))
         partners = partners[partners != i]
         if len(partners):
             return int(partners[np.argmin(d[k, partners])])
@@ -82,7 +83,7 @@ def closest_healthy(traj: Trajectory, i: int) -> int:
 
 def pair_distance(traj: Trajectory, i: int, j: int) -> np.ndarray:
     """Centre distance [m] of vehicles i and j (NaN when one is off the road)."""
-    on = (traj.status[:, [i, j]] == 1) | (traj.status[:, [i, j]] == 3)
+    on = (traj.status[:, [i, j]] == DRIVING) | (traj.status[:, [i, j]] == CRASHED)
     d = np.linalg.norm(traj.xy[:, i] - traj.xy[:, j], axis=-1)
     return np.where(on.all(axis=1), d, np.nan)
 
@@ -182,7 +183,7 @@ def plot_figures(trajs: dict[str, Trajectory], cfg: CAVConfig, i: int, j: int, o
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(nom.t, pair_distance(nom, i, j), "--", color="tab:gray", lw=1.5, label="no FTC")
     ax.plot(ftc.t, pair_distance(ftc, i, j), color="tab:green", lw=2, label="FTC")
-    crash = np.flatnonzero((nom.status[:, i] == 3) | (nom.status[:, j] == 3))
+    crash = np.flatnonzero((nom.status[:, i] == CRASHED) | (nom.status[:, j] == CRASHED))
     if len(crash):
         ax.axvline(nom.t[crash[0]], color="tab:red", lw=1, label=f"collision without FTC ({nom.t[crash[0]]:.1f} s)")
     ax.axhline(cfg.delta, color="r", ls=":", label="δ")

@@ -10,6 +10,7 @@ from cavenv import make_config, rollout, summarize
 from cavenv.atomic_io import write_json
 from cavenv.geometry import Intersection
 from cavenv.rollout import Trajectory
+from cavenv.status import WAITING
 from controllers.nominal import NominalController
 
 PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
@@ -43,7 +44,7 @@ def plot_episode(traj: Trajectory, path: Path) -> None:
     ax.add_patch(plt.Rectangle((-H, -H), 2 * H, 2 * H, color="0.7", zorder=0))
     faulty = {fc.vehicle for fc in cfg.faults}
     for i in np.flatnonzero(traj.present):
-        m = traj.status[:, i] != 0
+        m = traj.status[:, i] != WAITING
         style = dict(lw=2.5, color="tab:orange") if i in faulty else dict(lw=1.0)
         ax.plot(traj.xy[m, i, 0], traj.xy[m, i, 1], **style)
     ax.set(xlim=(-view, view), ylim=(-view, view), aspect="equal", title="paths (faulty: orange)",

@@ -388,3 +388,36 @@ def test_state_arrays_are_every_field_in_order():
     assert all(a is getattr(st, n) for a, n in zip(st.arrays(), names, strict=True))
     copy = st.copy()
     assert all(np.array_equal(a, b) and a is not b for a, b in zip(copy.arrays(), st.arrays(), strict=True))
+
+
+def test_parameter_vectors_are_packed_by_name():
+    """Every field of the scalar and channel vectors has exactly one index constant, the vectors
+    hold the config's values under those names, and packing with a name missing fails."""
+    from cavenv import simulator, v2v_channel
+    from cavenv.simulator import P_DT, P_HL, P_KC, P_M, P_VARTHETA, KernelScalars
+    from cavenv.v2v_channel import C_DMIN, C_HISTORY, C_MAX_AGE, C_PERIOD, ChannelParameters, input_history
+
+    for module, prefix, layout in ((simulator, "P_", KernelScalars), (v2v_channel, "C_", ChannelParameters)):
+        indices = sorted(v for n, v in vars(module).items() if n.startswith(prefix) and isinstance(v, int))
+        assert indices == list(range(len(layout._fields))), prefix
+    cfg = CAVConfig.from_dict({"channel": {"delay": 0.03, "beacon_period": 0.1, "max_age": 0.5},
+                               "reward": {"setpoint_weight": 0.25}})
+    params = SimParams.from_config(cfg)
+    assert params.scalars.shape == (len(KernelScalars._fields),) and params.scalars.dtype == np.float64
+    assert params.channel.shape == (len(ChannelParameters._fields),)
+    assert (params.scalars[P_DT], params.scalars[P_KC], params.scalars[P_M], params.scalars[P_HL],
+            params.scalars[P_VARTHETA]) == (cfg.dt, cfg.vehicle.kc, cfg.speed_limit, 0.5 * cfg.vehicle.length, 0.25)
+    assert (params.channel[C_DMIN], params.channel[C_PERIOD], params.channel[C_MAX_AGE],
+            params.channel[C_HISTORY]) == (3, 10, 0.5, input_history(cfg))
+    values = KernelScalars(*params.scalars)._asdict()
+    del values["vartheta"]
+    with pytest.raises(TypeError, match="vartheta"):
+        KernelScalars(**values)
+
+
+def test_coupling_is_to_the_driving_predecessor_only():
+    from cavenv.status import coupled_predecessor
+
+    pred = np.array([-1, 0, 1, 2, 3, 4, 5])  # a lane in order; slot 6 follows an exited car
+    status = np.array([DRIVING, DRIVING, WAITING, DRIVING, CRASHED, EXITED, DRIVING], dtype=np.int8)
+    assert [coupled_predecessor(pred, status, i) for i in range(7)] == [-1, 0, 1, -1, 3, -1, -1]

@@ -1,0 +1,146 @@
+"""PPO training over the vector view: the SB3 adapter, the learned controller, checkpoints and resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3", reason="needs the 'rl' extra (torch, stable-baselines3)")
+pytest.importorskip("torch", reason="needs the 'rl' extra (torch, stable-baselines3)")
+
+from cavenv import cavftc_v0  # noqa: E402
+from cavenv.metrics import summarize  # noqa: E402
+from cavenv.rollout import rollout  # noqa: E402
+from cavenv.vector_env import CAVFTCVectorEnv  # noqa: E402
+from controllers.learned import LearnedPolicy  # noqa: E402
+from training.fault_mix import FaultMix  # noqa: E402
+from training.sb3_vec_env import SlotVecEnv  # noqa: E402
+from training.train_config import TrainConfig  # noqa: E402
+
+SMALL_ENV = {"horizon": 12.0, "demand": {"n_min": 2, "n_max": 4}}
+
+
+def _tiny(**kw) -> TrainConfig:
+    base = {"seed": 3, "total_timesteps": 2 * 4 * 4 * 8, "num_envs": 4, "scenario_pool": 8, "eval_every": 10**9,
+            "eval_episodes": 2, "checkpoint_minutes": 0.0, "env": SMALL_ENV,
+            "ppo": {"n_steps": 8, "batch_size": 32, "n_epochs": 2, "hidden": [16, 16]}}
+    base.update(kw)
+    return TrainConfig.from_dict(base)
+
+
+def test_slot_vec_env_contract():
+    """SB3's VecEnv contract: shapes, dones with terminal observations, padding as one-step episodes."""
+    from stable_baselines3.common.vec_env import VecCheckNan, VecNormalize
+
+    venv = CAVFTCVectorEnv(3, {"horizon": 20.0, "demand": {"n_min": 2, "n_max": 4}}, seed=1,
+                           normalize_actions=True, scenario_hook=FaultMix())
+    vec = SlotVecEnv(venv)
+    assert vec.num_envs == 3 * 4
+    wrapped = VecCheckNan(vec, raise_exception=True)
+    obs = wrapped.reset()
+    assert obs.shape == (12, vec.observation_space.shape[0])
+    rng = np.random.default_rng(0)
+    seen_trunc = seen_term = 0
+    for _ in range(400):
+        alive = vec._alive.reshape(-1).copy()
+        obs, rew, dones, infos = wrapped.step(rng.uniform(-1, 1, (12, 2)).astype(np.float32))
+        assert obs.shape == (12, vec.observation_space.shape[0]) and rew.shape == dones.shape == (12,)
+        assert np.all(dones[~alive])  # padding samples end at once
+        for k in np.flatnonzero(dones & alive):
+            info = infos[k]
+            assert info["terminal_observation"].shape == vec.observation_space.shape
+            assert info["terminal_observation"][-1] == 1.0  # the vehicle's own last observation
+            seen_trunc += info["TimeLimit.truncated"]
+            seen_term += not info["TimeLimit.truncated"]
+            assert info["episode"]["l"] >= 1
+    assert seen_trunc and seen_term and 0.0 < vec.padded_share < 1.0
+    norm = VecNormalize(vec)  # SB3's own wrappers take it
+    norm.reset()
+    for _ in range(5):
+        norm.step(rng.uniform(-1, 1, (12, 2)).astype(np.float32))
+
+
+def test_training_checkpoints_and_resumes_to_the_same_parameters(tmp_path):
+    import torch
+
+    from training.ppo_trainer import train
+
+    cfg = _tiny()
+    whole = train(cfg, tmp_path / "whole", progress=False)
+    stopped = train(cfg, tmp_path / "split", progress=False, stop_after=cfg.total_timesteps // 2)
+    assert stopped.samples == cfg.total_timesteps // 2
+    resumed = train(cfg, tmp_path / "split", resume=True, progress=False)
+    assert whole.samples == resumed.samples == cfg.total_timesteps
+    a, b = LearnedPolicy.load(whole.last), LearnedPolicy.load(resumed.last)
+    for (W1, b1), (W2, b2) in zip(a.weights, b.weights, strict=True):
+        np.testing.assert_array_equal(W1, W2)
+        np.testing.assert_array_equal(b1, b2)
+    assert torch.get_num_threads() >= 1
+    for name in ("policy_best.npz", "evaluations.csv", "progress.json", "checkpoint/model.zip"):
+        assert (tmp_path / "whole" / name).exists()
+
+
+def test_resume_refuses_a_missing_or_different_run(tmp_path):
+    from training.ppo_trainer import train
+
+    with pytest.raises(ValueError, match="no checkpoint"):
+        train(_tiny(), tmp_path / "none", resume=True, progress=False)
+    train(_tiny(total_timesteps=4 * 4 * 8), tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(_tiny(), tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="config differs"):
+        train(_tiny(seed=4), tmp_path / "run", resume=True, progress=False)
+
+
+def test_learned_policy_loads_without_torch_or_pickle_and_matches_the_env_observation(tmp_path):
+    """The policy file is plain arrays; as a controller it sees what the env's agents see."""
+    rng = np.random.default_rng(0)
+    cfg = cavftc_v0.parallel_env(**SMALL_ENV).config
+    from cavenv.geometry import C_LTOT, Intersection
+    from controllers.learned import observation_scale
+
+    D = 11 + 8 * cfg.n_neighbors + 1
+    scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
+    pol = LearnedPolicy([(rng.normal(size=(8, D)) * 0.3, np.zeros(8)), (rng.normal(size=(2, 8)), np.zeros(2))], scale,
+                        {"note": "random"})
+    path = pol.save(tmp_path / "p.npz")
+    with np.load(path, allow_pickle=False) as z:
+        assert all(z[name].dtype != object for name in z.files)
+    pol = LearnedPolicy.load(path)
+    # the controller's observation equals the env's (ideal channel), for every driving vehicle
+    env = cavftc_v0.parallel_env(fixed_agents=True, **SMALL_ENV)
+    obs, _ = env.reset(seed=5)
+    pol.reset(env.config)
+    from cavenv.episode import controller_input
+
+    for _ in range(30):
+        view = controller_input(env.params, env._batch, env._state)
+        mine = pol.observations(view)
+        for a, o in obs.items():
+            i = env._index[a]
+            if o[-1] == 1.0:
+                np.testing.assert_allclose(mine[i], o, rtol=1e-5, atol=1e-4)
+        obs, *_ = env.step({a: np.zeros(2) for a in env.agents})
+    tr = rollout(env.config, pol, 5)
+    assert summarize(tr)["vehicles"] >= 2
+
+
+def test_learned_policy_rejects_bad_files_and_configs(tmp_path):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a cavftc learned policy"):
+        LearnedPolicy.load(bad)
+    (tmp_path / "junk.npz").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="not a cavftc learned policy"):
+        LearnedPolicy.load(tmp_path / "junk.npz")
+    pol = LearnedPolicy([(np.zeros((4, 5)), np.zeros(4)), (np.zeros((2, 4)), np.zeros(2))], np.ones(5), {})
+    with pytest.raises(ValueError, match="n_neighbors"):
+        pol.reset(cavftc_v0.parallel_env().config)
+
+
+@pytest.mark.parametrize("bad, match", [({"seed": -1}, "seed"), ({"ppo": {"hidden": []}}, "ppo.hidden"),
+                                        ({"fault_mix": {"weights": [0, 0, 0, 0, 0]}}, "fault_mix.weights"),
+                                        ({"env": {"dt": 0}}, "env.dt"), ({"nope": 1}, "unknown key")])
+def test_bad_train_config_names_the_field(bad, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig.from_dict(bad)

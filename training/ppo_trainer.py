@@ -1,0 +1,317 @@
+"""PPO (stable-baselines3) learning the set-point law h(X_j) of (18) over the batched simulator.
+
+``train(config, out)`` runs :class:`stable_baselines3.PPO` with one MLP shared by every vehicle
+(:class:`training.sb3_vec_env.SlotVecEnv` over :class:`cavenv.vector_env.CAVFTCVectorEnv`,
+faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes to ``out``:
+
+* ``checkpoint/``: the model (``model.zip``: weights and optimiser) and ``state.npz`` (the
+  vector env, the slots' episode counters, the last observations, torch's and numpy's global
+  random states (SB3 draws its minibatches from the latter) and the step count), written
+  every ``checkpoint_minutes`` at the start of a rollout, atomically (a new directory renamed
+  over the old one).  ``train(..., resume=True)`` continues from it
+  and ends with the same parameters as an uninterrupted run with the same seed (tested);
+* ``policy_last.npz`` and ``policy_best.npz``: the deterministic policy as a
+  :class:`controllers.learned.LearnedPolicy` (numpy, no pickle); best = fewest collisions, then
+  highest mean J-reward, over ``eval_episodes`` held-out rollouts (seeds ``eval_seed`` ...) drawn
+  with the same fault mix from seeds the training never uses;
+* ``evaluations.csv`` (samples, wall time, collisions, mean reward, mean J), ``progress.json``
+  (samples, wall time, the time share spent in the environment, the padding share) and
+  TensorBoard logs in ``tb/`` when the ``tensorboard`` package is installed.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cavenv.atomic_io import atomic_write, write_json
+from cavenv.metrics import summarize
+from cavenv.rollout import rollout
+from cavenv.schedule import build_scenario
+from cavenv.simulator import SimParams
+from cavenv.vector_env import CAVFTCVectorEnv
+from controllers.learned import LearnedPolicy
+
+from .sb3_vec_env import SlotVecEnv
+from .train_config import TrainConfig
+
+_VENV_ARRAYS = ("_episode", "episode_seeds", "_cycles", "_carry", "_obs")
+_SLOT_ARRAYS = ("_alive", "_ret", "_len")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run did: ``samples`` trained on, ``seconds`` of wall time, ``env_share`` of it in
+    the environment, ``padded_share`` of padding samples, and the output paths."""
+
+    samples: int
+    seconds: float
+    env_share: float
+    padded_share: float
+    best: Path
+    last: Path
+
+
+def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
+    """The deterministic actor of an SB3 PPO ``model`` as a numpy :class:`LearnedPolicy`."""
+    import torch
+
+    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
+    layers.append(model.policy.action_net)
+    weights = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy()) for m in layers]
+    vec: SlotVecEnv = model.get_env()
+    meta = {"trainer": "stable-baselines3 PPO", "seed": cfg.seed, "samples": int(samples),
+            "train_config": cfg.to_dict(), "obs_dim": int(vec.observation_space.shape[0])}
+    return LearnedPolicy(weights, vec.scale.astype(np.float64), meta)
+
+
+def evaluate(policy: LearnedPolicy, cfg: TrainConfig) -> dict:
+    """Held-out rollouts of ``policy``: seeds eval_seed ... with a fault drawn by the mix."""
+    cav = cfg.cav_config
+    inter = SimParams.from_config(cav).inter
+    rows = []
+    for k in range(cfg.eval_episodes):
+        seed = cfg.eval_seed + k
+        rng = np.random.default_rng(seed)
+        sc = cfg.fault_mix(build_scenario(cav, inter, rng), rng)
+        rows.append(summarize(rollout(cav, policy, seed, scenario=sc)))
+    return {"collisions": int(sum(r["collisions"] for r in rows)),
+            "delta_violation_s": float(np.mean([r["delta_violation_s"] for r in rows])),
+            "J": float(np.mean([r["J"] for r in rows])),
+            "mean_speed_ratio": float(np.mean([r["mean_speed_ratio"] for r in rows]))}
+
+
+def _make(cfg: TrainConfig) -> SlotVecEnv:
+    venv = CAVFTCVectorEnv(cfg.num_envs, cfg.cav_config, seed=cfg.seed,
+                           scenario_pool=cfg.scenario_pool or None, normalize_actions=True,
+                           scenario_hook=cfg.fault_mix)
+    return SlotVecEnv(venv)
+
+
+def _save_checkpoint(model, vec: SlotVecEnv, folder: Path) -> None:
+    """Everything an exact resume needs, into ``folder`` (written beside it and renamed)."""
+    import torch
+
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    model.save(tmp / "model.zip")
+    v, st, b = vec.venv, vec.venv._state, vec.venv._batch
+    arrays = {f"state.{i}": a for i, a in enumerate(st.arrays())}
+    arrays["state.k"] = np.asarray(st.k)
+    arrays.update({f"batch.{name}": getattr(b, name) for name in
+                   ("present", "route", "phases", "start_step", "pred", "fault", "key")})
+    arrays.update({f"venv.{name}": getattr(v, name) for name in _VENV_ARRAYS})
+    arrays.update({f"slot.{name}": getattr(vec, name) for name in _SLOT_ARRAYS})
+    arrays["slot.counts"] = np.array([vec.samples, vec.padded])
+    arrays["venv.root"] = np.array(v._root)
+    arrays["model.last_obs"] = model._last_obs
+    arrays["model.last_episode_starts"] = model._last_episode_starts
+    arrays["model.counts"] = np.array([model.num_timesteps, model._n_updates])
+    arrays["torch.rng"] = torch.get_rng_state().numpy()
+    _, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 (SB3 shuffles with numpy's global RNG)
+    arrays["numpy.rng_keys"], arrays["numpy.rng_rest"] = keys, np.array([pos, has_gauss, gauss])
+    with open(tmp / "state.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    old = folder.with_name(folder.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(tmp, folder)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_checkpoint(folder: Path, cfg: TrainConfig):
+    import torch
+    from stable_baselines3 import PPO
+
+    from cavenv.simulator import BatchScenario, SimState
+
+    vec = _make(cfg)
+    model = PPO.load(folder / "model.zip", env=vec, device="cpu")
+    with np.load(folder / "state.npz", allow_pickle=False) as z:
+        v = vec.venv
+        v._root = int(z["venv.root"])
+        v._batch = BatchScenario(*(z[f"batch.{name}"].copy() for name in
+                                   ("present", "route", "phases", "start_step", "pred", "fault", "key")))
+        n = sum(1 for name in z.files if name.startswith("state.") and name != "state.k")
+        v._state = SimState(z["state.k"].copy(), *(z[f"state.{i}"].copy() for i in range(n)))
+        for name in _VENV_ARRAYS:
+            getattr(v, name)[...] = z[f"venv.{name}"]
+        for name in _SLOT_ARRAYS:
+            setattr(vec, name, z[f"slot.{name}"].copy())
+        vec.samples, vec.padded = (int(c) for c in z["slot.counts"])
+        model._last_obs = z["model.last_obs"].copy()
+        model._last_episode_starts = z["model.last_episode_starts"].copy()
+        model.num_timesteps, model._n_updates = (int(c) for c in z["model.counts"])
+        torch.set_rng_state(torch.from_numpy(z["torch.rng"].copy()))
+        pos, has_gauss, gauss = z["numpy.rng_rest"]
+        np.random.set_state(("MT19937", z["numpy.rng_keys"].copy(), int(pos), int(has_gauss),  # noqa: NPY002
+                             float(gauss)))
+    return model, vec
+
+
+def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None) -> TrainResult:
+    """Train (or, with ``resume``, continue) a run into ``out`` (module docstring).
+
+    :param stop_after: stop at the first rollout boundary at or after this many samples, with
+        a checkpoint, as if the run had been killed there (for tests and time-sliced runs).
+    """
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint"
+    cfg_file = out / "train_config.json"
+    if resume:
+        if not (ckpt / "model.zip").exists():
+            raise ValueError(f"--resume: {ckpt} holds no checkpoint; run without --resume first")
+        saved = json.loads(cfg_file.read_text())
+        if saved != cfg.to_dict():
+            raise ValueError(f"--resume: the config differs from the one {out} was trained with ({cfg_file})")
+        model, vec = _load_checkpoint(ckpt, cfg)
+        evals = _read_evals(out)
+    else:
+        if (ckpt / "model.zip").exists():
+            raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+        write_json(cfg_file, cfg.to_dict())
+        torch.manual_seed(cfg.seed)
+        vec = _make(cfg)
+        vec.seed(cfg.seed)
+        p = cfg.ppo
+        tb = None
+        try:
+            import tensorboard  # noqa: F401
+            tb = str(out / "tb")
+        except ImportError:
+            pass
+        model = PPO("MlpPolicy", vec, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
+                    n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
+                    ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
+                    normalize_advantage=False, seed=cfg.seed, device="cpu", tensorboard_log=tb, verbose=0,
+                    policy_kwargs={"net_arch": {"pi": list(p.hidden), "vf": list(p.hidden)},
+                                   "activation_fn": torch.nn.Tanh, "log_std_init": p.log_std_init})
+        evals = []
+    best = {"key": None}
+    for row in evals:
+        key = (-row["collisions"], row["mean_J_reward"])
+        if best["key"] is None or key > best["key"]:
+            best["key"] = key
+
+    class Loop(BaseCallback):
+        """Progress bar, checkpoints and evaluations at rollout boundaries."""
+
+        def __init__(self):
+            super().__init__()
+            self.t_ckpt = time.perf_counter()
+            self.first = True
+            self.bar = None
+            self.next_eval = (model.num_timesteps // cfg.eval_every + 1) * cfg.eval_every
+
+        def _on_training_start(self) -> None:
+            if progress:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=cfg.total_timesteps, initial=model.num_timesteps, unit="sample",
+                                unit_scale=True, desc="PPO")
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:
+            if self.bar is not None:
+                self.bar.n = model.num_timesteps
+                self.bar.set_postfix(padding=f"{vec.padded_share:.0%}",
+                                     env=f"{(env0 + vec.env_seconds) / max(wall(), 1e-9):.0%}")
+                self.bar.refresh()
+            if not self.first and time.perf_counter() - self.t_ckpt >= 60.0 * cfg.checkpoint_minutes:
+                _save_checkpoint(model, vec, ckpt)
+                write_progress()
+                self.t_ckpt = time.perf_counter()
+            self.first = False
+            if model.num_timesteps >= self.next_eval:
+                self.next_eval += cfg.eval_every
+                _evaluate_and_keep(model.num_timesteps)
+
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.n = model.num_timesteps
+                self.bar.close()
+
+    t0 = time.perf_counter()
+    before = _read_progress(out) if resume else {}
+    wall0, env0 = before.get("seconds", 0.0), before.get("env_seconds", 0.0)
+
+    def wall() -> float:
+        return wall0 + time.perf_counter() - t0
+
+    def write_progress() -> dict:
+        prog = {"samples": int(model.num_timesteps), "seconds": wall(), "env_seconds": env0 + vec.env_seconds,
+                "padded_share": vec.padded_share}
+        prog["env_share"] = prog["env_seconds"] / max(prog["seconds"], 1e-9)
+        write_json(out / "progress.json", prog)
+        return prog
+
+    def _evaluate_and_keep(samples: int) -> None:
+        policy = export_policy(model, cfg, samples)
+        ev = evaluate(policy, cfg)
+        rows_reward = -ev["J"] * cfg.cav_config.reward.objective_weight / cfg.cav_config.speed_limit ** 2
+        row = {"samples": samples, "seconds": round(wall(), 1), "collisions": ev["collisions"],
+               "delta_violation_s": ev["delta_violation_s"], "J": ev["J"], "mean_J_reward": rows_reward,
+               "mean_speed_ratio": ev["mean_speed_ratio"]}
+        evals.append(row)
+        _write_evals(out, evals)
+        key = (-row["collisions"], row["mean_J_reward"])
+        if best["key"] is None or key > best["key"]:
+            best["key"] = key
+            policy.save(out / "policy_best.npz")
+
+    end = cfg.total_timesteps if stop_after is None else min(cfg.total_timesteps, int(stop_after))
+    if end > model.num_timesteps:
+        model.learn(end - model.num_timesteps, callback=Loop(), reset_num_timesteps=not resume, progress_bar=False)
+    _save_checkpoint(model, vec, ckpt)
+    if model.num_timesteps < cfg.total_timesteps:  # stopped early: resume later
+        prog = write_progress()
+        return TrainResult(int(model.num_timesteps), prog["seconds"], prog["env_share"], vec.padded_share,
+                           out / "policy_best.npz", out / "policy_last.npz")
+    _evaluate_and_keep(model.num_timesteps)
+    last = export_policy(model, cfg, model.num_timesteps).save(out / "policy_last.npz")
+    prog = write_progress()
+    return TrainResult(int(model.num_timesteps), prog["seconds"], prog["env_share"], vec.padded_share,
+                       out / "policy_best.npz", last)
+
+
+def _read_progress(out: Path) -> dict:
+    f = out / "progress.json"
+    return json.loads(f.read_text()) if f.exists() else {}
+
+
+_EVAL_FIELDS = ("samples", "seconds", "collisions", "delta_violation_s", "J", "mean_J_reward", "mean_speed_ratio")
+
+
+def _write_evals(out: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=_EVAL_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(out / "evaluations.csv", lambda fh: fh.write(buf.getvalue().encode()))
+
+
+def _read_evals(out: Path) -> list[dict]:
+    f = out / "evaluations.csv"
+    if not f.exists():
+        return []
+    with open(f) as fh:
+        return [{k: (int(v) if k in ("samples", "collisions") else float(v)) for k, v in row.items()}
+                for row in csv.DictReader(fh)]

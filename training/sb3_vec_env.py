@@ -1,0 +1,149 @@
+r"""A stable-baselines3 ``VecEnv`` over the vectorised view, with parameters shared across agents.
+
+Every slot (b, i) of :class:`cavenv.vector_env.CAVFTCVectorEnv` (B scenarios x n_max vehicle
+slots) is one sub-environment of SB3, an independent sample stream: a single policy drives
+every vehicle (parameter sharing), and a vehicle's life on the road is one episode of its slot.
+
+Samples from absent vehicles
+    SB3 steps every sub-environment at every step, so a slot whose vehicle has not entered,
+    has left or is not used gives a *padding* sample.  Each padding step is an episode of its
+    own that ends at once (``done`` with no ``TimeLimit.truncated``): observation all zeros
+    (the presence flag 0), reward 0, next value not bootstrapped.  Its advantage is then
+    :math:`0 - V(o_{pad})`, which vanishes as soon as the value net has learnt V = 0 on the one
+    padding observation, and it never enters the return of a real vehicle (the step before a
+    vehicle's first observation is a finished episode).  Train with
+    ``normalize_advantage=False`` so that padding samples keep advantage 0 instead of being
+    shifted by the batch mean.  The share of padding samples is counted (:attr:`padded_share`)
+    and logged by the trainer.  SuperSuit over ``parallel_env(fixed_agents=True)`` would give the
+    same streams, but steps the scenarios one at a time in Python (the env's dict API per
+    scenario), which is the bottleneck this adapter avoids by stepping all B scenarios in one
+    kernel call.
+
+Episodes
+    A vehicle's episode ends when it exits or collides (``done``) or at the horizon / the
+    scenario's step limit (``done`` with ``info["TimeLimit.truncated"] = True``); the last
+    observation is ``info["terminal_observation"]`` and ``info["episode"]`` holds its return
+    ``r``, length ``l`` and whether it collided, as SB3's Monitor would.
+
+Observations are scaled by the fixed scales of :func:`controllers.learned.observation_scale`
+and carry the presence flag last; actions are normalised to [-1, 1] (x ``max_delta_r``).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gymnasium
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from cavenv.geometry import C_LTOT
+from cavenv.vector_env import CAVFTCVectorEnv
+from controllers.learned import observation_scale
+
+__all__ = ["SlotVecEnv"]
+
+
+class SlotVecEnv(VecEnv):
+    """SB3's view of a :class:`CAVFTCVectorEnv` (module docstring); ``num_envs`` = B x n_max."""
+
+    def __init__(self, venv: CAVFTCVectorEnv):
+        if not venv.normalize_actions:
+            raise ValueError("SlotVecEnv: build the vector env with normalize_actions=True (actions in [-1, 1])")
+        self.venv = venv
+        self.B, self.N = venv.num_envs, venv.n_agents
+        cfg = venv.config
+        self.scale = observation_scale(cfg, float(venv.params.inter.table[:, C_LTOT].max())).astype(np.float32)
+        lo = np.append(venv.obs_low, 0.0).astype(np.float32) / self.scale
+        hi = np.append(venv.obs_high, 1.0).astype(np.float32) / self.scale
+        obs_space = gymnasium.spaces.Box(lo, hi, (venv.obs_dim + 1,), np.float32)
+        act_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        super().__init__(self.B * self.N, obs_space, act_space)
+        self._actions: np.ndarray | None = None
+        self._alive = np.zeros((self.B, self.N), dtype=np.bool_)
+        self._ret = np.zeros((self.B, self.N))
+        self._len = np.zeros((self.B, self.N), dtype=np.int64)
+        self._seed: int | None = None
+        self.samples = 0
+        self.padded = 0
+        self.env_seconds = 0.0  # [s] wall time inside the vector env and this adapter
+        self._empty: dict = {}
+
+    @property
+    def padded_share(self) -> float:
+        """Share of the samples so far that were padding (absent vehicles)."""
+        return self.padded / max(self.samples, 1)
+
+    def _scaled(self, obs: np.ndarray, alive: np.ndarray) -> np.ndarray:
+        out = np.empty((self.B, self.N, obs.shape[-1] + 1), np.float32)
+        out[..., :-1] = obs
+        out[..., -1] = alive
+        out /= self.scale
+        return out.reshape(self.B * self.N, -1)
+
+    # ------------------------------------------------------------------ VecEnv
+    def reset(self) -> np.ndarray:
+        seed, self._seed = self._seed, None
+        obs, info = self.venv.reset(seed=seed)
+        self._alive = info["alive"]
+        self._ret[:] = 0.0
+        self._len[:] = 0
+        return self._scaled(obs, self._alive)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, np.float32).reshape(self.B, self.N, 2)
+
+    def step_wait(self):
+        t0 = time.perf_counter()
+        alive = self._alive
+        obs, rew, term, trunc, info = self.venv.step(self._actions)
+        self._ret += rew
+        self._len += alive
+        ended = term | trunc
+        dones = ended | ~alive  # padding samples are one-step episodes
+        final = self._scaled(info["final_observation"], ended) if ended.any() else None
+        infos = [self._empty] * self.num_envs
+        collided = info["collided"]
+        for b, i in np.argwhere(ended):
+            k = b * self.N + i
+            infos[k] = {"terminal_observation": final[k], "TimeLimit.truncated": bool(trunc[b, i]),
+                        "episode": {"r": float(self._ret[b, i]), "l": int(self._len[b, i]),
+                                    "collided": bool(collided[b, i])}}
+        self._ret[ended] = 0.0
+        self._len[ended] = 0
+        self._ret[~alive] = 0.0
+        self.samples += alive.size
+        self.padded += int(np.count_nonzero(~alive))
+        self._alive = info["alive"]
+        out = self._scaled(obs, self._alive), rew.reshape(-1), dones.reshape(-1), infos
+        self.env_seconds += time.perf_counter() - t0
+        return out
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """The root seed of the next :meth:`reset` (SB3's convention)."""
+        self._seed = None if seed is None else int(seed)
+        return [seed] * self.num_envs
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list:
+        return [getattr(self.venv, attr_name)] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        raise AttributeError(f"SlotVecEnv: the {self.num_envs} slots share one vector env; "
+                             f"set_attr({attr_name!r}) per slot is not supported")
+
+    def env_method(self, method_name: str, *method_args, indices: Any = None, **method_kwargs) -> list:
+        raise AttributeError(f"SlotVecEnv: the slots share one vector env; call venv.{method_name} directly")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def _indices(self, indices: Any) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)

@@ -1,0 +1,119 @@
+"""The validated, immutable configuration of a PPO training run (YAML presets in ``configs/train/``).
+
+Groups: ``env`` (overrides of :class:`cavenv.config.CAVConfig`, validated by it), ``ppo``
+(stable-baselines3 PPO hyper-parameters), ``fault_mix`` (:class:`training.fault_mix.FaultMix`)
+and the run itself (seed, length, batch of scenarios, evaluation, checkpoints).  Unknown keys
+and values out of range raise ``ValueError`` naming the field.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cavenv.config import CAVConfig, _build, _f, _Validated, _yaml_loader
+
+from .fault_mix import FaultMix
+
+
+@dataclass(frozen=True)
+class PPOConfig(_Validated):
+    """Hyper-parameters of stable-baselines3's PPO (its names and meaning)."""
+
+    learning_rate: float = _f(3e-4, 0.0, 1.0, "", "Adam step size", lo_open=True)
+    n_steps: int = _f(32, 1, 100_000, "", "env steps per sub-environment (slot) and rollout")
+    batch_size: int = _f(4096, 2, 10_000_000, "", "minibatch size")
+    n_epochs: int = _f(5, 1, 100, "", "passes over a rollout")
+    gamma: float = _f(0.99, 0.0, 1.0, "", "discount per env step (decision_dt)")
+    gae_lambda: float = _f(0.95, 0.0, 1.0, "", "GAE lambda")
+    clip_range: float = _f(0.2, 0.0, 1.0, "", "PPO clip range", lo_open=True)
+    ent_coef: float = _f(0.0, 0.0, 1.0, "", "entropy bonus")
+    vf_coef: float = _f(0.5, 0.0, 10.0, "", "value-loss weight")
+    max_grad_norm: float = _f(0.5, 0.0, 100.0, "", "gradient clipping", lo_open=True)
+    log_std_init: float = _f(-1.0, -10.0, 2.0, "", "initial log std of the Gaussian policy")
+    hidden: tuple = _f((64, 64), doc="hidden layer widths of the policy and value MLPs (tanh)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096
+                                      for h in self.hidden):
+            raise ValueError(f"ppo.hidden: expected a list of layer widths in 1 .. 4096, got {self.hidden!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Validated):
+    """One PPO run (module docstring)."""
+
+    seed: int = _f(0, 0, 2**31 - 1, "", "root seed of the scenarios, the faults and the network")
+    total_timesteps: int = _f(2_000_000, 1, 10**10, "", "samples to train on (slots x steps, padding included)")
+    num_envs: int = _f(64, 1, 65536, "", "scenarios stepped together (sub-environments: num_envs x n_max)")
+    scenario_pool: int = _f(512, 0, 10**6, "", "scenarios built once and reused with fresh keys (0: a new "
+                            "scenario every episode)")
+    checkpoint_minutes: float = _f(3.0, 0.0, 1e4, "min", "time between checkpoints (0: every rollout)")
+    eval_every: int = _f(200_000, 1, 10**10, "", "samples between evaluations on the held-out seeds")
+    eval_episodes: int = _f(24, 1, 10_000, "", "held-out episodes per evaluation")
+    eval_seed: int = _f(1_000_000, 0, 2**31 - 1, "", "first held-out seed (rollout seeds eval_seed, +1, ...)")
+    env: Mapping = field(default_factory=dict, metadata={"doc": "overrides of the env's CAVConfig"})
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    fault_mix: FaultMix = field(default_factory=FaultMix)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()  # the scalar fields: types and ranges
+        if not isinstance(self.env, Mapping):
+            raise ValueError(f"env: expected a mapping of CAVConfig overrides, got {type(self.env).__name__}")
+        if not isinstance(self.ppo, PPOConfig):
+            raise ValueError(f"ppo: expected a PPOConfig or a mapping, got {self.ppo!r}")
+        if not isinstance(self.fault_mix, FaultMix):
+            raise ValueError(f"fault_mix: expected a FaultMix or a mapping, got {self.fault_mix!r}")
+        try:
+            object.__setattr__(self, "_cav", CAVConfig.from_dict(dict(self.env)))
+        except ValueError as exc:
+            raise ValueError(f"env.{exc}") from None
+
+    @property
+    def cav_config(self) -> CAVConfig:
+        """The env's validated :class:`CAVConfig` (defaults plus ``env``)."""
+        return self._cav
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        if not isinstance(data, Mapping):
+            raise ValueError(f"train config: expected a mapping, got {type(data).__name__}")
+        data = dict(data)
+        if "ppo" in data:
+            data["ppo"] = _build(PPOConfig, data["ppo"], "ppo.")
+        if "fault_mix" in data:
+            mix = data["fault_mix"]
+            if not isinstance(mix, Mapping) or set(mix) - {"weights", "onset_min", "onset_max"}:
+                raise ValueError("fault_mix: expected a mapping with keys among ['onset_max', 'onset_min', "
+                                 f"'weights'], got {mix!r}")
+            mix = dict(mix)
+            if "weights" in mix:
+                mix["weights"] = tuple(mix["weights"])
+            try:
+                data["fault_mix"] = FaultMix(**mix)
+            except TypeError as exc:
+                raise ValueError(f"fault_mix: {exc}") from None
+        return _build(cls, data, "")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> TrainConfig:
+        import yaml
+
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read the training config: {exc}") from exc
+        data = yaml.load(text, Loader=_yaml_loader()) or {}
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["env"] = dict(self.env)
+        return json.loads(json.dumps(d))
