@@ -35,6 +35,16 @@ def _config_file(text: str) -> Path:
     return Path(text)
 
 
+def _train_config_file(text: str):
+    """An argparse type: a YAML training config (:class:`training.train_config.TrainConfig`), loaded."""
+    from training.train_config import TrainConfig
+
+    try:
+        return TrainConfig.from_yaml(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _writable(folder: Path, text: str) -> None:
     """Raise ``ArgumentTypeError`` unless ``folder`` is, or can be made as, a writable folder."""
     base = next(p for p in (folder, *folder.absolute().parents) if os.path.exists(p))
@@ -97,6 +107,12 @@ def _parser() -> argparse.ArgumentParser:
                      help="output folder; cells already in it are reused (default out/safety)")
     saf.add_argument("--workers", type=_int_from(1), default=2, help="worker processes (default 2)")
 
+    tr = sub.add_parser("train", help="train the PPO set-point law h(X_j) of (18) (needs the 'rl' extra)")
+    tr.add_argument("--config", type=_train_config_file, default="configs/train/default.yaml",
+                    help="training YAML (default configs/train/default.yaml)")
+    tr.add_argument("--out", type=_out_folder, default=Path("out/train"), help="output folder (default out/train)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+
     bench = sub.add_parser("bench", help="measure simulator speed and compare with other simulators")
     bench.add_argument("--out", type=_out_file, default=Path("out/bench.json"),
                        help="JSON output (default out/bench.json)")
@@ -129,6 +145,15 @@ def main(argv: list[str] | None = None) -> int:
             from .safety_sweep import run_safety
 
             run_safety(draws=args.draws, root_seed=args.root_seed, out_dir=args.out, workers=args.workers)
+        elif args.command == "train":
+            try:
+                from training.ppo_trainer import train
+            except ImportError as exc:
+                raise ValueError(f"needs the 'rl' extra (torch, stable-baselines3): {exc}") from None
+            result = train(args.config, args.out, resume=args.resume)
+            print(f"trained on {result.samples:,} samples in {result.seconds / 60:.1f} min "
+                  f"({100 * result.env_share:.0f} % in the environment, {100 * result.padded_share:.0f} % padding); "
+                  f"best policy: {result.best}")
         elif args.command == "bench":
             from .bench import run_bench
 

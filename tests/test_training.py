@@ -144,3 +144,16 @@ def test_learned_policy_rejects_bad_files_and_configs(tmp_path):
 def test_bad_train_config_names_the_field(bad, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig.from_dict(bad)
+
+
+def test_cli_train_rejects_a_bad_config_and_resume_without_a_run(tmp_path, capsys):
+    from eval.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("num_envs: 0\n")
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "num_envs" in capsys.readouterr().err
+    good = tmp_path / "good.yaml"
+    good.write_text("total_timesteps: 64\nnum_envs: 2\n")
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "o"), "--resume"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err

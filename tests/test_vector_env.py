@@ -159,3 +159,27 @@ def test_bad_actions_and_order_of_calls():
         ok = np.zeros((2, venv.n_agents, 2))
         ok[tuple(absent[0])] = np.nan
         venv.step(ok)
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_rewards_and_infos_of_an_episode_sum_to_J_and_the_energy_of_summarize(fixed):
+    """The reward is J of (12) / M^2 (penalties off), and a joining vehicle's partial first step
+    counts: on configs/reproduce.yaml, seed 688, the infos' energy was 755.95 kJ, short of
+    summarize's 756.38 kJ, before the partial step was carried."""
+    from cavenv.metrics import summarize
+    from cavenv.rollout import rollout
+
+    reward = {"delta_penalty": 0.0, "speeding_penalty": 0.0, "collision_penalty": 0.0}
+    env = cavftc_v0.parallel_env("configs/reproduce.yaml", fixed_agents=fixed, reward=reward)
+    env.reset(seed=688)
+    R = E = J = 0.0
+    while env.agents:
+        _, rew, _, _, info = env.step({a: np.zeros(2) for a in env.agents})
+        R += sum(rew.values())
+        E += sum(i["energy_J"] for i in info.values())
+        J += sum(i["objective"] for i in info.values())
+    m = summarize(rollout(env.config, None, 688))
+    assert m["energy_kJ"] == pytest.approx(756.38, abs=0.005)
+    assert E / 1e3 == pytest.approx(m["energy_kJ"], rel=1e-12)
+    assert J == pytest.approx(m["J"], rel=1e-12)
+    assert R == pytest.approx(-J / env.config.speed_limit ** 2, rel=1e-12)

@@ -166,10 +166,15 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
     :param stop_after: stop at the first rollout boundary at or after this many samples, with
         a checkpoint, as if the run had been killed there (for tests and time-sliced runs).
     """
+    import numba
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
+    # one thread each: on 2 cores, torch's and numba's thread pools spinning against each other (or
+    # against another process) made a rollout + update 40 times slower (12.7 s against 0.32 s measured)
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint"
@@ -199,7 +204,8 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         model = PPO("MlpPolicy", vec, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
                     n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
                     ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
-                    normalize_advantage=False, seed=cfg.seed, device="cpu", tensorboard_log=tb, verbose=0,
+                    normalize_advantage=p.normalize_advantage, seed=cfg.seed, device="cpu", tensorboard_log=tb,
+                    verbose=0,
                     policy_kwargs={"net_arch": {"pi": list(p.hidden), "vf": list(p.hidden)},
                                    "activation_fn": torch.nn.Tanh, "log_std_init": p.log_std_init})
         evals = []

@@ -35,6 +35,8 @@ class PPOConfig(_Validated):
     max_grad_norm: float = _f(0.5, 0.0, 100.0, "", "gradient clipping", lo_open=True)
     log_std_init: float = _f(-1.0, -10.0, 2.0, "", "initial log std of the Gaussian policy")
     hidden: tuple = _f((64, 64), doc="hidden layer widths of the policy and value MLPs (tanh)")
+    normalize_advantage: bool = _f(False, doc="normalise advantages per minibatch (off: padding samples keep "
+                                   "advantage 0, training.sb3_vec_env)")
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -1,0 +1,27 @@
+# PPO learning the set-point law h(X_j) of (18): the shipped policy (controllers/policies/ppo_default.npz).
+# cavftc train --config configs/train/default.yaml --out out/train
+seed: 20261215          # root seed, fixed before any tuning
+total_timesteps: 20000000  # samples (slots x steps, padding included)
+num_envs: 64            # scenarios stepped together: 640 sample streams
+scenario_pool: 512      # scenarios built once, reused with fresh noise keys
+checkpoint_minutes: 3.0
+eval_every: 2000000
+eval_episodes: 24
+eval_seed: 1000000      # held-out rollout seeds 1000000 ... (training draws from SeedSequence streams)
+env:
+  horizon: 40.0
+ppo:
+  learning_rate: 3.0e-4
+  n_steps: 32
+  batch_size: 4096
+  n_epochs: 5
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  log_std_init: -2.0
+  hidden: [64, 64]
+fault_mix:
+  weights: [0.2, 0.3, 0.15, 0.15, 0.2]   # none, small, large_bias, loss, stop
+  onset_min: 1.0
+  onset_max: 15.0
