@@ -75,6 +75,12 @@ def test_training_checkpoints_and_resumes_to_the_same_parameters(tmp_path):
     for (W1, b1), (W2, b2) in zip(a.weights, b.weights, strict=True):
         np.testing.assert_array_equal(W1, W2)
         np.testing.assert_array_equal(b1, b2)
+    # the exported numpy policy is the SB3 actor's deterministic action
+    from stable_baselines3 import PPO
+
+    model = PPO.load(tmp_path / "whole" / "checkpoint" / "model.zip", device="cpu")
+    x = np.random.default_rng(0).normal(size=(6, len(a.scale))).astype(np.float32)
+    np.testing.assert_allclose(a.forward(x * a.scale), model.predict(x, deterministic=True)[0], atol=1e-6)
     assert torch.get_num_threads() >= 1
     for name in ("policy_best.npz", "evaluations.csv", "progress.json", "checkpoint/model.zip"):
         assert (tmp_path / "whole" / name).exists()

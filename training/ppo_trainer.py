@@ -15,8 +15,9 @@ faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes 
   highest mean J-reward, over ``eval_episodes`` held-out rollouts (seeds ``eval_seed`` ...) drawn
   with the same fault mix from seeds the training never uses;
 * ``evaluations.csv`` (samples, wall time, collisions, mean reward, mean J), ``progress.json``
-  (samples, wall time, the time share spent in the environment, the padding share) and
-  TensorBoard logs in ``tb/`` when the ``tensorboard`` package is installed.
+  (samples, wall time, the time share spent in the environment, the padding share) and SB3's
+  log (``sb3_log_from_<samples>/progress.csv``, TensorBoard files too when the ``tensorboard``
+  package is installed).
 """
 
 from __future__ import annotations
@@ -195,17 +196,10 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         vec = _make(cfg)
         vec.seed(cfg.seed)
         p = cfg.ppo
-        tb = None
-        try:
-            import tensorboard  # noqa: F401
-            tb = str(out / "tb")
-        except ImportError:
-            pass
         model = PPO("MlpPolicy", vec, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
                     n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
                     ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
-                    normalize_advantage=p.normalize_advantage, seed=cfg.seed, device="cpu", tensorboard_log=tb,
-                    verbose=0,
+                    normalize_advantage=p.normalize_advantage, seed=cfg.seed, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": {"pi": list(p.hidden), "vf": list(p.hidden)},
                                    "activation_fn": torch.nn.Tanh, "log_std_init": p.log_std_init})
         evals = []
@@ -283,6 +277,12 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
             best["key"] = key
             policy.save(out / "policy_best.npz")
 
+    from stable_baselines3.common.logger import configure
+
+    # SB3's own log (the learning curve: ep_rew_mean, losses) as CSV, and TensorBoard if installed;
+    # a resumed session writes a log of its own (SB3's CSV writer starts its file afresh)
+    formats = ["csv"] + (["tensorboard"] if _has_tensorboard() else [])
+    model.set_logger(configure(str(out / f"sb3_log_from_{model.num_timesteps}"), formats))
     end = cfg.total_timesteps if stop_after is None else min(cfg.total_timesteps, int(stop_after))
     if end > model.num_timesteps:
         model.learn(end - model.num_timesteps, callback=Loop(), reset_num_timesteps=not resume, progress_bar=False)
@@ -296,6 +296,14 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
     prog = write_progress()
     return TrainResult(int(model.num_timesteps), prog["seconds"], prog["env_share"], vec.padded_share,
                        out / "policy_best.npz", last)
+
+
+def _has_tensorboard() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _read_progress(out: Path) -> dict:
