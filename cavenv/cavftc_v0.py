@@ -384,13 +384,14 @@ class CAVFTCEnv(ParallelEnv):
     def _step_fixed(self, acc: np.ndarray, truncate: bool):
         """The rest of :meth:`step` with ``fixed_agents``: every agent stays until the episode ends."""
         cfg = self.config
-        over = truncate or bool(episode_over(self._batch, self._state)[0])
+        finished = bool(episode_over(self._batch, self._state)[0])
+        over = truncate or finished
         rew = step_rewards(cfg, acc[None])[0].tolist()
         live = self._live
         rewards = {a: rew[i] if a in live else 0.0 for a, i in self._index.items()}
         # all agents end together (RLlib ends an episode only when all terminate or all truncate)
-        terms = dict.fromkeys(self.possible_agents, over and not truncate)
-        truncs = dict.fromkeys(self.possible_agents, truncate)
+        terms = dict.fromkeys(self.possible_agents, finished)
+        truncs = dict.fromkeys(self.possible_agents, truncate and not finished)
         rows = acc.tolist()
         obs = self._observations(self.possible_agents)
         infos = self._infos({a: rows[i] if a in live else None for a, i in self._index.items()})

@@ -70,7 +70,7 @@ from .episode import (
 from .geometry import C_LTOT
 from .observations import build_observations_batch, obs_bounds, obs_dim
 from .schedule import Scenario, build_scenario
-from .simulator import DRIVING, BatchScenario, SimParams, SimState, advance
+from .simulator import A_MIN_DIST, DRIVING, BatchScenario, SimParams, SimState, advance
 
 __all__ = ["CAVFTCVectorEnv", "episode_seed"]
 
@@ -160,8 +160,12 @@ class CAVFTCVectorEnv:
         st, acc, _ = advance(self.params, self._batch, st, dr, cfg.substeps, inplace=True)
         self._state = st
         self._cycles += 1
-        add_carry(acc, self._carry)
-        carry_partial_step(acc, entered_during(status_before, st.status), self._carry)
+        carrying = np.isfinite(self._carry[..., A_MIN_DIST]).any()  # (rarely: only after an entry)
+        if carrying:
+            add_carry(acc, self._carry)
+        entered = entered_during(status_before, st.status)
+        if entered.any() or carrying:
+            carry_partial_step(acc, entered, self._carry)
         rewards = np.where(alive, step_rewards(cfg, acc), 0.0).astype(np.float32)
         terminated = alive & step_terminated(acc)
         row_trunc = horizon_reached(cfg, st.k)
@@ -171,9 +175,11 @@ class CAVFTCVectorEnv:
         info = step_info_arrays(acc, st)
         info = {key: np.where(alive, value, 0) if value.dtype != np.bool_ else value & alive
                 for key, value in info.items()}
-        final = self._observe(self._all_rows).copy()
+        self._obs = np.empty_like(self._obs)  # a new buffer each step: the one returned is the caller's
+        obs = self._observe(self._all_rows)
         ended = terminated | truncated
-        final[~ended] = 0.0
+        final = np.zeros_like(obs)
+        final[ended] = obs[ended]
         reset = row_trunc | episode_over(self._batch, st)
         if reset.any():
             rows = np.flatnonzero(reset)
@@ -182,11 +188,10 @@ class CAVFTCVectorEnv:
             self._cycles[rows] = 0
             self._carry[rows] = empty_carry((len(rows), self.n_agents))
             self._observe(reset)
-        obs = self._obs
         alive_now = st.status == DRIVING
         obs[~alive_now] = 0.0
         info.update(alive=alive_now, reset=reset, final_observation=final, episode_seed=self.episode_seeds.copy())
-        return obs.copy(), rewards, terminated, truncated, info
+        return obs, rewards, terminated, truncated, info
 
     def close(self) -> None:
         """Nothing to release (kept for the vector-env protocol)."""
