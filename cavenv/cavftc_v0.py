@@ -114,7 +114,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from .config import CAVConfig, make_config
+from .config import CAVConfig, check_int, make_config
 from .episode import (
     add_carry,
     carry_partial_step,
@@ -163,14 +163,11 @@ class CAVFTCEnv(ParallelEnv):
         for name, flag in (("fixed_agents", fixed_agents), ("normalize_actions", normalize_actions)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise ValueError(f"{name}: expected True or False, got {flag!r}")
-        if max_cycles is not None and (isinstance(max_cycles, bool)
-                                       or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1):
-            raise ValueError(f"max_cycles: expected None or a positive integer (env steps), got {max_cycles!r}")
+        self.max_cycles = check_int("max_cycles", max_cycles, 1, optional=True)  # env steps
         self.config = make_config(config, **overrides)
         self.render_mode = render_mode
         self.fixed_agents = bool(fixed_agents)
         self.normalize_actions = bool(normalize_actions)
-        self.max_cycles = None if max_cycles is None else int(max_cycles)
         self.params = SimParams.from_config(self.config)
         n = self.config.max_vehicles
         self.possible_agents = [f"cav_{i}" for i in range(n)]

@@ -369,6 +369,16 @@ class CAVConfig:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
+def check_int(name: str, value: Any, lo: int, optional: bool = False) -> int | None:
+    """``value`` as an int >= ``lo`` (None passes when ``optional``); ``ValueError`` naming ``name``."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        kind = "None or an integer" if optional else "an integer"
+        raise ValueError(f"{name}: expected {kind} >= {lo}, got {value!r}")
+    return int(value)
+
+
 def make_config(config: CAVConfig | Mapping[str, Any] | str | Path | None = None,
                 **overrides: Any) -> CAVConfig:
     """Accept a config, a mapping, a YAML path or nothing (defaults), then apply overrides."""

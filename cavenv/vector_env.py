@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import CAVConfig, make_config
+from .config import CAVConfig, check_int, make_config
 from .counter_rng import draw_key
 from .episode import (
     add_carry,
@@ -88,31 +88,21 @@ class CAVFTCVectorEnv:
     def __init__(self, num_envs: int, config: CAVConfig | dict | str | None = None, seed: int | None = None,
                  scenario_pool: int | None = None, normalize_actions: bool = False, max_cycles: int | None = None,
                  scenario_hook: Callable[[Scenario, np.random.Generator], Scenario] | None = None, **overrides: Any):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs: expected a positive integer, got {num_envs!r}")
-        if scenario_pool is not None and (isinstance(scenario_pool, bool)
-                                          or not isinstance(scenario_pool, (int, np.integer)) or scenario_pool < 1):
-            raise ValueError(f"scenario_pool: expected None or a positive integer, got {scenario_pool!r}")
-        if max_cycles is not None and (isinstance(max_cycles, bool)
-                                       or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1):
-            raise ValueError(f"max_cycles: expected None or a positive integer, got {max_cycles!r}")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ValueError(f"seed: expected None or a non-negative integer, got {seed!r}")
+        self.num_envs = check_int("num_envs", num_envs, 1)
+        self.scenario_pool = check_int("scenario_pool", scenario_pool, 1, optional=True)
+        self.max_cycles = check_int("max_cycles", max_cycles, 1, optional=True)
+        self._root = check_int("seed", seed, 0, optional=True)
         self.config = make_config(config, **overrides)
         self.params = SimParams.from_config(self.config)
-        self.num_envs = int(num_envs)
         self.n_agents = self.config.max_vehicles
         self.obs_dim = obs_dim(self.config)
         self.obs_low, self.obs_high = obs_bounds(self.config, float(self.params.inter.table[:, C_LTOT].max()))
         self.normalize_actions = bool(normalize_actions)
         self.action_bound = 1.0 if self.normalize_actions else float(self.config.max_delta_r)
-        self.max_cycles = None if max_cycles is None else int(max_cycles)
-        self.scenario_pool = None if scenario_pool is None else int(scenario_pool)
         if scenario_hook is not None and not callable(scenario_hook):
             raise ValueError(f"scenario_hook: expected None or a callable (Scenario, Generator) -> Scenario, "
                              f"got {type(scenario_hook).__name__}")
         self.scenario_hook = scenario_hook
-        self._root = seed
         self._pool: list[Scenario] | None = None
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
@@ -130,9 +120,7 @@ class CAVFTCVectorEnv:
         """Start a new episode in every row; ``seed`` replaces the root seed (None: keep it, or
         draw one from the OS if there is none)."""
         if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise ValueError(f"seed: expected None or a non-negative integer, got {seed!r}")
-            self._root, self._pool = int(seed), None
+            self._root, self._pool = check_int("seed", seed, 0), None
         if self._root is None:
             self._root = int(np.random.SeedSequence().generate_state(1, np.uint64)[0] >> np.uint64(1))
         B = self.num_envs

@@ -183,3 +183,11 @@ def test_rewards_and_infos_of_an_episode_sum_to_J_and_the_energy_of_summarize(fi
     assert E / 1e3 == pytest.approx(m["energy_kJ"], rel=1e-12)
     assert J == pytest.approx(m["J"], rel=1e-12)
     assert R == pytest.approx(-J / env.config.speed_limit ** 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"max_cycles": 0}, "max_cycles"), ({"max_cycles": 2.5}, "max_cycles"),
+                                           ({"fixed_agents": "yes"}, "fixed_agents"),
+                                           ({"normalize_actions": 1}, "normalize_actions")])
+def test_bad_parallel_env_options_name_the_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cavftc_v0.parallel_env(**kwargs)
