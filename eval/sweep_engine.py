@@ -63,7 +63,7 @@ from cavenv.schedule import build_scenario
 from controllers.collaborative_ftc import CollaborativeFTC
 
 # part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 2
+RESULTS_VERSION = 3  # 3: J also integrates the step of a crash or an exit (metrics.driven_rows)
 
 # controller name -> zero-argument factory (None: Delta r = 0).  Register new controllers here, at
 # import time: the worker processes look controllers up by name in their own import of this module.
