@@ -6,7 +6,8 @@ multilayer perceptron trained by PPO (:mod:`training`) and evaluated without tor
 .. math::
 
     z_0 = o_j / s,\qquad z_{l+1} = \tanh(W_l z_l + b_l),\qquad
-    \Delta r_j = \mathrm{max\_delta\_r}\cdot\mathrm{clip}(W_L z_L + b_L, -1, 1) \quad [m],
+    \Delta r_j = \mathrm{max\_delta\_r}\cdot\mathrm{clip}(W_L z_L + b_L, -1, 1) \quad [m]
+    \quad (\Delta r_p \text{ alone, } \Delta r_q = 0, \text{ when } W_L \text{ has one row}),
 
 with :math:`o_j` the vehicle's observation (the layout of :mod:`cavenv.observations`: its own
 state and what V2V delivers about its K nearest neighbours, their fault estimates, detection
@@ -69,9 +70,10 @@ class LearnedPolicy:
         self.scale = np.asarray(scale, np.float64)
         self.meta = dict(meta)
         d = self.weights[0][0].shape[1]
-        if d != len(self.scale) or self.weights[-1][0].shape[0] != 2:
+        if d != len(self.scale) or self.weights[-1][0].shape[0] not in (1, 2):
             raise ValueError(f"LearnedPolicy: the first layer takes {d} inputs and the scales have {len(self.scale)}; "
-                             f"the last layer gives {self.weights[-1][0].shape[0]} outputs (expected 2)")
+                             f"the last layer gives {self.weights[-1][0].shape[0]} outputs (expected 1: Delta r_p "
+                             "alone, or 2: Delta r_p and Delta r_q)")
         for (W, b), (W2, _) in zip(self.weights, self.weights[1:], strict=False):
             if W.shape[0] != b.shape[0] or W2.shape[1] != W.shape[0]:
                 raise ValueError("LearnedPolicy: the layer shapes do not chain")
@@ -79,7 +81,7 @@ class LearnedPolicy:
 
     # ------------------------------------------------------------------ the network
     def forward(self, obs: np.ndarray) -> np.ndarray:
-        """(n, 2) normalised actions in [-1, 1] for observations (n, obs_dim + 1) (unscaled)."""
+        """(n, 1 or 2) normalised actions in [-1, 1] for observations (n, obs_dim + 1) (unscaled)."""
         z = np.asarray(obs, np.float64) / self.scale
         for W, b in self.weights[:-1]:
             z = np.tanh(z @ W.T + b)
@@ -148,5 +150,6 @@ class LearnedPolicy:
         o = self.observations(obs)
         out = np.zeros((o.shape[0], 2))
         if obs.active.any():
-            out[obs.active] = self.forward(o[obs.active]) * self.cfg.max_delta_r
+            a = self.forward(o[obs.active]) * self.cfg.max_delta_r
+            out[obs.active, :a.shape[1]] = a  # a one-output policy sets Delta r_p only (Delta r_q = 0)
         return out

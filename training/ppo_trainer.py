@@ -94,7 +94,7 @@ def _make(cfg: TrainConfig) -> SlotVecEnv:
     venv = CAVFTCVectorEnv(cfg.num_envs, cfg.cav_config, seed=cfg.seed,
                            scenario_pool=cfg.scenario_pool or None, normalize_actions=True,
                            scenario_hook=cfg.fault_mix)
-    return SlotVecEnv(venv)
+    return SlotVecEnv(venv, lateral=cfg.lateral)
 
 
 def _save_checkpoint(model, vec: SlotVecEnv, folder: Path) -> None:

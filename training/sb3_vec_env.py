@@ -26,7 +26,8 @@ Episodes
     ``r``, length ``l`` and whether it collided, as SB3's Monitor would.
 
 Observations are scaled by the fixed scales of :func:`controllers.learned.observation_scale`
-and carry the presence flag last; actions are normalised to [-1, 1] (x ``max_delta_r``).
+and carry the presence flag last; actions are normalised to [-1, 1] (x ``max_delta_r``): (Delta r_p,
+Delta r_q), or Delta r_p alone with ``lateral=False`` (Delta r_q = 0: no lane changes, as the paper's FTC).
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ __all__ = ["SlotVecEnv"]
 class SlotVecEnv(VecEnv):
     """SB3's view of a :class:`CAVFTCVectorEnv` (module docstring); ``num_envs`` = B x n_max."""
 
-    def __init__(self, venv: CAVFTCVectorEnv):
+    def __init__(self, venv: CAVFTCVectorEnv, lateral: bool = True):
         if not venv.normalize_actions:
             raise ValueError("SlotVecEnv: build the vector env with normalize_actions=True (actions in [-1, 1])")
         self.venv = venv
@@ -58,7 +59,8 @@ class SlotVecEnv(VecEnv):
         lo = np.append(venv.obs_low, 0.0).astype(np.float32) / self.scale
         hi = np.append(venv.obs_high, 1.0).astype(np.float32) / self.scale
         obs_space = gymnasium.spaces.Box(lo, hi, (venv.obs_dim + 1,), np.float32)
-        act_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.lateral = bool(lateral)  # False: the learner sets Delta r_p only, Delta r_q = 0
+        act_space = gymnasium.spaces.Box(-1.0, 1.0, (2 if self.lateral else 1,), np.float32)
         super().__init__(self.B * self.N, obs_space, act_space)
         self._actions: np.ndarray | None = None
         self._alive = np.zeros((self.B, self.N), dtype=np.bool_)
@@ -92,7 +94,8 @@ class SlotVecEnv(VecEnv):
         return self._scaled(obs, self._alive)
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, np.float32).reshape(self.B, self.N, 2)
+        a = np.asarray(actions, np.float32).reshape(self.B, self.N, -1)
+        self._actions = a if self.lateral else np.concatenate([a, np.zeros_like(a)], axis=-1)
 
     def step_wait(self):
         t0 = time.perf_counter()

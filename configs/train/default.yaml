@@ -1,6 +1,7 @@
-# PPO learning the set-point law h(X_j) of (18): the shipped policy (controllers/policies/ppo_default.npz).
+# PPO learning the set-point law h(X_j) of (18) (no policy is shipped yet: see the README, "Learned baseline").
 # cavftc train --config configs/train/default.yaml --out out/train
 seed: 20261215          # root seed, fixed before any tuning
+lateral: false          # learn Delta r_p only (Delta r_q = 0, no lane changes, as the paper's FTC)
 total_timesteps: 20000000  # samples (slots x steps, padding included)
 num_envs: 64            # scenarios stepped together: 640 sample streams
 scenario_pool: 512      # scenarios built once, reused with fresh noise keys
