@@ -163,3 +163,21 @@ def test_cli_train_rejects_a_bad_config_and_resume_without_a_run(tmp_path, capsy
     good.write_text("total_timesteps: 64\nnum_envs: 2\n")
     assert main(["train", "--config", str(good), "--out", str(tmp_path / "o"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_a_one_output_policy_sets_delta_r_p_only():
+    from cavenv.episode import controller_input
+    from cavenv.geometry import C_LTOT, Intersection
+    from controllers.learned import observation_scale
+
+    env = cavftc_v0.parallel_env(**SMALL_ENV)
+    env.reset(seed=2)
+    cfg = env.config
+    scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
+    pol = LearnedPolicy([(np.zeros((4, len(scale))), np.zeros(4)), (np.zeros((1, 4)), np.array([0.5]))], scale, {})
+    pol.reset(cfg)
+    view = controller_input(env.params, env._batch, env._state)
+    dr = pol.act(view)
+    assert dr.shape == (cfg.max_vehicles, 2)
+    np.testing.assert_array_equal(dr[view.active, 0], 0.5 * cfg.max_delta_r)
+    assert not dr[:, 1].any() and not dr[~view.active].any()
