@@ -53,3 +53,14 @@ def alone_cfg() -> CAVConfig:
 def short_roads() -> dict:
     """A mapping of a fast-exit intersection (vehicles leave after ~ 6 s)."""
     return {"intersection": {"approach_length": 50.0, "exit_length": 10.0}}
+
+
+def same_values(a, b) -> bool:
+    """Bit-identical, recursively through dicts, tuples and lists (NaN equal to NaN, dtypes equal)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_values(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(same_values(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    return type(a) is type(b) and (a == b or (a != a and b != b))

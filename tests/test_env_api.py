@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import same_values
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from cavenv import cavftc_v0, rollout
@@ -62,21 +63,11 @@ def _episode(seed, n_steps=300, action_seed=123):
     return out
 
 
-def _same(a, b):
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (tuple, list)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, np.ndarray):
-        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
-    return type(a) is type(b) and (a == b or (a != a and b != b))
-
-
 def test_long_seed_test_bit_identical():
     a, b = _episode(11), _episode(11)
     assert len(a) == len(b) == 301
     for k, (x, y) in enumerate(zip(a, b, strict=True)):
-        assert _same(x, y), f"step {k} differs"
+        assert same_values(x, y), f"step {k} differs"
     # the episode was not trivial: agents joined and left during it
     seen = set().union(*(set(step[0]) for step in a))
     terminated = {ag for step in a[1:] for ag, t in step[2].items() if t}
@@ -85,7 +76,7 @@ def test_long_seed_test_bit_identical():
 
 def test_different_seed_differs():
     a, b = _episode(11, 40), _episode(12, 40)
-    assert not _same(a, b)
+    assert not same_values(a, b)
 
 
 def test_reset_with_the_same_seed_replays():
@@ -94,12 +85,12 @@ def test_reset_with_the_same_seed_replays():
     for _ in range(20):
         env.step(zeros(env))
     obs2, _ = env.reset(seed=3)
-    assert _same(obs1, obs2)
+    assert same_values(obs1, obs2)
     obs3, _ = env.reset()  # no seed: the generator runs on, a new draw
     env2 = cavftc_v0.parallel_env(POISSON_SHORT)
     env2.reset(seed=3)
     obs4, _ = env2.reset()
-    assert _same(obs3, obs4)
+    assert same_values(obs3, obs4)
 
 
 # ---------------------------------------------------------------------- spaces and metadata

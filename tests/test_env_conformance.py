@@ -17,6 +17,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from conftest import same_values
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, seed_test
 
 from cavenv import cavftc_v0
@@ -27,17 +28,6 @@ POISSON_SHORT = {"demand": {"mode": "poisson", "rate": 0.3, "n_max": 14}, "horiz
                  "intersection": {"approach_length": 50.0, "exit_length": 10.0}}
 # PettingZoo's warnings of a parallel env whose dicts do not match its live agents
 AGENT_WARNINGS = ("Live agent was not given", "but was dead last turn", "No agents present")
-
-
-def _same(a, b):
-    """Bit-identical, recursively (NaN equal to NaN)."""
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (tuple, list)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, np.ndarray):
-        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
-    return type(a) is type(b) and (a == b or (a != a and b != b))
 
 
 # ---------------------------------------------------------------------- fixed_agents: API tests
@@ -89,11 +79,11 @@ def test_fixed_agents_episode_replays_bit_identically(view):
     a, b = _parallel_replay(make, 0, 1000), _parallel_replay(make, 0, 1000)
     assert len(a) == len(b) > 36
     for k, (x, y) in enumerate(zip(a, b, strict=True)):
-        assert _same(x, y), f"step {k} differs"
+        assert same_values(x, y), f"step {k} differs"
     flags = np.array([[step[0][ag][-1] for ag in sorted(step[0])] for step in a])
     assert ((flags[:-1] == 0) & (flags[1:] == 1)).any(), "no vehicle joined"
     c = _parallel_replay(make, 1, 40)
-    assert not _same(a[:40], c[:40])
+    assert not same_values(a[:40], c[:40])
 
 
 # ---------------------------------------------------------------------- max_cycles
