@@ -19,9 +19,13 @@ biased).  For vehicle i with measured (received) state :math:`y_k`, applied set-
 
     \hat x_{k+1} &= \hat x^-_{k+1}.
 
-The prediction :math:`\hat x^-` then passes through the plant's speed floor
-(:func:`speed_floor`: :math:`\dot p < 0 \to 0` and p held), the nonlinearity of a car whose
-brakes hold it at a standstill; inside the linear range it changes nothing.
+The prediction :math:`\hat x^-` then passes through the plant's nonlinearities
+(:func:`cavenv.vehicle_limits.limit_prediction`): on a step the vehicle's message reports at an
+acceleration or braking limit or at the speed governor, the step the plant made there, and always
+the speed floor (:math:`\dot p < 0 \to 0` and p held, a car whose brakes hold it at a
+standstill); inside the linear range they change nothing.  While a limit binds the applied
+acceleration does not depend on the fault, so the adaptive law is off on that step,
+:math:`\hat f_{k+1} = \hat f_k`.
 
 With :math:`e = y - \hat x` and :math:`\tilde f = f - \hat f` the error obeys
 :math:`e_{k+1} = \lambda e_k + \Gamma_u \tilde f_k`, so :math:`P = I` solves the discrete
@@ -52,7 +56,8 @@ import numpy as np
 from numba import njit
 
 from .estimator_layout import D_F, D_GR, D_GU, D_PHI, E_FHAT, E_XHAT, E_YLAST, W_PRED, W_Y
-from .group_model import DiscreteVehicle, speed_floor
+from .group_model import DiscreteVehicle
+from .vehicle_limits import limit_prediction
 
 
 @dataclass(frozen=True)
@@ -86,22 +91,25 @@ def design_observer(model: DiscreteVehicle, pole: float, rate: float, dt: float)
 
 
 @njit(cache=True, inline="always")
-def observer_predict(dm, est, b, j, correct, lam, r_p, r_q, u_c, work):
+def observer_predict(dm, est, b, j, correct, lam, r_p, r_q, u_c, a_d, code, work):
     """The first line of the module docstring for vehicle j of scenario b, into
     ``work[W_PRED, :4]``: x_hat and f_hat from ``est[b, j]``, y from its ``y_last``, the matrices
-    from the packed ``dm`` (:mod:`cavenv.estimator_layout`).  With L_d = Phi - lambda I the
-    correction is folded in: Phi x_hat + L_d (y - x_hat) = Phi y - lambda (y - x_hat).  Without
-    ``correct`` (a missing message) it predicts only: Phi x_hat."""
+    from the packed ``dm`` (:mod:`cavenv.estimator_layout`); ``u_c`` the coupling and ``a_d`` the
+    drag [m/s^2], ``code`` the limit that bound the step (from the message).  With L_d = Phi - lambda I the correction is folded in: Phi x_hat + L_d (y - x_hat)
+    = Phi y - lambda (y - x_hat).  Without ``correct`` (a missing message) it predicts only:
+    Phi x_hat.  Then the plant's limits, governor and speed floor
+    (:func:`cavenv.vehicle_limits.limit_prediction`, from the state the step starts at); returns
+    whether a limit masks the fault on this step (f_hat is then held)."""
     fh = est[b, j, E_FHAT]
     src = E_YLAST if correct else E_XHAT
     for c in range(4):
-        acc = dm[D_GR, c, 0] * r_p + dm[D_GR, c, 1] * r_q + dm[D_GU, 0, c] * (fh + u_c)
+        acc = dm[D_GR, c, 0] * r_p + dm[D_GR, c, 1] * r_q + dm[D_GU, 0, c] * (fh + u_c + a_d)
         for m in range(4):
             acc += dm[D_PHI, c, m] * est[b, j, src + m]
         if correct:
             acc -= lam * (est[b, j, E_YLAST + c] - est[b, j, E_XHAT + c])
         work[W_PRED, c] = acc
-    speed_floor(work[W_PRED], est[b, j, src])
+    return limit_prediction(work[W_PRED], est[b, j, src], est[b, j, src + 2], code, a_d, dm)
 
 
 @njit(cache=True, inline="always")

@@ -88,7 +88,9 @@ Arguments
 
 Info
     ``info[agent]``: ``nearest_distance`` [m] now, ``min_distance`` [m] over the step,
-    ``delta_violation_s`` [s], ``speeding_s`` [s], ``collided``, ``exited``, ``speed`` [m/s],
+    ``delta_violation_s`` [s], ``speeding_s`` [s], ``limit_s`` [s] at an acceleration or braking
+    limit, ``governor_s`` [s] at the speed governor, ``max_decel`` [m/s^2] the hardest applied
+    braking over the step (:mod:`cavenv.vehicle_limits`), ``collided``, ``exited``, ``speed`` [m/s],
     ``true_fault`` [m/s^2], ``energy_J`` [J] battery energy over the step, ``objective``
     [m^2/s] the step's part of J of (12), ``x``, ``y`` [m] (the measured position: offset by a
     ``sensor_bias`` fault and by sensor noise); with ``fixed_agents``, ``present``.
@@ -101,7 +103,10 @@ Version History
     * v0: initial release.  Within v0: the reward's Delta r term is now (12)'s vartheta scaled
       by 1 / M^2 like the speed term (it was vartheta alone, 180 times heavier than in J), the
       partial first step of a joining vehicle is counted, ``fixed_agents``,
-      ``normalize_actions`` and ``max_cycles`` were added.
+      ``normalize_actions`` and ``max_cycles`` were added.  Within v0 (2026-12): the plant has
+      physical limits by default (bounded acceleration and braking, a speed governor at M:
+      :mod:`cavenv.vehicle_limits`); ``vehicle={"limits": False}`` gives the earlier dynamics bit
+      for bit; infos gained ``limit_s``, ``governor_s`` and ``max_decel``.
 """
 
 from __future__ import annotations
@@ -133,6 +138,9 @@ from .simulator import (
     A_ENERGY,
     A_EXITED_NOW,
     A_FAULT,
+    A_GOVERNOR_TIME,
+    A_LIMIT_TIME,
+    A_MAX_DECEL,
     A_MIN_DIST,
     A_NEAREST,
     A_OBJECTIVE,
@@ -439,12 +447,14 @@ class CAVFTCEnv(ParallelEnv):
             i = self._index[a]
             if acc is None:
                 out[a] = {"nearest_distance": float("inf"), "min_distance": float("inf"), "delta_violation_s": 0.0,
-                          "speeding_s": 0.0, "collided": status[i] == CRASHED, "exited": False, "speed": X[i][2],
+                          "speeding_s": 0.0, "limit_s": 0.0, "governor_s": 0.0, "max_decel": 0.0,
+                          "collided": status[i] == CRASHED, "exited": False, "speed": X[i][2],
                           "true_fault": 0.0, "energy_J": 0.0, "objective": 0.0, "x": pose[i][0], "y": pose[i][1]}
             else:
                 out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
                           "delta_violation_s": acc[A_DELTA_TIME], "speeding_s": acc[A_SPEEDING_TIME],
-                          "collided": status[i] == CRASHED, "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
+                          "limit_s": acc[A_LIMIT_TIME], "governor_s": acc[A_GOVERNOR_TIME],
+                          "max_decel": acc[A_MAX_DECEL], "collided": status[i] == CRASHED, "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
                           "true_fault": acc[A_FAULT], "energy_J": acc[A_ENERGY], "objective": acc[A_OBJECTIVE],
                           "x": pose[i][0], "y": pose[i][1]}
             if self.fixed_agents:

@@ -65,7 +65,15 @@ class VehicleConfig(_Validated):
     width: float = _f(1.8, 0.5, 4.0, "m", "vehicle width (SUMO passenger default)")
     comfort_accel: float = _f(2.0, 0.1, 9.0, "m/s^2", "acceleration and deceleration of scheduled speed changes")
     lateral_accel: float = _f(3.0, 0.1, 9.0, "m/s^2", "lateral acceleration that sets the speed through a turn")
-    emergency_decel: float = _f(9.0, 0.1, 15.0, "m/s^2", "deceleration of a vehicle hit by a 'stop' fault")
+    emergency_decel: float = _f(9.0, 0.1, 15.0, "m/s^2", "deceleration of a vehicle hit by a 'stop' fault "
+                                "(at most max_brake when the limits are on)")
+    limits: bool = _f(True, doc="physical limits of the plant (the nonlinearity aleph(x) of (22), "
+                      "cavenv.vehicle_limits): the applied acceleration within [-max_brake, max_accel] and a speed "
+                      "governor at speed_limit; off: the unlimited linear plant of (2)-(5)")
+    max_accel: float = _f(3.0, 0.1, 20.0, "m/s^2", "largest applied acceleration (a mid-size passenger car: "
+                          "0-100 km/h in about 9 s, 3.1 m/s^2 on average)", lo_open=True)
+    max_brake: float = _f(9.0, 0.1, 20.0, "m/s^2", "largest applied deceleration (emergency braking on dry "
+                          "asphalt, 0.8-0.9 g; SUMO's passenger emergencyDecel 9 m/s^2)", lo_open=True)
     air_drag: bool = _f(False, doc="add the air drag -1/2 rho C_D H p_dot^2 / M of (21) (energy group's "
                         "parameters); off: the linear model (2)")
 

@@ -2,8 +2,9 @@ r"""Fault diagnosis of one vehicle from its messages: estimation, then detection
 
 Every vehicle broadcasts, for each physics step s, the message
 :math:`(y_s, u_{s-1})`: its measured state :math:`y_s = X_s + v_s` and the inputs it applied
-over the step that led there, :math:`u = (r_p, r_q, u^c, a^d)` (set-point [m], coupling and
-known drag accelerations [m/s^2]).  Vehicle j's fault is estimated from the messages that reach
+over the step that led there, :math:`u = (r_p, r_q, u^c, a^d, \ell)` (set-point [m], coupling and
+known drag accelerations [m/s^2], and the physical limit :math:`\ell` that bound the step,
+:mod:`cavenv.vehicle_limits`).  Vehicle j's fault is estimated from the messages that reach
 the diagnoser over the channel (:mod:`cavenv.v2v_channel`; with the ideal channel every
 message arrives at once and this is the on-board observer of (13)).  A message older than the
 newest one processed is discarded.  After a gap (messages sent at ``s_last + 1 .. s - 1``
@@ -15,6 +16,9 @@ missing) the estimator predicts over the gap and updates once:
   :math:`\hat f \mathrel{+}= \gamma F (y_s - \hat x^-)` once at s;
 * **Kalman filter** (:mod:`cavenv.kalman_estimator`): predict over every step of the gap, one
   update with :math:`y_s`.
+
+Both predict a step the message reports at a physical limit as the plant moved it
+(:mod:`cavenv.vehicle_limits`), and hold f_hat over it: the fault does not act there.
 
 The inputs of the missing steps come with message s, which repeats the inputs of the last
 :data:`~cavenv.v2v_channel.INPUT_HISTORY` steps (or one beacon period, if longer).  A gap
@@ -39,6 +43,7 @@ from .estimator_layout import (
     D_F,
     D_GR,
     D_GU,
+    D_LIM,
     D_NOISE,
     D_P0,
     D_PHI,
@@ -54,9 +59,11 @@ from .estimator_layout import (
     KALMAN_WORK_ROWS,
     N_EST,
     N_SLABS,
+    N_U,
     N_WORK,
     U_C,
     U_DRAG,
+    U_LIMIT,
     U_RP,
     U_RQ,
     W_KALMAN,
@@ -69,16 +76,19 @@ from .estimator_layout import (
 from .group_model import DiscreteVehicle
 from .kalman_estimator import KalmanGains, kalman_predict, kalman_update
 from .v2v_channel import M_U, N_MSG
+from .vehicle_limits import LIMIT_FREE, limit_slab
 
 EST_NONE, EST_OBSERVER, EST_KALMAN = 0, 1, 2
 
 
 def diagnosis_matrices(model: DiscreteVehicle, observer: ObserverGains, kalman: KalmanGains | None = None,
-                       noise_L: np.ndarray | None = None) -> np.ndarray:
-    """Phi, Gamma_r, Gamma_u, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter) and
-    the process-noise factor in one array (:mod:`cavenv.estimator_layout`), so that the kernel
-    and :func:`diagnose` take few arguments; the Kalman and noise slabs stay 0 without them."""
+                       noise_L: np.ndarray | None = None, limits: np.ndarray | None = None) -> np.ndarray:
+    """Phi, Gamma_r, Gamma_u, F (adaptive observer), Phi_a, Q_a, R, P0 (Kalman filter), the
+    process-noise factor and the plant's limits (:func:`cavenv.vehicle_limits.limit_slab`) in one
+    array (:mod:`cavenv.estimator_layout`), so that the kernel and :func:`diagnose` take few
+    arguments; the Kalman and noise slabs stay 0 without them, the limits infinite."""
     dm = np.zeros((N_SLABS, 5, 5))
+    dm[D_LIM] = limit_slab(None) if limits is None else limits
     dm[D_PHI, :4, :4] = model.Phi
     dm[D_GR, :4, :2] = model.Gamma_r
     dm[D_GU, 0, :4] = model.Gamma_u
@@ -149,6 +159,7 @@ def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, lam, gamma, thresh
         est[b, j, E_ALARM] = -1.0
         return
     D = ring.shape[2]
+    masked = False  # a physical limit hides the fault on a step of the prediction: hold f_hat
     if kind == EST_KALMAN:
         z, tmp = work[W_Z, :], work[W_TMP:W_TMP + 6, :]
         for c in range(4):
@@ -156,24 +167,27 @@ def diagnose(kind, b, j, s, t_arrival, ring, history, dm, dt, lam, gamma, thresh
         z[4] = est[b, j, E_FHAT]
     for m in range(s0, s):  # predict over the steps s0 .. s - 1
         if m == s - 1:
-            rp, rq, u_in = work[W_U, U_RP], work[W_U, U_RQ], work[W_U, U_C] + work[W_U, U_DRAG]
+            rp, rq, uc, ad = work[W_U, U_RP], work[W_U, U_RQ], work[W_U, U_C], work[W_U, U_DRAG]
+            code = int(work[W_U, U_LIMIT])
         else:  # inside a gap: the input repeated by message s
             slot = (m + 1) % D
             rp, rq = ring[b, j, slot, M_U + U_RP], ring[b, j, slot, M_U + U_RQ]
-            u_in = ring[b, j, slot, M_U + U_C] + ring[b, j, slot, M_U + U_DRAG]
+            uc, ad = ring[b, j, slot, M_U + U_C], ring[b, j, slot, M_U + U_DRAG]
+            code = int(ring[b, j, slot, M_U + U_LIMIT])
         if kind == EST_OBSERVER:
-            observer_predict(dm, est, b, j, m == s0, lam, rp, rq, u_in, work)
+            masked |= observer_predict(dm, est, b, j, m == s0, lam, rp, rq, uc, ad, code, work)
             if m < s - 1:
                 for c in range(4):
                     est[b, j, E_XHAT + c] = work[W_PRED, c]
         else:
-            kalman_predict(dm[D_PHIA], dm[D_QA], dm[D_GR], dm[D_GU, 0], z, Pcov[b, j], rp, rq, u_in, tmp)
+            masked |= kalman_predict(dm[D_PHIA], dm[D_QA], dm[D_GR], dm[D_GU, 0], dm, z, Pcov[b, j], rp, rq, uc, ad,
+                                     code, tmp)
     if kind == EST_OBSERVER:
-        f_new = observer_correct(dm, gamma, work, est[b, j, E_FHAT])
+        f_new = est[b, j, E_FHAT] if masked else observer_correct(dm, gamma, work, est[b, j, E_FHAT])
         for c in range(4):
             est[b, j, E_XHAT + c] = work[W_PRED, c]
     else:
-        kalman_update(z, Pcov[b, j], work[W_Y, :4], dm[D_R, 0], work[W_KALMAN:W_KALMAN + KALMAN_WORK_ROWS])
+        kalman_update(z, Pcov[b, j], work[W_Y, :4], dm[D_R, 0], work[W_KALMAN:W_KALMAN + KALMAN_WORK_ROWS], masked)
         f_new = z[4]
         for c in range(4):
             est[b, j, E_XHAT + c] = z[c]
@@ -208,7 +222,7 @@ def run_observer(model: DiscreteVehicle, gains: ObserverGains, y: np.ndarray, r:
     for k in range(T):
         work[W_Y, :4] = y[k]
         if k > 0:
-            work[W_U, :4] = (r[k - 1, 0], r[k - 1, 1], u_c[k - 1], 0.0)
+            work[W_U, :N_U] = (r[k - 1, 0], r[k - 1, 1], u_c[k - 1], 0.0, LIMIT_FREE)
         diagnose(EST_OBSERVER, 0, 0, k, k, ring, 0, dm, 1.0, gains.lam, gains.gamma, np.inf, 1.0, np.inf, est, Pcov,
                  work)
         xh[k], fh[k] = est[0, 0, E_XHAT:E_XHAT + 4], est[0, 0, E_FHAT]

@@ -46,6 +46,9 @@ from .simulator import (
     A_ENERGY,
     A_EXITED_NOW,
     A_FAULT,
+    A_GOVERNOR_TIME,
+    A_LIMIT_TIME,
+    A_MAX_DECEL,
     A_MIN_DIST,
     A_NEAREST,
     A_OBJECTIVE,
@@ -62,7 +65,7 @@ from .simulator import (
 )
 
 #: accumulator columns that are integrals over the step (summed when a partial step is carried)
-ADDITIVE = np.array([A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_ENERGY])
+ADDITIVE = np.array([A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME])
 
 
 def step_rewards(cfg: CAVConfig, acc: np.ndarray) -> np.ndarray:
@@ -95,15 +98,18 @@ def entered_during(status_before: np.ndarray, status_after: np.ndarray) -> np.nd
 
 def carry_partial_step(acc: np.ndarray, entered: np.ndarray, carry: np.ndarray) -> None:
     """Store in ``carry`` (B, N, N_ACC) the partial step of the slots that ``entered`` during it:
-    their additive columns and their closest distance; other slots get an empty carry."""
+    their additive columns, their closest distance and their hardest braking; other slots get an
+    empty carry."""
     carry[..., ADDITIVE] = np.where(entered[..., None], acc[..., ADDITIVE], 0.0)
     carry[..., A_MIN_DIST] = np.where(entered, acc[..., A_MIN_DIST], np.inf)
+    carry[..., A_MAX_DECEL] = np.where(entered, acc[..., A_MAX_DECEL], 0.0)
 
 
 def add_carry(acc: np.ndarray, carry: np.ndarray) -> None:
     """Add a carried partial step (:func:`carry_partial_step`) to the step's ``acc``, in place."""
     acc[..., ADDITIVE] += carry[..., ADDITIVE]
     np.minimum(acc[..., A_MIN_DIST], carry[..., A_MIN_DIST], out=acc[..., A_MIN_DIST])
+    np.maximum(acc[..., A_MAX_DECEL], carry[..., A_MAX_DECEL], out=acc[..., A_MAX_DECEL])
 
 
 def empty_carry(shape: tuple[int, int]) -> np.ndarray:
@@ -115,11 +121,15 @@ def empty_carry(shape: tuple[int, int]) -> np.ndarray:
 
 def step_info_arrays(acc: np.ndarray, state: SimState) -> dict[str, np.ndarray]:
     """Per-slot info of the step as (B, N) arrays: ``nearest_distance`` [m] now, ``min_distance``
-    [m] over the step, ``delta_violation_s`` [s], ``speeding_s`` [s], ``collided``, ``exited``,
+    [m] over the step, ``delta_violation_s`` [s], ``speeding_s`` [s], ``limit_s`` [s] at an
+    acceleration or braking limit, ``governor_s`` [s] at the speed governor, ``max_decel`` [m/s^2]
+    the hardest applied braking (:mod:`cavenv.vehicle_limits`), ``collided``, ``exited``,
     ``speed`` [m/s], ``true_fault`` [m/s^2], ``energy_J`` [J] battery energy, ``objective``
     [m^2/s] the step's part of J of (12)."""
     return {"nearest_distance": acc[..., A_NEAREST], "min_distance": acc[..., A_MIN_DIST],
             "delta_violation_s": acc[..., A_DELTA_TIME], "speeding_s": acc[..., A_SPEEDING_TIME],
+            "limit_s": acc[..., A_LIMIT_TIME], "governor_s": acc[..., A_GOVERNOR_TIME],
+            "max_decel": acc[..., A_MAX_DECEL],
             "collided": state.status == CRASHED, "exited": acc[..., A_EXITED_NOW] > 0.0,
             "speed": state.X[..., 2], "true_fault": acc[..., A_FAULT], "energy_J": acc[..., A_ENERGY],
             "objective": acc[..., A_OBJECTIVE]}

@@ -16,9 +16,10 @@ N_EST = 12
 
 # the matrices: Phi, Gamma_r, Gamma_u (the plant's exact step, shared with the estimators),
 # F (adaptive observer; its L_d = Phi - lambda I needs no slab), Phi_a, Q_a, R, P0 (Kalman),
-# and the process-noise factor L
-D_PHI, D_GR, D_GU, D_F, D_PHIA, D_QA, D_R, D_P0, D_NOISE = range(9)
-N_SLABS = 9
+# the process-noise factor L, and the plant's limits (cavenv.vehicle_limits: row 0 k_p, k_d, a_max,
+# b_max, v_max; row 1 dt)
+D_PHI, D_GR, D_GU, D_F, D_PHIA, D_QA, D_R, D_P0, D_NOISE, D_LIM = range(10)
+N_SLABS = 10
 
 # scratch rows (of 5): the prediction, the Kalman state and temporaries, the message's y and u
 KALMAN_WORK_ROWS = 24  # rows the Kalman update needs
@@ -27,5 +28,8 @@ W_KALMAN = 8
 W_Y, W_U = W_KALMAN + KALMAN_WORK_ROWS, W_KALMAN + KALMAN_WORK_ROWS + 1
 N_WORK = W_U + 1
 
-# columns of an input record u
-U_RP, U_RQ, U_C, U_DRAG = range(4)
+# columns of an input record u: the set-point r_p, r_q [m], the coupling and the known drag [m/s^2], and
+# the physical limit that bound the step (cavenv.vehicle_limits LIMIT_*: the vehicle's own controller
+# knows when its brakes or drive are at their limit or its governor cuts in)
+U_RP, U_RQ, U_C, U_DRAG, U_LIMIT = range(5)
+N_U = 5

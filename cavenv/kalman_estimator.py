@@ -24,9 +24,13 @@ known air drag and :math:`\sigma_p, \sigma_v` the sensor noise (floored by
     \text{update:}\quad S = H P^- H^T + R,\quad K = P^- H^T S^{-1},\quad
     \hat z = \hat z^- + K (y - H \hat z^-),\quad P = (I - K H) P^- (I - K H)^T + K R K^T
 
-with :math:`H = [I_4\ 0]`; the predicted state passes through the plant's speed floor
-(:func:`cavenv.group_model.speed_floor`: a stopped car does not roll back), a projection of
-the estimate onto the states the plant can reach.  When a message is missing the update is skipped (predict only),
+with :math:`H = [I_4\ 0]`; the predicted state passes through the plant's limits, governor and
+speed floor (:func:`cavenv.vehicle_limits.limit_prediction`: a car at its brake limit or the
+governor is predicted as the plant moves it, a stopped car does not
+roll back), a projection of the estimate onto the states the plant can reach.  After a step the
+vehicle's message reports at a limit (the fault then does not act on it) the update leaves f
+alone: the gain's f row is set to 0, so f_hat and P_ff hold (the covariance is still propagated
+with the linear model).  When a message is missing the update is skipped (predict only),
 so P grows over a gap and the next measurement is weighted accordingly.
 """
 
@@ -38,8 +42,9 @@ import numpy as np
 from numba import njit
 
 from .config import CAVConfig
-from .group_model import DiscreteVehicle, speed_floor
+from .group_model import DiscreteVehicle
 from .process_noise import van_loan, vehicle_matrices_noise
+from .vehicle_limits import limit_prediction
 
 
 @dataclass(frozen=True)
@@ -86,18 +91,21 @@ def design_kalman(cfg: CAVConfig, model: DiscreteVehicle) -> KalmanGains:
 
 
 @njit(cache=True)
-def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
-    """Prediction of the module docstring, in place; ``u_in`` = u^c + a^d [m/s^2]; ``tmp`` is
-    (6, 5) scratch space."""
+def kalman_predict(Phi_a, Q_a, Gr, Gu, dm, z, P, r_p, r_q, u_c, a_d, code, tmp):
+    """Prediction of the module docstring, in place; ``u_c`` the coupling and ``a_d`` the drag
+    [m/s^2]; ``dm`` the packed matrices whose ``D_LIM`` slab holds the plant's limits and ``code``
+    the limit that bound the step (:func:`cavenv.vehicle_limits.limit_prediction`); ``tmp`` is
+    (6, 5) scratch space.  Returns
+    whether a limit masks the fault on this step (:func:`kalman_update` then holds f_hat)."""
     z_new = tmp[5]
     for c in range(5):
         acc = 0.0
         for m in range(5):
             acc += Phi_a[c, m] * z[m]
         if c < 4:
-            acc += Gr[c, 0] * r_p + Gr[c, 1] * r_q + Gu[c] * u_in
+            acc += Gr[c, 0] * r_p + Gr[c, 1] * r_q + Gu[c] * (u_c + a_d)
         z_new[c] = acc
-    speed_floor(z_new, z[0])
+    masked = limit_prediction(z_new, z[0], z[2], code, a_d, dm)
     z[:] = z_new
     for c in range(5):  # tmp = Phi_a P
         for m in range(5):
@@ -111,13 +119,16 @@ def kalman_predict(Phi_a, Q_a, Gr, Gu, z, P, r_p, r_q, u_in, tmp):
             for n in range(5):
                 acc += tmp[c, n] * Phi_a[m, n]
             P[c, m] = acc
+    return masked
 
 
 @njit(cache=True)
-def kalman_update(z, P, y, R, work):
+def kalman_update(z, P, y, R, work, hold_f=False):
     """Measurement update of the module docstring (Joseph form), in place; ``work`` is
     (KALMAN_WORK_ROWS, 5) scratch space.  S = H P H^T + R (4 x 4, symmetric positive
-    definite) is inverted through its Cholesky factor."""
+    definite) is inverted through its Cholesky factor.  With ``hold_f`` (a limit masked the
+    fault over the prediction) the gain's f row is 0: f_hat and its variance keep their predicted
+    values (the Joseph form stays exact for any gain)."""
     S, K, IKH, T = work[0:4, :4], work[4:9, :4], work[9:14, :], work[14:19, :]
     Lc, innov = work[19:23, :4], work[23, :4]
     for c in range(4):
@@ -142,6 +153,9 @@ def kalman_update(z, P, y, R, work):
             for n in range(m + 1, 4):
                 acc -= Lc[n, m] * K[c, n]
             K[c, m] = acc / Lc[m, m]
+    if hold_f:
+        for m in range(4):
+            K[4, m] = 0.0
     for c in range(4):
         innov[c] = y[c] - z[c]
     for c in range(5):

@@ -4,7 +4,9 @@ All metrics are over vehicles while they drive; the distance metrics (``min_dist
 ``delta_violation_*``) also include the step of a crash (:func:`contact_rows`), and a driving
 vehicle's distances include wrecks and the step it entered on.  ``energy_kJ`` is the total battery energy (25)
 of all vehicles and ``energy_kJ_per_km`` that over the distance they drove.  ``max_decel_mps2`` is the hardest braking
-[m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``).  ``J`` is the objective of (12),
+[m/s^2] (an emergency stop shows as a value near ``vehicle.emergency_decel``; with the plant's limits on it is at
+most ``vehicle.max_brake`` up to process noise), ``limit_s`` and ``governor_s`` the vehicle-seconds at an
+acceleration or braking limit and at the speed governor (:mod:`cavenv.vehicle_limits`).  ``J`` is the objective of (12),
 :math:`\\int (\\tilde x^T \\tilde x + \\vartheta \\Delta r^T \\Delta r) dt` with
 :math:`\\tilde x_i = M - \\dot p_i`, in [m^2/s] (:mod:`cavenv.objective`), over the steps the kernel integrates
 it on (:func:`driven_rows`: the steps a vehicle drove, including the one it crashed or left the road on),
@@ -20,6 +22,7 @@ from .geometry import C_LTOT, Intersection
 from .objective import objective_rate
 from .rollout import Trajectory
 from .status import CRASHED, DRIVING, EXITED
+from .vehicle_limits import LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR
 
 
 def summarize(traj: Trajectory) -> dict:
@@ -50,6 +53,8 @@ def summarize(traj: Trajectory) -> dict:
         "mean_speed_ratio": float(speed[act].mean() / M) if act.any() else 0.0,
         "speeding_s": float(np.sum(act & (speed > M + cfg.speed_tolerance)) * dt),
         "max_decel_mps2": float(-accel[moving].min()) if moving.any() else 0.0,
+        "limit_s": float(np.sum(act & ((traj.limit == LIMIT_ACCEL) | (traj.limit == LIMIT_BRAKE))) * dt),
+        "governor_s": float(np.sum(act & (traj.limit == LIMIT_GOVERNOR)) * dt),
         "J": J,
         "energy_kJ": float(traj.power.sum() * dt / 1e3),
         "energy_kJ_per_km": float(traj.power.sum() * dt / 1e3 / max(np.sum(np.where(act, speed, 0.0)) * dt / 1e3,

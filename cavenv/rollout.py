@@ -31,7 +31,7 @@ CHUNK_BYTES = 64 * 1024 ** 2  # [B] the recording grows by chunks of whole decis
 
 # what rollout records per vehicle slot and physics step, in its loop's order: trailing shape, dtype
 _RECORDED = (((4,), np.float64), ((2,), np.float64), ((2,), np.float64), ((), np.float64), ((), np.float64),
-             ((3,), np.float64), ((), np.int8), ((), np.float64), ((), np.float64))
+             ((3,), np.float64), ((), np.int8), ((), np.float64), ((), np.float64), ((), np.int8))
 RECORD_BYTES_PER_VEHICLE_STEP = 1 + sum(int(np.prod(shape)) * np.dtype(dtype).itemsize  # 1: ``active``
                                         for shape, dtype in _RECORDED)
 
@@ -50,7 +50,9 @@ class Trajectory:
     [m/s^2]; ``xy`` plane position [m] and ``heading`` [rad]; ``active`` driving;
     ``status`` (0 waiting, 1 driving, 2 exited, 3 crashed); ``nearest`` distance to the
     nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each
-    vehicle declared a fault (inf: never).
+    vehicle declared a fault (inf: never); ``limit`` which physical limit bound the step
+    (:mod:`cavenv.vehicle_limits`: 0 none, 1 the acceleration limit, 2 the braking limit, 3 the
+    speed governor).
     """
 
     t: np.ndarray
@@ -65,6 +67,7 @@ class Trajectory:
     status: np.ndarray
     nearest: np.ndarray
     power: np.ndarray
+    limit: np.ndarray
     detected_at: np.ndarray
     route: np.ndarray
     present: np.ndarray
@@ -121,7 +124,7 @@ _SAVED_LAYOUT = {"t": ("f", ("T",)), "X": ("f", ("T", "N", 4)), "r": ("f", ("T",
                  "r_nominal": ("f", ("T", "N", 2)), "f": ("f", ("T", "N")), "f_hat": ("f", ("T", "N")),
                  "xy": ("f", ("T", "N", 2)), "heading": ("f", ("T", "N")), "active": ("b", ("T", "N")),
                  "status": ("iu", ("T", "N")), "nearest": ("f", ("T", "N")), "power": ("f", ("T", "N")),
-                 "detected_at": ("f", ("N",)), "route": ("iu", ("N",)), "present": ("b", ("N",)),
+                 "limit": ("iu", ("T", "N")), "detected_at": ("f", ("N",)), "route": ("iu", ("N",)), "present": ("b", ("N",)),
                  "config_json": ("U", ()), "seed": ("iu", ()), "controller": ("U", ())}
 
 
@@ -240,24 +243,25 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         k = d * n_sub % rows
         if k == 0:
             chunks.append(_new_chunk(min(rows, T - d * n_sub), N))
-            X, r, rn, f, fh, pose, status, nearest, power = chunks[-1]
+            X, r, rn, f, fh, pose, status, nearest, power, limit = chunks[-1]
         sl = slice(k, k + n_sub)
         X[sl], f[sl], status[sl], nearest[sl], pose[sl] = rec.X[:, 0], rec.f[:, 0], rec.status[:, 0], \
             rec.nearest[:, 0], rec.pose[:, 0]
         rn[sl, :, 0] = rec.r_nominal_p[:, 0]
         fh[sl] = rec.f_hat[:, 0]
         power[sl] = rec.power[:, 0]
+        limit[sl] = rec.limit[:, 0]
         f_now = rec.f[-1, 0]
         moved = rec.r_nominal_p[:, 0] != 0.0  # r*_p > 0 on the road (it leads p), 0 off it
         r[sl] = rn[sl] + np.where(moved[..., None], dr[None], 0.0)
         if stop_when_done and episode_over(batch, state)[0]:
             end = (d + 1) * n_sub
             break
-    X, r, rn, f, fh, pose, status, nearest, power = _join(chunks, end)
+    X, r, rn, f, fh, pose, status, nearest, power, limit = _join(chunks, end)
     t = (np.arange(end) + 1) * cfg.dt
     return Trajectory(t=t, X=X, r=r, r_nominal=rn, f=f, f_hat=fh,
                       xy=pose[:, :, :2], heading=pose[:, :, 2], active=status == DRIVING,
-                      status=status, nearest=nearest, power=power,
+                      status=status, nearest=nearest, power=power, limit=limit,
                       detected_at=state.detected_at[0].copy(),
                       route=sc.route.copy(),
                       present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),

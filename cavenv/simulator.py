@@ -103,8 +103,10 @@ from .estimator_layout import (
     E_XHAT,
     U_C,
     U_DRAG,
+    U_LIMIT,
     U_RP,
     U_RQ,
+    N_U,
     W_U,
     W_Y,
 )
@@ -117,6 +119,7 @@ from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
 from .schedule import Scenario, profile_eval, setpoint_p
 from .status import CRASHED, DRIVING, EXITED, WAITING, coupled_predecessor, on_road
+from .vehicle_limits import GOVERNOR_TOL, LIMIT_FREE, LIMIT_GOVERNOR, constant_accel, govern, limit_slab, saturate
 from .v2v_channel import (
     C_HISTORY,
     C_LITERAL,
@@ -137,9 +140,11 @@ from .v2v_channel import (
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 # A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].
+# A_LIMIT_TIME and A_GOVERNOR_TIME [s] the time at an acceleration or braking limit and at the speed
+# governor (cavenv.vehicle_limits), A_MAX_DECEL [m/s^2] the largest applied deceleration over a step.
 A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
-    A_FAULT, A_RNOM, A_NEAREST, A_ENERGY = range(11)
-N_ACC = 11
+    A_FAULT, A_RNOM, A_NEAREST, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME, A_MAX_DECEL = range(14)
+N_ACC = 14
 
 
 class KernelScalars(NamedTuple):
@@ -157,6 +162,9 @@ class KernelScalars(NamedTuple):
     half_length: float      # half the vehicle length [m]
     half_width: float       # half the vehicle width [m]
     emergency_decel: float  # braking of a "stop" fault [m/s^2]
+    max_accel: float        # a_max of the actuator [m/s^2] (inf: no limit)
+    max_brake: float        # b_max of the actuator [m/s^2] (inf: no limit)
+    governor: float         # the speed governor [m/s] (inf: none)
     estimator: float        # EST_NONE, EST_OBSERVER or EST_KALMAN (cavenv.diagnosis)
     gamma: float            # the observer's adaptation gain Gamma_f dt (cavenv.adaptive_observer)
     threshold: float        # detection threshold h on |f_hat| [m/s^2]
@@ -189,6 +197,7 @@ P_MASS, P_AERO, P_ROLL, P_ETA = _P["mass"], _P["aero"], _P["rolling"], _P["effic
 P_REGEN, P_DRAG, P_CHANNEL, P_NOISE = _P["regeneration"], _P["drag"], _P["channel"], _P["process_noise"]
 P_SIG_P, P_SIG_V, P_GRADE, P_WEIGHT = _P["sigma_p"], _P["sigma_v"], _P["grade"], _P["weight"]
 P_VARTHETA = _P["vartheta"]
+P_AMAX, P_BMAX, P_GOV = _P["max_accel"], _P["max_brake"], _P["governor"]
 if sorted(v for n, v in globals().items() if n.startswith("P_")) != list(range(len(_P))):
     raise ImportError("cavenv.simulator: every field of KernelScalars needs exactly one P_* index")
 
@@ -227,6 +236,8 @@ class SimParams:
         scalars = KernelScalars(
             dt=cfg.dt, kp=v.kp, kd=v.kd, kc=v.kc, speed_limit=cfg.speed_limit, speed_tolerance=cfg.speed_tolerance,
             delta=cfg.delta, half_length=0.5 * v.length, half_width=0.5 * v.width, emergency_decel=v.emergency_decel,
+            max_accel=v.max_accel if v.limits else np.inf, max_brake=v.max_brake if v.limits else np.inf,
+            governor=cfg.speed_limit if v.limits else np.inf,
             estimator=_ESTIMATOR_CODES[d.estimator], gamma=observer.gamma, threshold=d.threshold, hold=d.hold,
             f_max=d.f_max, observer_pole=d.observer_pole, mass=e.mass, aero=aero,
             rolling=e.rolling_resistance * e.mass * e.gravity, efficiency=e.drivetrain_efficiency,
@@ -235,7 +246,8 @@ class SimParams:
             process_noise=float(nz.process_accel > 0.0), sigma_p=nz.position, sigma_v=nz.speed,
             grade=cfg.intersection.grade, weight=e.mass * e.gravity, vartheta=cfg.reward.setpoint_weight)
         return cls(cfg, Intersection(cfg.intersection), model, observer, kalman,
-                   diagnosis_matrices(model, observer, kalman, noise_L), np.array(scalars, dtype=np.float64),
+                   diagnosis_matrices(model, observer, kalman, noise_L, limit_slab(cfg)),
+                   np.array(scalars, dtype=np.float64),
                    channel_parameters(cfg))
 
 
@@ -335,15 +347,15 @@ class SimState:
 
 
 # columns of a recording: X (4), the fault f, r*_p, the plane pose (3), status, the nearest
-# distance, f_hat and the battery power
-R_X, R_F, R_RNOM, R_POSE, R_STATUS, R_NEAR, R_FHAT, R_POWER = 0, 4, 5, 6, 9, 10, 11, 12
-N_REC = 13
+# distance, f_hat, the battery power and the limit that bound the step (cavenv.vehicle_limits LIMIT_*)
+R_X, R_F, R_RNOM, R_POSE, R_STATUS, R_NEAR, R_FHAT, R_POWER, R_LIMIT = 0, 4, 5, 6, 9, 10, 11, 12, 13
+N_REC = 14
 
 
 @dataclass(frozen=True)
 class Recording:
     """Per-physics-step records of one :func:`advance` call, ``data`` (n_sub, B, N, N_REC);
-    the properties give X (4), f, r_nominal_p, pose (3), status, nearest, f_hat and power."""
+    the properties give X (4), f, r_nominal_p, pose (3), status, nearest, f_hat, power and limit."""
 
     data: np.ndarray
 
@@ -355,6 +367,7 @@ class Recording:
     nearest = property(lambda self: self.data[..., R_NEAR])
     f_hat = property(lambda self: self.data[..., R_FHAT])
     power = property(lambda self: self.data[..., R_POWER])
+    limit = property(lambda self: self.data[..., R_LIMIT].astype(np.int8))
 
 
 def _kernel_args(params: SimParams, batch: BatchScenario, st: SimState) -> tuple:
@@ -411,6 +424,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     tol, delta, hl, hw, edec = par[P_TOL], par[P_DELTA], par[P_HL], par[P_HW], par[P_EDEC]
     mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
     grade, weight, vartheta = par[P_GRADE], par[P_WEIGHT], par[P_VARTHETA]
+    a_max, b_max, v_gov = par[P_AMAX], par[P_BMAX], par[P_GOV]
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
     sig_p, sig_v = par[P_SIG_P], par[P_SIG_V]
@@ -426,13 +440,15 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     # "stop" fault holds the car; moved drove in this step; p_old, v_old p [m] and p_dot [m/s]
     # before it; power the battery power [W]; pose (x [m], y [m], heading [rad]) of the vehicles
     # on the road; nearest the centre distance [m] to the nearest other one; fresh sends a
-    # diagnosable message
+    # diagnosable message; limit the LIMIT_* code of the step (cavenv.vehicle_limits) and a_lim the
+    # acceleration at the bound [m/s^2] while an actuator limit binds
     r_p, u, p_old, v_old, power = np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N)
-    base, u_msg, pose, nearest = np.zeros((N, 4)), np.zeros((N, 4)), np.zeros((N, 3)), np.full(N, np.inf)
+    limit, a_lim = np.zeros(N, dtype=np.int8), np.zeros(N)
+    base, u_msg, pose, nearest = np.zeros((N, 4)), np.zeros((N, N_U)), np.zeros((N, 3)), np.full(N, np.inf)
     hold, moved = np.zeros(N, dtype=np.bool_), np.zeros(N, dtype=np.bool_)
     fresh = np.zeros(N, dtype=np.bool_)
     scratch = diagnosis_workspace()
-    y_msg, u_in_msg = scratch[W_Y, :4], scratch[W_U, :4]  # the message diagnose reads
+    y_msg, u_in_msg = scratch[W_Y, :4], scratch[W_U, :N_U]  # the message diagnose reads
     acc[b, :, A_MIN_DIST] = np.inf
 
     def coupling(i, k):
@@ -485,6 +501,8 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                                      X[b, i, 2], kp, edec)
             acc[b, i, A_FAULT] = f
             acc[b, i, A_RNOM] = rn
+            a_lim[i], limit[i] = saturate(a_cmd + f, a_max, b_max)
+            u_msg[i, U_LIMIT] = limit[i]  # the vehicle knows what its own limits do
             rq = dr[b, i, 1]
             for c in range(4):  # the fault-free exact-ZOH step
                 acc_c = dm[D_GR, c, 0] * r_p[i] + dm[D_GR, c, 1] * rq + dm[D_GU, 0, c] * uc
@@ -495,6 +513,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             if c_drag > 0.0:  # (21): drag at the mid-step speed of the drag-free step
                 vm = 0.5 * (X[b, i, 2] + base[i, 2] + dm[D_GU, 0, 2] * f)
                 u[i] -= c_drag * vm * abs(vm)
+                if limit[i] != LIMIT_FREE:  # or of the step at the bound
+                    vm = X[b, i, 2] + 0.5 * a_lim[i] * dt
+                    a_lim[i] -= c_drag * vm * abs(vm)
             u_msg[i, U_RP], u_msg[i, U_RQ], u_msg[i, U_C] = r_p[i], rq, uc
             u_msg[i, U_DRAG] = -c_drag * Y[b, i, 2] * abs(Y[b, i, 2])  # the drag the vehicle knows of
 
@@ -502,9 +523,13 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         r"""Phase 2: the exact ZOH step of every driving vehicle,
         :math:`X^+ = \text{base} + \Gamma_u u + w_k`, with the process noise
         :math:`w_k = L z_k` of (20) (``noise.process_accel``); a car held by a "stop" fault stays
-        where it is.  Speeds are floored at 0 (p does not go back).  A vehicle whose p [m]
-        passes the end of its route exits (``acc[A_EXITED_NOW]``).  Sets ``moved`` and
-        ``p_old``, ``v_old`` (p [m] and p_dot [m/s] before the step)."""
+        where it is.  While an actuator limit binds (``limit``), p and p_dot follow the exact step
+        at constant acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`);
+        then the speed governor at M (:func:`~cavenv.vehicle_limits.govern`), the process noise
+        (a disturbance outside the actuator, so not limited), and speeds are floored at 0 (p
+        does not go back).  A vehicle whose p [m] passes the end of its route
+        exits (``acc[A_EXITED_NOW]``).  Sets ``moved`` and ``p_old``, ``v_old`` (p [m] and
+        p_dot [m/s] before the step), and the applied deceleration into ``acc[A_MAX_DECEL]``."""
         for i in range(N):
             drives = status[b, i] == DRIVING
             moved[i] = drives
@@ -520,7 +545,15 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             else:
                 for c in range(4):
                     X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
-                if noise_on:
+                if limit[i] != LIMIT_FREE:
+                    X[b, i, 0], X[b, i, 2] = constant_accel(x0, v_old[i], a_lim[i], dt)
+                p1, v1, cut = govern(X[b, i, 0], X[b, i, 2], x0, v_old[i], v_gov, dt)
+                X[b, i, 0], X[b, i, 2] = p1, v1
+                if cut > 0.0:  # the message says so (the estimators hold f_hat) however small the cut
+                    u_msg[i, U_LIMIT] = LIMIT_GOVERNOR
+                    if cut > GOVERNOR_TOL:  # the metrics count it when it is more than round-off
+                        limit[i] = LIMIT_GOVERNOR
+                if noise_on:  # a disturbance, not the actuator: outside the limits
                     z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
                     z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
                     for c in range(4):
@@ -530,6 +563,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     X[b, i, 2] = 0.0
                     if X[b, i, 0] < x0:
                         X[b, i, 0] = x0
+            decel = (v_old[i] - X[b, i, 2]) / dt
+            if decel > acc[b, i, A_MAX_DECEL]:
+                acc[b, i, A_MAX_DECEL] = decel
             if X[b, i, 0] >= table[route[b, i], C_LTOT]:
                 status[b, i] = EXITED
                 acc[b, i, A_EXITED_NOW] = 1.0
@@ -590,6 +626,11 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 acc[b, i, A_DELTA_TIME] += dt
             if v_now > M + tol:
                 acc[b, i, A_SPEEDING_TIME] += dt
+            lim = limit[i]
+            if lim == LIMIT_GOVERNOR:
+                acc[b, i, A_GOVERNOR_TIME] += dt
+            elif lim != LIMIT_FREE:
+                acc[b, i, A_LIMIT_TIME] += dt
             if near < acc[b, i, A_MIN_DIST]:
                 acc[b, i, A_MIN_DIST] = near
             acc[b, i, A_NEAREST] = near
@@ -650,6 +691,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 ring[b, i, slot, M_KIND] = MSG_DRIVING if sends else MSG_STANDING
                 for c in range(4):
                     ring[b, i, slot, M_Y + c] = Y[b, i, c]
+                for c in range(N_U):
                     ring[b, i, slot, M_U + c] = u_msg[i, c]
                 x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
                 ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
@@ -670,6 +712,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     continue
                 for c in range(4):
                     y_msg[c] = ring[b, j, s_msg % D, M_Y + c]
+                for c in range(N_U):
                     u_in_msg[c] = ring[b, j, s_msg % D, M_U + c]
             else:
                 sent = fresh[j]
@@ -678,6 +721,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 s_msg = kn
                 for c in range(4):
                     y_msg[c] = Y[b, j, c]
+                for c in range(N_U):
                     u_in_msg[c] = u_msg[j, c]
             diagnose(kind, b, j, s_msg, tn, ring, history, dm, dt, lam, gamma, thresh, hold_time, f_max, est, Pcov,
                      scratch)
@@ -697,6 +741,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             rec[m, b, i, R_NEAR] = nearest[i]
             rec[m, b, i, R_FHAT] = est[b, i, E_FHAT]
             rec[m, b, i, R_POWER] = power[i] if drove else 0.0
+            rec[m, b, i, R_LIMIT] = limit[i] if drove else 0
             if s != WAITING:  # where it is, or where it left the road
                 x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
                 rec[m, b, i, R_POSE], rec[m, b, i, R_POSE + 1], rec[m, b, i, R_POSE + 2] = x, y, h

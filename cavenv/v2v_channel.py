@@ -66,9 +66,9 @@ C_PERIOD, C_HISTORY = _C["period"], _C["history"]
 if sorted(v for n, v in globals().items() if n.startswith("C_")) != list(range(len(_C))):
     raise ImportError("cavenv.v2v_channel: every field of ChannelParameters needs exactly one C_* index")
 
-# columns of a message in the send ring: kind, y (4), u (4), plane position (2)
-M_KIND, M_Y, M_U, M_XY = 0, 1, 5, 9
-N_MSG = 11
+# columns of a message in the send ring: kind, y (4), u (5: cavenv.estimator_layout U_*), plane position (2)
+M_KIND, M_Y, M_U, M_XY = 0, 1, 5, 10
+N_MSG = 12
 # a message also carries the inputs its sender applied over this many steps before it, so that
 # a diagnoser can predict over a gap of lost messages with the inputs really applied
 INPUT_HISTORY = 50

@@ -8,13 +8,21 @@ import pytest
 from conftest import single_vehicle
 
 from cavenv import CAVConfig, rollout
-from cavenv.estimator_layout import KALMAN_WORK_ROWS
+from cavenv.estimator_layout import D_LIM, KALMAN_WORK_ROWS, N_SLABS
 from cavenv.group_model import DiscreteVehicle
 from cavenv.kalman_estimator import design_kalman, kalman_predict, kalman_update
 from cavenv.schedule import build_scenario
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
+from cavenv.vehicle_limits import LIMIT_GOVERNOR, limit_slab
 
 NOISY = {"process_accel": 0.02, "position": 0.01, "speed": 0.01}
+
+
+def _limits(cfg):
+    """Packed matrices holding only the plant's limits of ``cfg`` (None: unlimited), all kalman_predict reads of them."""
+    dm = np.zeros((N_SLABS, 5, 5))
+    dm[D_LIM] = limit_slab(cfg)
+    return dm
 
 
 def _model(cfg):
@@ -31,7 +39,8 @@ def test_predict_and_update_are_the_textbook_equations():
     z = rng.normal(size=5)
     z[2] = 5.0  # driving: the speed floor (tested below) does not act
     Pp, zp = P.copy(), z.copy()
-    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, zp, Pp, 3.0, 0.5, -0.2, np.empty((6, 5)))
+    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, _limits(None), zp, Pp, 3.0, 0.5, -0.2, 0.0, 0,
+                   np.empty((6, 5)))
     u = np.concatenate([m.Gamma_r @ [3.0, 0.5] + m.Gamma_u * -0.2, [0.0]])
     np.testing.assert_allclose(zp, kf.Phi_a @ z + u, rtol=1e-12)
     np.testing.assert_allclose(Pp, kf.Phi_a @ P @ kf.Phi_a.T + kf.Q_a, rtol=1e-12)
@@ -59,8 +68,8 @@ def test_the_model_is_the_exact_plant_with_a_random_walk_fault():
     assert np.all(bare.R > 0) and not bare.Q_a[:4, :4].any()
 
 
-def _faulty_run(estimator: str, noise: dict, seed: int = 0):
-    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 30.0,
+def _faulty_run(estimator: str, noise: dict, seed: int = 0, limits: bool = True):
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 30.0, "vehicle": {"limits": limits},
                                "intersection": {"approach_length": 400.0}, "noise": noise,
                                "diagnosis": {"estimator": estimator, "fault_walk": 0.1, "threshold": 0.2},
                                "faults": [{"vehicle": 0, "onset": 5.0, "kind": "bias", "magnitude": -0.5}]})
@@ -71,9 +80,10 @@ def _faulty_run(estimator: str, noise: dict, seed: int = 0):
 
 
 def test_the_kalman_estimate_converges_under_noise():
+    """On the linear plant (limits off), where the fault is observable on every step."""
     errs = {}
     for est in ("kalman", "adaptive_observer"):
-        tr = _faulty_run(est, NOISY)
+        tr = _faulty_run(est, NOISY, limits=False)
         late = tr.active[:, 0] & (tr.t > 12.0)
         e = tr.f_hat[late, 0] - tr.f[late, 0]
         errs[est] = np.sqrt(np.mean(e ** 2))
@@ -84,6 +94,24 @@ def test_the_kalman_estimate_converges_under_noise():
             assert np.abs(tr.f_hat[early, 0][100:]).max() < 0.2  # no false alarm before the fault
     assert errs["kalman"] < 0.05
     assert errs["kalman"] < errs["adaptive_observer"]  # the filter is built for this noise
+
+
+@pytest.mark.parametrize("est", ["kalman", "adaptive_observer"])
+def test_on_the_limited_plant_a_car_cruising_at_the_governor_holds_its_estimate(est):
+    """With the limits on, a car cruising at M pushes against the governor now and then (noise),
+    and on those steps the fault does not act: f_hat holds (cavenv.vehicle_limits.limit_prediction).
+    No false alarm before the fault, detection within a second, and late f_hat within 10 % of the
+    fault on average (measured: the Kalman filter -0.026 m/s^2 off, against -0.01 on the linear
+    plant: the steps the governor cuts are those the noise pushed up, so the free steps the
+    estimate learns from lean the other way)."""
+    tr = _faulty_run(est, NOISY)
+    early = tr.active[:, 0] & (tr.t < 5.0)
+    assert (tr.limit[early, 0] == LIMIT_GOVERNOR).any()  # the case exercises the governor
+    assert np.abs(tr.f_hat[early, 0][100:]).max() < 0.2
+    assert 5.0 < tr.detected_at[0] < 6.0
+    late = tr.active[:, 0] & (tr.t > 12.0)
+    assert (tr.limit[late, 0] == LIMIT_GOVERNOR).any()
+    assert abs(np.mean(tr.f_hat[late, 0] + 0.5)) < 0.05
 
 
 def test_without_noise_the_kalman_filter_finds_the_fault_exactly():
@@ -129,7 +157,9 @@ def test_a_threshold_inside_the_estimates_noise_is_refused_with_a_warning():
 
 
 def test_the_steady_state_covariance_is_what_the_filter_reaches():
-    cfg = CAVConfig.from_dict({"horizon": 10.0, "noise": NOISY,
+    """On the linear plant: a step the governor cuts holds P_ff (test above), which the Riccati
+    recursion of steady_fault_std does not model."""
+    cfg = CAVConfig.from_dict({"horizon": 10.0, "noise": NOISY, "vehicle": {"limits": False},
                                "diagnosis": {"estimator": "kalman", "fault_walk": 0.1, "threshold": 0.3}})
     params = SimParams.from_config(cfg)
     batch = BatchScenario.stack([build_scenario(cfg, params.inter, np.random.default_rng(0))])
@@ -145,5 +175,6 @@ def test_predict_keeps_the_speed_floor():
     kf = design_kalman(cfg, m)
     z = np.array([50.0, 0.0, 0.0, 0.0, 0.0])
     P = np.eye(5)
-    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, z, P, 20.0, 0.0, 0.0, np.empty((6, 5)))  # r behind
+    kalman_predict(kf.Phi_a, kf.Q_a, m.Gamma_r, m.Gamma_u, _limits(cfg), z, P, 20.0, 0.0, 0.0, 0.0, 0,
+                   np.empty((6, 5)))  # r behind
     assert z[2] == 0.0 and z[0] == 50.0

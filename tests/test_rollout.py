@@ -16,6 +16,7 @@ from conftest import single_vehicle
 from cavenv import Controller, Trajectory, rollout, summarize
 from cavenv.config import CAVConfig
 from cavenv.simulator import CRASHED, DRIVING, EXITED, WAITING, SimParams, current_setpoints
+from cavenv.vehicle_limits import LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR
 from controllers.nominal import NominalController
 
 CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1, "n_max": 8}, "horizon": 8.0,
@@ -23,7 +24,7 @@ CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1
 rollout_module = importlib.import_module("cavenv.rollout")  # the package's ``rollout`` is the function
 SUMMARY_KEYS = {"controller", "seed", "vehicles", "exited", "collisions", "min_distance_m",
                 "delta_violation_steps", "delta_violation_s", "mean_speed_ratio", "speeding_s", "max_decel_mps2", "J",
-                "energy_kJ", "energy_kJ_per_km", "duration_s", "J27_mean"}
+                "energy_kJ", "energy_kJ_per_km", "duration_s", "J27_mean", "limit_s", "governor_s"}
 
 
 @pytest.fixture(scope="module")
@@ -159,7 +160,7 @@ def test_load_checks_shapes_and_kinds(traj, tmp_path):
     # every (T, N) field one vehicle short, consistently: N no longer matches the saved config
     short = {name: getattr(traj, name)[..., :N - 1] if getattr(traj, name).ndim == 1 else getattr(traj, name)[:, :N - 1]
              for name in ("X", "r", "r_nominal", "f", "f_hat", "xy", "heading", "active", "status", "nearest",
-                          "power", "detected_at", "route", "present")}
+                          "power", "limit", "detected_at", "route", "present")}
     p = _saved(traj, tmp_path / "short.npz", **short)
     with pytest.raises(ValueError, match=f"short.npz: .*{N - 1} vehicle slots.*demand.n_max = {N}"):
         Trajectory.load(p)
@@ -205,10 +206,10 @@ def test_stop_when_done_ends_when_everyone_has_left(alone_cfg):
 def test_a_recording_over_the_budget_is_refused_before_it_runs():
     with pytest.raises(ValueError, match="max_record_bytes"):
         rollout(CFG, None, 0, max_record_bytes=1000)
-    # issue 8, case 10: one hour of 100 slots is 4.4 GB at 122 bytes per vehicle-step
+    # issue 8, case 10: one hour of 100 slots is 4.4 GB at 123 bytes per vehicle-step
     big = CFG.replace(horizon=3600.0, demand={"n_max": 100})
-    assert rollout_module.record_bytes(big) == 360_000 * (100 * 122 + 8)
-    with pytest.raises(ValueError, match=r"4\.39 GB .*horizon, lower demand\.n_max, or pass a larger max_record_bytes"):
+    assert rollout_module.record_bytes(big) == 360_000 * (100 * 123 + 8)
+    with pytest.raises(ValueError, match=r"4\.43 GB .*horizon, lower demand\.n_max, or pass a larger max_record_bytes"):
         rollout(big, None, 0)
 
 
@@ -343,7 +344,10 @@ def _hand_made():
     r[0, 0] = [1.0, 2.0]  # |dr|^2 = 5 while active
     r[2, 1] = [3.0, 0.0]  # vehicle 1 crashed there: only J counts it
     zeros = np.zeros((T, N))
-    return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros,
+    limit = np.zeros((T, N), dtype=np.int8)
+    limit[1, 0], limit[2, 0] = LIMIT_BRAKE, LIMIT_GOVERNOR
+    limit[0, 1], limit[2, 1] = LIMIT_ACCEL, LIMIT_BRAKE  # the second on the row vehicle 1 crashed: not driving
+    return cfg, Trajectory(t=(np.arange(T) + 1) * 0.5, X=X, r=r, r_nominal=r_nom, f=zeros, f_hat=zeros, limit=limit,
                            xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
                            nearest=nearest, power=np.full((T, N), 1000.0) * (status == DRIVING),
                            detected_at=np.full(N, np.inf), route=np.zeros(N, dtype=np.int64),
@@ -365,6 +369,7 @@ def test_summarize_known_answers():
     assert m["mean_speed_ratio"] == pytest.approx(speeds.mean() / 10.0)
     assert m["speeding_s"] == 0.5  # 10.2 > 10 + 0.05 once
     assert m["max_decel_mps2"] == pytest.approx(4.0)  # vehicle 1: 8 -> 6 m/s in 0.5 s
+    assert m["limit_s"] == 1.0 and m["governor_s"] == 0.5  # vehicle-seconds while driving
     assert m["energy_kJ"] == pytest.approx(5 * 1000.0 * 0.5 / 1e3)  # 5 driving vehicle-steps at 1 kW
     assert m["energy_kJ_per_km"] == pytest.approx(2.5 / (speeds.sum() * 0.5 / 1e3))
     # J also integrates the step vehicle 1 crashed on (speed 0, |dr|^2 = 9) and the one vehicle 0

@@ -121,7 +121,9 @@ def _alone(cfg_data, faults=(), approach="S"):
 
 @pytest.mark.parametrize(("f", "kp", "kd"), [(-0.5, 1.0, 2.0), (0.8, 2.0, 2 * math.sqrt(2.0)), (-1.0, 4.0, 4.0)])
 def test_bias_fault_steady_state_lag_is_f_over_kp(f, kp, kd):
-    veh = {"vehicle": {"kp": kp, "kd": kd}}
+    """On the linear loop (2) (limits off: with them a cruising car pushed by a positive fault is
+    held at M by the governor, test_vehicle_limits.py)."""
+    veh = {"vehicle": {"kp": kp, "kd": kd, "limits": False}}
     _, free = _alone(veh)
     cfg, bad = _alone(veh, [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": f}])
     late = bad.t >= 14.0
@@ -349,8 +351,10 @@ def test_advance_is_pure_and_records():
 
 
 def test_one_step_equals_the_group_transition():
-    # the kernel implements x+ = Ad x + Bd r + Ed f with Ad, Bd, Ed of group_discrete
-    cfg = CAVConfig.from_dict({"demand": {"n_min": 2, "n_max": 2}, "horizon": 10.0, "vehicle": {"kc": 0.9},
+    # the kernel implements x+ = Ad x + Bd r + Ed f with Ad, Bd, Ed of group_discrete (the linear
+    # plant: with the limits on, the governor holds the leader at M)
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 2, "n_max": 2}, "horizon": 10.0,
+                               "vehicle": {"kc": 0.9, "limits": False},
                                "faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.7}]})
     params = SimParams.from_config(cfg)
     r = params.inter.route_index("S", "straight")

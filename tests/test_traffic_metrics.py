@@ -54,6 +54,7 @@ def synthetic(p: np.ndarray, v: np.ndarray, status: np.ndarray, initial: np.ndar
     r_nom[..., 0] = np.where(drove, p + 1.0, 0.0)
     zeros = np.zeros((T, N))
     return Trajectory(t=(np.arange(T) + 1) * cfg.dt, X=X, r=r_nom.copy(), r_nominal=r_nom, f=zeros, f_hat=zeros,
+                      limit=np.zeros((T, N), dtype=np.int8),
                       xy=pose[..., :2], heading=pose[..., 2], active=status == DRIVING, status=status.astype(np.int8),
                       nearest=np.full((T, N), np.inf), power=zeros, detected_at=np.full(N, np.inf),
                       route=np.asarray(route), present=np.ones(N, bool) if present is None else present,
