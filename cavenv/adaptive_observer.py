@@ -95,11 +95,11 @@ def observer_predict(dm, est, b, j, correct, lam, r_p, r_q, u_c, a_d, code, work
     """The first line of the module docstring for vehicle j of scenario b, into
     ``work[W_PRED, :4]``: x_hat and f_hat from ``est[b, j]``, y from its ``y_last``, the matrices
     from the packed ``dm`` (:mod:`cavenv.estimator_layout`); ``u_c`` the coupling and ``a_d`` the
-    drag [m/s^2], ``code`` the limit that bound the step (from the message).  With L_d = Phi - lambda I the correction is folded in: Phi x_hat + L_d (y - x_hat)
-    = Phi y - lambda (y - x_hat).  Without ``correct`` (a missing message) it predicts only:
-    Phi x_hat.  Then the plant's limits, governor and speed floor
-    (:func:`cavenv.vehicle_limits.limit_prediction`, from the state the step starts at); returns
-    whether a limit masks the fault on this step (f_hat is then held)."""
+    drag [m/s^2], ``code`` the limit that bound the step (from the message).  With
+    L_d = Phi - lambda I the correction is folded in: Phi x_hat + L_d (y - x_hat) = Phi y - lambda (y - x_hat).
+    Without ``correct`` (a missing message) it predicts only: Phi x_hat.  Then the plant's limits,
+    governor and speed floor (:func:`cavenv.vehicle_limits.limit_prediction`, from the state the step
+    starts at); returns whether a limit bound the step (f_hat is then held)."""
     fh = est[b, j, E_FHAT]
     src = E_YLAST if correct else E_XHAT
     for c in range(4):

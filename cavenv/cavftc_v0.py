@@ -454,7 +454,8 @@ class CAVFTCEnv(ParallelEnv):
                 out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
                           "delta_violation_s": acc[A_DELTA_TIME], "speeding_s": acc[A_SPEEDING_TIME],
                           "limit_s": acc[A_LIMIT_TIME], "governor_s": acc[A_GOVERNOR_TIME],
-                          "max_decel": acc[A_MAX_DECEL], "collided": status[i] == CRASHED, "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
+                          "max_decel": acc[A_MAX_DECEL], "collided": status[i] == CRASHED,
+                          "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
                           "true_fault": acc[A_FAULT], "energy_J": acc[A_ENERGY], "objective": acc[A_OBJECTIVE],
                           "x": pose[i][0], "y": pose[i][1]}
             if self.fixed_agents:

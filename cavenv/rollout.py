@@ -124,7 +124,8 @@ _SAVED_LAYOUT = {"t": ("f", ("T",)), "X": ("f", ("T", "N", 4)), "r": ("f", ("T",
                  "r_nominal": ("f", ("T", "N", 2)), "f": ("f", ("T", "N")), "f_hat": ("f", ("T", "N")),
                  "xy": ("f", ("T", "N", 2)), "heading": ("f", ("T", "N")), "active": ("b", ("T", "N")),
                  "status": ("iu", ("T", "N")), "nearest": ("f", ("T", "N")), "power": ("f", ("T", "N")),
-                 "limit": ("iu", ("T", "N")), "detected_at": ("f", ("N",)), "route": ("iu", ("N",)), "present": ("b", ("N",)),
+                 "limit": ("iu", ("T", "N")), "detected_at": ("f", ("N",)), "route": ("iu", ("N",)),
+                 "present": ("b", ("N",)),
                  "config_json": ("U", ()), "seed": ("iu", ()), "controller": ("U", ())}
 
 

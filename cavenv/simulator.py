@@ -101,12 +101,12 @@ from .estimator_layout import (
     E_DETECTED,
     E_FHAT,
     E_XHAT,
+    N_U,
     U_C,
     U_DRAG,
     U_LIMIT,
     U_RP,
     U_RQ,
-    N_U,
     W_U,
     W_Y,
 )
@@ -119,7 +119,6 @@ from .process_noise import noise_factor, van_loan, vehicle_matrices_noise
 from .safety import rectangles_overlap
 from .schedule import Scenario, profile_eval, setpoint_p
 from .status import CRASHED, DRIVING, EXITED, WAITING, coupled_predecessor, on_road
-from .vehicle_limits import GOVERNOR_TOL, LIMIT_FREE, LIMIT_GOVERNOR, constant_accel, govern, limit_slab, saturate
 from .v2v_channel import (
     C_HISTORY,
     C_LITERAL,
@@ -137,6 +136,7 @@ from .v2v_channel import (
     channel_step,
     ring_length,
 )
+from .vehicle_limits import GOVERNOR_TOL, LIMIT_FREE, LIMIT_GOVERNOR, constant_accel, govern, limit_slab, saturate
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 # A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].

@@ -8,10 +8,12 @@ multilayer perceptron trained by PPO (:mod:`training`) and evaluated without tor
     z_0 = o_j / s,\qquad z_{l+1} = \tanh(W_l z_l + b_l),\qquad
     a_j = \mathrm{clip}(W_L z_L + b_L, -1, 1),
 
-    \Delta r_{j,p} = -\beta(a_j)\,\max(r^*_{j,p} - p_j - \ell_j, 0) + \max(a_j, 0)\,d_+ \quad [m],\qquad
+    \Delta r_{j,p} = -\beta(a_j)\,\max(r^*_{j,p} - p_j - \ell_j + m, 0) + \max(a_j, 0)\,d_+ \quad [m],\qquad
     \beta(a) = \mathrm{clip}\Big(\frac{-a - d_0}{1 - d_0}, 0, 1\Big),\qquad \Delta r_{j,q} = 0,
 
     \ell_j = \max\big((k_d \dot p_j - b)/k_p,\ 0\big) \text{ with a braking limit } b \text{ (else } \ell_j = 0),
+
+    m = M\,\Delta t + \big(2 a_c + k_c M + (k_d + 2 k_c)\,a_c\,\Delta t\big)/k_p \quad [m]\ \ (\text{``hold\_margin``}),
 
 with :math:`o_j` the vehicle's observation (the layout of :mod:`cavenv.observations`: its own
 state and what V2V delivers about its K nearest neighbours, their fault estimates, detection
@@ -24,16 +26,23 @@ network's output a in [-1, 1] gives a *braking fraction* beta below -d_0 (``dead
 bounded advance of at most d_+ = ``speedup`` [m] above 0.  Between -d_0 and 0 the car keeps its
 nominal set-point, so PPO's exploration noise around a = 0 does not brake cars at random (which
 drives the cars behind into them).  a = -1 moves the set-point to l_j ahead of the car: with
-``brake_decel`` = b the loop's command k_p l_j - k_d p_dot is then -b while the car is faster than
-b / k_d, so a full brake decelerates at b, not at the k_d p_dot (27 m/s^2 at M with the default
-loop) of a set-point on the car, which the cars behind could not follow; without a limit (l_j = 0)
-a = -1 moves the set-point onto the car (r_p = p), so the PD loop of (2) brakes it to a standstill
-(a = -k_d p_dot) and holds it there however far r* runs ahead: what a car must do behind a wreck
-(a ``stop`` fault), which no bounded offset of +-30 m can do once r* is more than 30 m ahead (at M
-the loop's own lead (k_d/k_p) M is already 27 m with the default loop, 54 m with the
-reproduction's).  a = 0 is the nominal controller.  Delta r_q = 0 (no lane changes), as the
-paper's FTC.  The env still clips Delta r to +-``max_delta_r``, so a config for this policy needs
-``max_delta_r`` above the largest r*_p - p (``configs/train``: 1000 m).
+``brake_decel`` = b the loop's command k_p l_j - k_d p_dot is then -b (to -b - k_p m, below) while
+the car is faster than b / k_d, so a full brake decelerates at b rather than at the plant's brake
+limit, which the cars behind could not follow; without a limit (l_j = 0) a = -1 moves the
+set-point m behind the car, so the PD loop of (2) brakes it to a standstill (at the plant's brake
+limit, :mod:`cavenv.vehicle_limits`) and **holds it there for as long as the output stays -1**,
+however far r* runs ahead: what a car must do behind a wreck (a ``stop`` fault), which no bounded
+offset of +-30 m can do once r* is more than 30 m ahead (at M the loop's own lead (k_d/k_p) M is
+already 27 m with the default loop, 54 m with the reproduction's).  The hold margin m
+(:func:`hold_margin`) bounds how far r*_p can move over one decision step :math:`\Delta t`
+(``decision_dt``) from the plan r* = s + (s'' + k_d s' - k_c (s'_j - s'))/k_p
+(:func:`cavenv.schedule.setpoint_p`): the plan's speed at most M, a switch of its acceleration
+(at most 2 a_c, a_c = ``vehicle.comfort_accel``) and of the coupling (k_c M) in one jump, and the
+drift of the acceleration terms.  Without it, the set-point put onto the car at the decision
+instant runs ahead with r* within the step and a standing car creeps (measured before: 0.27 m/s,
+into the wreck 17 s after stopping 9 m behind it).  a = 0 is the nominal controller.  Delta r_q = 0
+(no lane changes), as the paper's FTC.  The env still clips Delta r to +-``max_delta_r``, so a config
+for this policy needs ``max_delta_r`` above the largest r*_p - p (``configs/train``: 1000 m).
 
 As a :class:`~cavenv.controller.Controller` it builds every driving vehicle's observation from
 the :class:`~cavenv.controller.ControllerInput` (the coordinator's view: the newest received
@@ -90,13 +99,22 @@ class ActionMap:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not lo <= value <= hi:
                 raise ValueError(f"action map: {name} must be a number in {lo} .. {hi}, got {value!r}")
 
-    def __call__(self, a: np.ndarray, ahead: np.ndarray, speed: np.ndarray, kp: float, kd: float) -> np.ndarray:
+    def __call__(self, a: np.ndarray, ahead: np.ndarray, speed: np.ndarray, kp: float, kd: float,
+                 hold: float) -> np.ndarray:
         """Delta r_p [m] for outputs ``a`` (clipped to [-1, 1]), ``ahead`` = r*_p - p [m], the
-        speeds p_dot [m/s] and the loop's gains k_p [1/s^2], k_d [1/s]."""
+        speeds p_dot [m/s], the loop's gains k_p [1/s^2], k_d [1/s] and the hold margin m [m]
+        (:func:`hold_margin`)."""
         a = np.clip(a, -1.0, 1.0)
         brake = np.clip((-a - self.deadzone) / (1.0 - self.deadzone), 0.0, 1.0)
         lead = 0.0 if self.brake_decel is None else np.maximum((kd * speed - self.brake_decel) / kp, 0.0)
-        return -brake * np.maximum(ahead - lead, 0.0) + np.maximum(a, 0.0) * self.speedup
+        return -brake * np.maximum(ahead - lead + hold, 0.0) + np.maximum(a, 0.0) * self.speedup
+
+
+def hold_margin(cfg: CAVConfig) -> float:
+    """m [m] of the module docstring: a bound on how far r*_p moves over one decision step, so
+    that a full brake keeps the set-point behind a standing car for the whole step."""
+    v, M, dt = cfg.vehicle, cfg.speed_limit, cfg.decision_dt
+    return M * dt + (2.0 * v.comfort_accel + v.kc * M + (v.kd + 2.0 * v.kc) * v.comfort_accel * dt) / v.kp
 
 
 def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
@@ -196,6 +214,7 @@ class LearnedPolicy:
         n = config.max_vehicles
         self._obs = np.zeros((n, obs_dim(config)))
         self._pose = np.zeros((n, 3))
+        self._hold = hold_margin(config)
 
     def observations(self, obs: ControllerInput) -> np.ndarray:
         """(N, obs_dim + 1) the vehicles' observations from the coordinator's view (module docstring)."""
@@ -224,5 +243,6 @@ class LearnedPolicy:
         if obs.active.any():
             on = o[obs.active]
             v = self.cfg.vehicle
-            out[obs.active, 0] = self.action_map(self.forward(on)[:, 0], on[:, AHEAD], on[:, SPEED], v.kp, v.kd)
+            out[obs.active, 0] = self.action_map(self.forward(on)[:, 0], on[:, AHEAD], on[:, SPEED], v.kp, v.kd,
+                                                 self._hold)
         return out

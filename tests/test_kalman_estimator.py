@@ -19,7 +19,7 @@ NOISY = {"process_accel": 0.02, "position": 0.01, "speed": 0.01}
 
 
 def _limits(cfg):
-    """Packed matrices holding only the plant's limits of ``cfg`` (None: unlimited), all kalman_predict reads of them."""
+    """Packed matrices holding only the plant's limits of ``cfg`` (None: unlimited): what kalman_predict reads."""
     dm = np.zeros((N_SLABS, 5, 5))
     dm[D_LIM] = limit_slab(cfg)
     return dm

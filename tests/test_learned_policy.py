@@ -7,10 +7,11 @@ import subprocess
 import sys
 
 import numpy as np
+from conftest import single_vehicle
 
 from cavenv import rollout, summarize
 from cavenv.config import CAVConfig
-from controllers.learned import SHIPPED_POLICY, LearnedPolicy
+from controllers.learned import SHIPPED_POLICY, LearnedPolicy, hold_margin
 
 
 def test_the_shipped_policy_is_plain_arrays_and_small():
@@ -47,3 +48,30 @@ def test_the_shipped_policy_drives_its_training_plant_like_a_controller():
     # it acts: its set-points differ from the nominal controller's somewhere
     nominal = rollout(cfg, None, seed=11)
     assert not np.array_equal(traj.X, nominal.X)
+
+
+def _constant_policy(cfg, a):
+    """A policy whose output is ``a`` whatever it observes (zero weights, bias a)."""
+    from cavenv.geometry import C_LTOT, Intersection
+    from controllers.learned import observation_scale
+
+    scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
+    return LearnedPolicy([(np.zeros((4, len(scale))), np.zeros(4)), (np.zeros((1, 4)), np.array([a]))], scale,
+                         {"action_map": {"speedup": 5.0, "deadzone": 0.5}})
+
+
+def test_a_full_brake_holds_a_stopped_car_still_for_60_s():
+    """a = -1 held: the car brakes (at the plant's limit, no further) to a standstill and stays
+    there while r* runs on for a minute (before the hold margin it crept at 0.27 m/s)."""
+    cfg = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 70.0, "max_delta_r": 1000.0,
+                               "intersection": {"approach_length": 400.0}})
+    _, sc = single_vehicle(cfg, "S", "straight")
+    pol = _constant_policy(cfg, -1.0)
+    tr = rollout(cfg, pol, 0, scenario=sc)
+    v, p = tr.X[:, 0, 2], tr.X[:, 0, 0]
+    stop = int(np.argmax(v == 0.0))
+    assert v[stop] == 0.0 and tr.t[stop] < 5.0  # 13.4 m/s at up to 9 m/s^2
+    assert tr.t[-1] - tr.t[stop] >= 60.0
+    assert p[-1] - p[stop] < 0.01  # displacement < 1 cm over the minute
+    assert summarize(tr)["max_decel_mps2"] <= cfg.vehicle.max_brake + 1e-9
+    assert hold_margin(cfg) > cfg.speed_limit * cfg.decision_dt  # r* moves at least M dt per decision step

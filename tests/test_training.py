@@ -174,16 +174,19 @@ def test_the_action_map_brakes_by_a_fraction_of_the_lead_and_hurries_by_at_most_
     a = np.array([-1.0, -0.75, -0.5, -0.2, 0.0, 0.5, 1.0, 3.0, -2.0, -1.0])
     ahead = np.array([54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 10.0, -3.0])
     v = np.full(10, 13.5)
-    np.testing.assert_allclose(ActionMap(5.0, 0.5)(a, ahead, v, 0.25, 1.0),
+    np.testing.assert_allclose(ActionMap(5.0, 0.5)(a, ahead, v, 0.25, 1.0, 0.0),
                                [-54.0, -27.0, 0.0, 0.0, 0.0, 2.5, 5.0, 5.0, -10.0, 0.0])
-    np.testing.assert_allclose(ActionMap(5.0, 0.0)(a, ahead, v, 0.25, 1.0)[:3], [-54.0, -40.5, -27.0])
+    np.testing.assert_allclose(ActionMap(5.0, 0.0)(a, ahead, v, 0.25, 1.0, 0.0)[:3], [-54.0, -40.5, -27.0])
+    # the hold margin m moves a braking set-point m further back: 54 + 6 = 60 m at a full brake
+    np.testing.assert_allclose(ActionMap(5.0, 0.5)(a[:3], ahead[:3], v[:3], 0.25, 1.0, 6.0), [-60.0, -30.0, 0.0])
     # a braking limit b = 4 m/s^2 at 13.5 m/s with k_p = 0.25, k_d = 1: the full brake keeps the set-point
     # l = (13.5 - 4) / 0.25 = 38 m ahead, so the loop commands k_p l - k_d v = -4 m/s^2
     limited = ActionMap(0.0, 0.0, 4.0)
-    dr = limited(np.array([-1.0, -1.0, -0.5]), np.array([54.0, 30.0, 54.0]), np.array([13.5, 13.5, 13.5]), 0.25, 1.0)
+    dr = limited(np.array([-1.0, -1.0, -0.5]), np.array([54.0, 30.0, 54.0]), np.array([13.5, 13.5, 13.5]), 0.25, 1.0,
+                 0.0)
     np.testing.assert_allclose(dr, [-16.0, 0.0, -8.0])
     assert 0.25 * (54.0 + dr[0]) - 13.5 == pytest.approx(-4.0)
-    assert limited(np.array([-1.0]), np.array([2.0]), np.array([1.0]), 0.25, 1.0)[0] == -2.0  # slow: onto the car
+    assert limited(np.array([-1.0]), np.array([2.0]), np.array([1.0]), 0.25, 1.0, 0.0)[0] == -2.0  # slow: onto the car
     for bad in ({"speedup": -1.0}, {"deadzone": 1.0}, {"speedup": "5"}, {"brake_decel": 0.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ActionMap(**bad)
@@ -192,7 +195,7 @@ def test_the_action_map_brakes_by_a_fraction_of_the_lead_and_hurries_by_at_most_
 def test_the_policy_maps_its_output_through_the_action_map():
     from cavenv.episode import controller_input
     from cavenv.geometry import C_LTOT, Intersection
-    from controllers.learned import AHEAD, observation_scale
+    from controllers.learned import AHEAD, hold_margin, observation_scale
 
     env = cavftc_v0.parallel_env(**SMALL_ENV, max_delta_r=1000.0)
     env.reset(seed=2)
@@ -205,7 +208,8 @@ def test_the_policy_maps_its_output_through_the_action_map():
         pol.reset(cfg)
         dr = pol.act(view)
         assert dr.shape == (cfg.max_vehicles, 2)
-        want = 0.5 * speedup if out > 0 else -0.5 * np.maximum(pol.observations(view)[view.active, AHEAD], 0.0)
+        ahead = pol.observations(view)[view.active, AHEAD]
+        want = 0.5 * speedup if out > 0 else -0.5 * np.maximum(ahead + hold_margin(cfg), 0.0)
         np.testing.assert_allclose(dr[view.active, 0], want)
         assert not dr[:, 1].any() and not dr[~view.active].any()
     assert (pol.observations(view)[view.active, AHEAD] > 10.0).all()  # the loop's lead at speed

@@ -65,7 +65,7 @@ from cavenv.geometry import C_LTOT
 from cavenv.metrics import pair_time_to_collision
 from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM
 from cavenv.vector_env import CAVFTCVectorEnv
-from controllers.learned import AHEAD, SPEED, ActionMap, observation_scale
+from controllers.learned import AHEAD, SPEED, ActionMap, hold_margin, observation_scale
 
 __all__ = ["SlotVecEnv"]
 
@@ -79,6 +79,7 @@ class SlotVecEnv(VecEnv):
             raise ValueError("SlotVecEnv: build the vector env with normalize_actions=False (the action map gives "
                              "Delta r in metres)")
         self.action_map = ActionMap() if action_map is None else action_map
+        self._hold = hold_margin(venv.config)
         if self.action_map.speedup > venv.config.max_delta_r:
             raise ValueError(f"SlotVecEnv: the action map's speedup {self.action_map.speedup} m exceeds max_delta_r = "
                              f"{venv.config.max_delta_r} m")
@@ -145,7 +146,7 @@ class SlotVecEnv(VecEnv):
         a = np.asarray(actions, np.float64).reshape(self.B, self.N)
         dr = np.zeros((self.B, self.N, 2), np.float32)
         v = self.venv.config.vehicle
-        dr[..., 0] = self.action_map(a, self._ahead, self._speed, v.kp, v.kd)
+        dr[..., 0] = self.action_map(a, self._ahead, self._speed, v.kp, v.kd, self._hold)
         self._actions = dr
 
     def step_wait(self):
