@@ -49,7 +49,10 @@ Outputs in ``--out`` (besides ``cells/`` and ``episodes.parquet``):
   every metric, the mean with its bootstrap (BCa) interval over the episodes where the metric is
   finite (``min_distance_m`` is inf when no two cars were ever on the road together, a
   ``detection_delay_s`` NaN when the fault was not declared): the CSV also has ``<m>_lo``,
-  ``<m>_hi`` and ``<m>_n`` (episodes counted);
+  ``<m>_hi`` and ``<m>_n`` (episodes counted).  Where a scenario also runs ``oracle_brake``
+  (:mod:`controllers.oracle_brake`), every row of it shows the episodes the oracle collides in too,
+  as the collisions physics makes unavoidable on the same draws ("k/n ...; unavoidable u/n",
+  CSV column ``unavoidable``; empty where the oracle did not run);
 * ``paired.md`` / ``paired.csv``: per scenario and controller other than the baseline, the mean
   paired difference controller - baseline over the common seeds (the collision indicator and
   every metric; a seed counts for a metric when both values are finite) with its bootstrap interval;
@@ -95,6 +98,7 @@ SCENARIO_KEYS = ("name", "fault", "overrides", "vary", "controllers")
 VARY_KEYS = ("parameter", "values")
 CURVE_KEYS = ("name", "x", "y", "families", "controllers")
 NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
+ORACLE = "oracle_brake"  # the controller whose collisions a scenario's rows show as unavoidable
 DEFAULT_METRICS = ("delta_violation_s", "min_distance_m", "mean_speed_ratio", "J", "energy_per_vehicle_kJ")
 
 
@@ -114,6 +118,7 @@ LABELS = {
     "energy_per_vehicle_kJ": "energy per vehicle [kJ]", "energy_kJ": "energy [kJ]", "speeding_s": "speeding [veh·s]",
     "false_alarms": "false alarms", "detection_delay_s": "detection delay [s]", "diag_rmse": "RMS f̂ error [m/s²]",
     "collisions": "crashed vehicles", "max_decel_mps2": "max deceleration [m/s²]",
+    "limit_s": "at a limit [veh·s]", "governor_s": "at the governor [veh·s]",
     "throughput_veh_per_min": "throughput [veh/min]", "delay_s_per_veh": "delay [s/veh]",
     "stops_per_veh": "stops per vehicle", "stopped_s_per_veh": "stopped time [s/veh]", "ttc_min_s": "min TTC [s]",
 }
@@ -446,7 +451,10 @@ def summary_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
     """One row per scenario and controller (module docstring), ``results`` in :meth:`EvalConfig.cells` order."""
     rows, n, k = [], ecfg.seeds, 0
     for sc in ecfg.scenarios:
-        for ctrl in ecfg.controllers_of(sc):
+        names = ecfg.controllers_of(sc)
+        at = k + n * names.index(ORACLE) if ORACLE in names else None
+        unavoidable = "" if at is None else sum(int(r["collisions"] > 0) for r in results[at:at + n])
+        for ctrl in names:
             runs = results[k:k + n]
             k += n
             hits = sum(int(r["collisions"] > 0) for r in runs)
@@ -454,7 +462,7 @@ def summary_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
             row = {"scenario": sc.name, "family": sc.family or "", "parameter": sc.parameter or "",
                    "value": "" if sc.value is None else sc.value, "controller": ctrl, "episodes": n,
                    "episodes_with_collision": hits, "collision_rate": hits / n, "collision_rate_lo": lo,
-                   "collision_rate_hi": hi}
+                   "collision_rate_hi": hi, "unavoidable": unavoidable}
             for name in ecfg.row_metrics:
                 mean, mlo, mhi, count = _ci([_metric(r, name) for r in runs], ecfg.confidence)
                 row.update({name: mean, f"{name}_lo": mlo, f"{name}_hi": mhi, f"{name}_n": count})
@@ -512,6 +520,8 @@ def summary_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
     for r in rows:
         rate = (f"{r['episodes_with_collision']}/{r['episodes']} = {r['collision_rate']:.3g} "
                 f"[{r['collision_rate_lo']:.3g}, {r['collision_rate_hi']:.3g}]")
+        if r["unavoidable"] != "":
+            rate += f"; unavoidable {r['unavoidable']}/{r['episodes']}"
         body.append([r["scenario"], r["controller"], str(r["episodes"]), rate]
                     + [format_interval(r[m], r[f"{m}_lo"], r[f"{m}_hi"]) for m in ecfg.metrics])
     return _markdown(header, body)

@@ -51,7 +51,8 @@ collision [s], vehicle counts), plus
 Controllers (:data:`CONTROLLERS`): ``nominal`` (Delta r = 0), ``ftc`` (the constraint-aware
 :class:`~controllers.collaborative_ftc.CollaborativeFTC`), ``ftc_paper`` (its ``paper``
 variant), ``local``, ``fixed_theta`` and ``oracle_ftc`` (:mod:`controllers.baselines`) and
-``cbf_qp`` (:class:`controllers.cbf_qp.CBFSafetyFilter` on the nominal Delta r = 0) and
+``cbf_qp`` (:class:`controllers.cbf_qp.CBFSafetyFilter` on the nominal Delta r = 0),
+``oracle_brake`` (the bound of unavoidable collisions, :mod:`controllers.oracle_brake`) and
 ``learned`` (the shipped PPO policy, :meth:`controllers.learned.LearnedPolicy.shipped`; the SHA-256
 of its file is part of the cell key, :data:`CONTROLLER_FINGERPRINTS`).
 
@@ -90,7 +91,8 @@ from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.learned import SHIPPED_POLICY, LearnedPolicy
 
 # part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 5  # 5: order-aware CBF-QP, a controller's fingerprint in the key; 4: the traffic metrics
+RESULTS_VERSION = 6  # 6: the plant's physical limits (cavenv.vehicle_limits); 5: order-aware CBF-QP, a controller's
+# fingerprint in the key; 4: the traffic metrics
 # (throughput, delay, stops, TTC) in every cell; 3: J integrates the step of a crash or an exit (metrics.driven_rows)
 
 
@@ -110,6 +112,13 @@ def _cbf_qp() -> Controller:
     return CBFSafetyFilter()
 
 
+def _oracle_brake() -> Controller:
+    """The bound of unavoidable collisions (:class:`controllers.oracle_brake.OracleBrake`)."""
+    from controllers.oracle_brake import OracleBrake
+
+    return OracleBrake()
+
+
 # controller name -> zero-argument factory (None: Delta r = 0).  Register new controllers here, at
 # import time: the worker processes look controllers up by name in their own import of this module.
 CONTROLLERS: dict[str, Callable[[], Controller | None]] = {
@@ -121,6 +130,7 @@ CONTROLLERS: dict[str, Callable[[], Controller | None]] = {
     "oracle_ftc": OracleFTC,
     "cbf_qp": _cbf_qp,
     "learned": _learned,
+    "oracle_brake": _oracle_brake,
 }
 
 # controller name -> what else its results depend on, part of the cell key (a retrained policy is new cells)

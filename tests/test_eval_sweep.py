@@ -22,7 +22,7 @@ from conftest import CountingSimulateCell, same_values
 from cavenv.config import CAVConfig
 from eval import eval_sweep, sweep_engine
 from eval.cli import main
-from eval.eval_sweep import EvalConfig, paired_rows, summary_rows
+from eval.eval_sweep import EvalConfig, paired_rows, summary_markdown, summary_rows
 from eval.statistics import wilson_interval
 from eval.sweep_engine import Cell, episode_rows, read_episodes, run_cells, write_episodes
 
@@ -409,6 +409,19 @@ def test_summary_and_paired_rows_known_answers():
     assert eval_sweep.format_interval(1.0, 0.5, 2.0) == "1 [0.5, 2]"
     assert eval_sweep.format_interval(math.nan, math.nan, math.nan) == "—"
     assert eval_sweep.format_interval(0.0, 0.0, 0.0) == "0"
+
+
+def test_rows_show_the_oracles_collisions_as_unavoidable():
+    ecfg = EvalConfig.from_dict(_spec(seeds=3, controllers=["nominal", "oracle_brake"],
+                                      scenarios=[{"name": "s", "fault": "none"}], metrics=["min_distance_m"]))
+    runs = [{"collisions": c, "min_distance_m": 3.0, "J": 1.0} for c in (1, 2, 0, 0, 1, 0)]  # nominal 2/3, oracle 1/3
+    rows = summary_rows(ecfg, runs)
+    assert [(r["controller"], r["episodes_with_collision"], r["unavoidable"]) for r in rows] == [
+        ("nominal", 2, 1), ("oracle_brake", 1, 1)]
+    assert "2/3 = 0.667 [" in summary_markdown(ecfg, rows) and "; unavoidable 1/3 |" in summary_markdown(ecfg, rows)
+    plain = EvalConfig.from_dict(_spec(seeds=3, scenarios=[{"name": "s", "fault": "none"}], metrics=["J"]))
+    assert summary_rows(plain, runs)[0]["unavoidable"] == ""
+    assert "unavoidable" not in summary_markdown(plain, summary_rows(plain, runs))
 
 
 # ---------------------------------------------------------------------- the command
