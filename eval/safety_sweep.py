@@ -3,7 +3,9 @@
 Draw ``i`` (``i = 0 .. draws - 1``) is sampled from its own generator,
 ``np.random.default_rng([root_seed, i])``, so it does not depend on how many draws are run.
 The default root seed, :data:`ROOT_SEED` = 4242, was fixed before any tuning of the controller
-or of this distribution.  The distribution of one draw (every quantity independent):
+or of this distribution; :data:`HELD_OUT_ROOT_SEED` = 20261218 was chosen before the physical
+limits and the FTC's scope were built and before any draw of the present distribution was run,
+for a second sweep nobody tuned on.  The distribution of one draw (every quantity independent):
 
 ===============  ==========================================================  ===================
 quantity         value                                                       probability / law
@@ -12,10 +14,12 @@ plant            ``paper``: ``configs/paper.yaml`` without its fault (the     1/
                  default loop k_p = 1 1/s^2, k_d = 2 1/s)
                  ``reproduce``: ``configs/reproduce.yaml`` without its        1/2
                  fault (k_p = 0.25 1/s^2, k_d = 1 1/s)
-demand           ``batch``: the preset's 10 vehicles at t = 0                 1/2
-                 ``poisson``: ``{mode: poisson, rate, n_max: 40}``            1/2
-rate             per approach [veh/s] (poisson only)                          U(0.05, 0.2)
-horizon          100 s                                                        always
+demand           ``batch``: N vehicles at t = 0 (``n_min = n_max = N``)       1/2
+                 ``poisson``: ``{mode: poisson, rate, n_max: 256}``           1/2
+N                vehicles of a batch (batch only)                             U{10, ..., 40}
+rate             per approach [veh/s] (poisson only), up to the FCFS          U(0.05, 0.3)
+                 reservation's capacity
+horizon          batch 100 s, poisson 300 s
 channel          ``ideal``: every message at once, no noise, threshold        1/2
                  0.1 m/s^2 (the defaults)
                  ``lossy``: ``{drop_model: bernoulli, drop_rate, delay,       1/2
@@ -26,8 +30,9 @@ drop_rate        (lossy only)                                                 U(
 delay [s]        (lossy only)                                                 {0, 0.02, 0.05, 0.1},
                                                                               1/4 each
 fault kind       ``none`` (fault-free: false alarms)                          0.10
-                 ``bias``, ``ramp``, ``loss_of_effectiveness``                0.25 each
+                 ``bias``, ``ramp``, ``loss_of_effectiveness``                0.20 each
                  ``stop`` (reported separately)                               0.15
+                 ``sensor_bias`` (reported separately)                        0.15
 vehicle          uniform over the vehicles that enter the scenario (built by  uniform
                  :func:`cavenv.schedule.build_scenario` from the scenario
                  seed, as :func:`cavenv.rollout` builds it)
@@ -35,27 +40,32 @@ onset [s]        the vehicle's entry time + U(2, 15) (batch: the vehicles     U(
                  are on the road at t = 0, unless their lane is full)
 magnitude        bias, ramp [m/s^2]: U(-2, 1), redrawn while |m| < 0.05       U(-2, 1)
                  loss_of_effectiveness (lost share): U(0.2, 1.0)              U(0.2, 1.0)
+                 sensor_bias [m]: U(-5, 5), redrawn while |m| < 0.5           U(-5, 5)
                  stop: none
 ramp duration    time to full magnitude [s] (ramp only)                       U(1, 10)
 scenario seed    integer in [0, 2^31) from the same generator                 uniform
 ===============  ==========================================================  ===================
 
-Each draw runs both controllers, ``nominal`` (no FTC) and ``ftc`` (the constraint-aware
-:class:`~controllers.collaborative_ftc.CollaborativeFTC`), on the same config and seed: two
-cells of :mod:`eval.sweep_engine` (which stores, resumes and parallelises them; per-cell metrics
-there: every metric of :func:`cavenv.summarize`, ``false_alarms``, ``detected``,
-``detection_delay_s``, ``speeding_healthy_s``).
+Each draw runs three controllers, ``nominal`` (no FTC), ``ftc`` (the constraint-aware
+:class:`~controllers.collaborative_ftc.CollaborativeFTC`) and ``oracle_brake`` (the bound of
+unavoidable collisions, :mod:`controllers.oracle_brake`), on the same config and seed: cells of
+:mod:`eval.sweep_engine` (which stores, resumes and parallelises them; per-cell metrics there:
+every metric of :func:`cavenv.summarize`, ``false_alarms``, ``detected``, ``detection_delay_s``,
+``speeding_healthy_s``).  All on the limited plant (:mod:`cavenv.vehicle_limits`).
 
 Tables (``summary.md``, ``summary.csv``; one row per draw in ``draws.csv``) for the groups
 ``ideal, no stop`` and ``lossy, no stop`` (fault kinds none, bias, ramp, loss_of_effectiveness),
-``stop, ideal``, ``stop, lossy`` and ``fault-free`` (kind none, both channels: these draws are
-also in the first two groups).  Per group: the draws n; runs where the FTC collides and nominal
-does not (count, rate, 95 % Wilson interval); the collision rate of each controller (Wilson);
-the paired difference FTC - nominal of the collision rate (95 % BCa bootstrap over draws); the
-speeding vehicle-seconds above M + tolerance of each controller (mean with bootstrap interval,
-and the runs with any; the FTC's also over the healthy vehicles alone); runs with a false alarm for each
-controller (Wilson).  ``safety.png``: the collision rates with their intervals per group and
-controller.
+``stop, ideal``, ``stop, lossy``, ``sensor bias`` (both channels), ``fault-free`` (kind none, both
+channels: these draws are also in the first two groups), and, over the kinds of the first two
+groups, ``batch N >= 25`` and ``poisson >= 0.2 veh/s`` (the dense end of the distribution).  Per
+group: the draws n; runs where the FTC collides and nominal does not (count, rate, 95 % Wilson
+interval); the collision rate of each controller (Wilson) and of the oracle (unavoidable); the
+paired difference FTC - nominal of the collision rate (95 % BCa bootstrap over draws); the
+vehicle-seconds at the speed governor of nominal and FTC (mean with bootstrap interval) and the
+runs with any speeding above M + tolerance (0 by construction); runs with a false alarm for each
+controller (Wilson); and the draws whose fault was declared in the FTC run (Wilson; a
+``sensor_bias`` is not observable by the estimators, :mod:`cavenv.adaptive_observer`).
+``safety.png``: the collision rates with their intervals per group and controller.
 """
 
 from __future__ import annotations
@@ -83,35 +93,45 @@ from .sweep_engine import Cell, run_cells
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 ROOT_SEED = 4242  # fixed before any tuning
+HELD_OUT_ROOT_SEED = 20261218  # chosen before the present distribution was ever run (module docstring)
 PLANTS = {"paper": CONFIGS / "paper.yaml", "reproduce": CONFIGS / "reproduce.yaml"}
-HORIZON = 100.0  # [s]
-N_MAX_POISSON = 40
-RATE_RANGE = (0.05, 0.2)  # [veh/s per approach]
+HORIZON = 100.0  # [s], batch demand
+POISSON_HORIZON = 300.0  # [s]
+N_MAX_POISSON = 256
+BATCH_RANGE = (10, 40)  # vehicles of a batch, both included
+RATE_RANGE = (0.05, 0.3)  # [veh/s per approach]
 DROP_RANGE = (0.0, 0.3)
 DELAYS = (0.0, 0.02, 0.05, 0.1)  # [s]
 LOSSY = {"channel": {"drop_model": "bernoulli", "beacon_period": 0.1},
          "noise": {"process_accel": 0.02, "position": 0.01, "speed": 0.01}, "diagnosis": {"threshold": 0.2}}
-KINDS = ("none", "bias", "ramp", "loss_of_effectiveness", "stop")
-KIND_PROBS = (0.1, 0.25, 0.25, 0.25, 0.15)
+KINDS = ("none", "bias", "ramp", "loss_of_effectiveness", "stop", "sensor_bias")
+KIND_PROBS = (0.1, 0.2, 0.2, 0.2, 0.15, 0.15)
 ONSET_RANGE = (2.0, 15.0)  # [s] after the faulty vehicle enters
 MAGNITUDE_RANGE = (-2.0, 1.0)  # [m/s^2], bias and ramp
 MIN_MAGNITUDE = 0.05  # [m/s^2]: smaller is not a fault, redrawn
 LOE_RANGE = (0.2, 1.0)  # lost share
+SENSOR_RANGE = (-5.0, 5.0)  # [m]
+MIN_SENSOR = 0.5  # [m]: smaller is redrawn
 RAMP_RANGE = (1.0, 10.0)  # [s]
-CONTROLLERS = ("nominal", "ftc")
+CONTROLLERS = ("nominal", "ftc", "oracle_brake")
+ACTUATOR = ("none", "bias", "ramp", "loss_of_effectiveness")  # the kinds of the "no stop" groups
 GROUPS: dict[str, Callable[[dict], bool]] = {
-    "ideal, no stop": lambda d: d["channel"] == "ideal" and d["kind"] != "stop",
-    "lossy, no stop": lambda d: d["channel"] == "lossy" and d["kind"] != "stop",
+    "ideal, no stop": lambda d: d["channel"] == "ideal" and d["kind"] in ACTUATOR,
+    "lossy, no stop": lambda d: d["channel"] == "lossy" and d["kind"] in ACTUATOR,
     "stop, ideal": lambda d: d["channel"] == "ideal" and d["kind"] == "stop",
     "stop, lossy": lambda d: d["channel"] == "lossy" and d["kind"] == "stop",
+    "sensor bias": lambda d: d["kind"] == "sensor_bias",
     "fault-free": lambda d: d["kind"] == "none",
+    "batch N >= 25": lambda d: d["kind"] in ACTUATOR and d["demand"] == "batch" and d["vehicles"] >= 25,
+    "poisson >= 0.2 veh/s": lambda d: d["kind"] in ACTUATOR and d["demand"] == "poisson" and d["rate"] >= 0.2,
 }
 
 
 @cache
 def _preset(plant: str) -> CAVConfig:
-    """The plant's preset without its fault, over :data:`HORIZON`."""
-    return CAVConfig.from_yaml(PLANTS[plant]).replace(faults=[], horizon=HORIZON)
+    """The plant's preset without its fault, over :data:`HORIZON`, with room to brake to a standstill
+    (``max_delta_r`` 1000 m, which the oracle needs; the FTC keeps its own bound on Delta r)."""
+    return CAVConfig.from_yaml(PLANTS[plant]).replace(faults=[], horizon=HORIZON, max_delta_r=1000.0)
 
 
 @dataclass(frozen=True)
@@ -119,14 +139,16 @@ class Draw:
     """One draw of the module docstring's distribution (NaN, or -1 for ``vehicle``, where a
     quantity does not apply).
 
-    ``rate`` [veh/s per approach], ``delay`` [s], ``onset`` [s], ``magnitude`` [m/s^2, or the
-    lost share], ``duration`` [s] of a ramp; ``vehicles``: how many vehicles the scenario has.
+    ``rate`` [veh/s per approach], ``batch`` the vehicles of a batch (0 for poisson), ``delay``
+    [s], ``onset`` [s], ``magnitude`` [m/s^2, the lost share, or m for a sensor bias],
+    ``duration`` [s] of a ramp; ``vehicles``: how many vehicles the scenario has.
     """
 
     index: int
     plant: str
     demand: str
     rate: float
+    batch: int
     channel: str
     drop_rate: float
     delay: float
@@ -143,6 +165,9 @@ class Draw:
         changes: dict = {}
         if self.demand == "poisson":
             changes["demand"] = {"mode": "poisson", "rate": self.rate, "n_max": N_MAX_POISSON}
+            changes["horizon"] = POISSON_HORIZON
+        else:
+            changes["demand"] = {"n_min": self.batch, "n_max": self.batch}
         if self.channel == "lossy":
             changes.update(LOSSY, channel={**LOSSY["channel"], "drop_rate": self.drop_rate, "delay": self.delay})
         if with_fault and self.kind != "none":
@@ -165,6 +190,7 @@ def sample_draw(root_seed: int, index: int) -> Draw:
     plant = "paper" if rng.random() < 0.5 else "reproduce"
     poisson = rng.random() < 0.5
     rate = float(rng.uniform(*RATE_RANGE))
+    batch = int(rng.integers(BATCH_RANGE[0], BATCH_RANGE[1] + 1))
     lossy = rng.random() < 0.5
     drop_rate = float(rng.uniform(*DROP_RANGE))
     delay = DELAYS[int(rng.integers(len(DELAYS)))]
@@ -180,8 +206,13 @@ def sample_draw(root_seed: int, index: int) -> Draw:
             magnitude = float(rng.uniform(*MAGNITUDE_RANGE))
     elif kind == "loss_of_effectiveness":
         magnitude = float(rng.uniform(*LOE_RANGE))
+    elif kind == "sensor_bias":
+        magnitude = float(rng.uniform(*SENSOR_RANGE))
+        while abs(magnitude) < MIN_SENSOR:
+            magnitude = float(rng.uniform(*SENSOR_RANGE))
     draw = Draw(index=index, plant=plant, demand="poisson" if poisson else "batch",
-                rate=rate if poisson else math.nan, channel="lossy" if lossy else "ideal",
+                rate=rate if poisson else math.nan, batch=0 if poisson else batch,
+                channel="lossy" if lossy else "ideal",
                 drop_rate=drop_rate if lossy else math.nan, delay=delay if lossy else math.nan, kind=kind,
                 vehicle=-1, onset=math.nan, magnitude=magnitude, duration=duration if kind == "ramp" else math.nan,
                 seed=seed, vehicles=0)
@@ -216,17 +247,19 @@ def _mean(prefix: str, x: np.ndarray) -> dict:
 def summarize_group(name: str, records: list[dict]) -> dict:
     """The statistics of the module docstring over the draw records of one group."""
     n = len(records)
-    nom = np.array([r["nominal_collisions"] > 0 for r in records], dtype=bool)
-    ftc = np.array([r["ftc_collisions"] > 0 for r in records], dtype=bool)
+    hit = {c: np.array([r[f"{c}_collisions"] > 0 for r in records], dtype=bool) for c in CONTROLLERS}
+    nom, ftc = hit["nominal"], hit["ftc"]
     diff = bootstrap_mean_ci(ftc.astype(float) - nom.astype(float))
     row = {"group": name, "draws": n, **_rate("ftc_only_collision", int(np.sum(ftc & ~nom)), n),
-           **_rate("nominal_collision", int(nom.sum()), n), **_rate("ftc_collision", int(ftc.sum()), n),
+           **{k: v for c in CONTROLLERS for k, v in _rate(f"{c}_collision", int(hit[c].sum()), n).items()},
            "collision_rate_diff": diff[0], "collision_rate_diff_lo": diff[1], "collision_rate_diff_hi": diff[2]}
-    for ctrl in CONTROLLERS:
-        for key in ("speeding_s", "speeding_healthy_s"):
+    for ctrl in ("nominal", "ftc"):
+        for key in ("governor_s", "speeding_s"):
             row.update(_mean(f"{ctrl}_{key}", np.array([r[f"{ctrl}_{key}"] for r in records], dtype=float)))
-    for ctrl in CONTROLLERS:
         row.update(_rate(f"{ctrl}_false_alarm", sum(r[f"{ctrl}_false_alarms"] > 0 for r in records), n))
+    faulty = [r for r in records if r["kind"] != "none"]
+    row.update(_rate("ftc_detected", sum(bool(r["ftc_detected"]) for r in faulty), len(faulty)))
+    row["faulty_draws"] = len(faulty)
     return row
 
 
@@ -248,14 +281,16 @@ def markdown_summary(rows: list[dict]) -> str:
             "FTC collides, nominal not": lambda r: _fmt_rate(r, "ftc_only_collision"),
             "collision rate nominal": lambda r: _fmt_rate(r, "nominal_collision"),
             "collision rate FTC": lambda r: _fmt_rate(r, "ftc_collision"),
+            "unavoidable (oracle)": lambda r: _fmt_rate(r, "oracle_brake_collision"),
             "FTC − nominal": lambda r: "–" if not r["draws"] else
             f"{r['collision_rate_diff']:.3f} [{r['collision_rate_diff_lo']:.3f}, {r['collision_rate_diff_hi']:.3f}]",
-            "speeding nominal [veh·s]": lambda r: _fmt_mean(r, "nominal_speeding_s"),
-            "speeding FTC [veh·s]": lambda r: _fmt_mean(r, "ftc_speeding_s"),
+            "governor nominal [veh·s]": lambda r: _fmt_mean(r, "nominal_governor_s"),
+            "governor FTC [veh·s]": lambda r: _fmt_mean(r, "ftc_governor_s"),
             "runs speeding nominal / FTC": lambda r: f"{r['nominal_speeding_s_runs']} / {r['ftc_speeding_s_runs']}",
-            "FTC speeding, healthy [veh·s]": lambda r: _fmt_mean(r, "ftc_speeding_healthy_s"),
             "false-alarm runs nominal": lambda r: _fmt_rate(r, "nominal_false_alarm"),
-            "false-alarm runs FTC": lambda r: _fmt_rate(r, "ftc_false_alarm")}
+            "false-alarm runs FTC": lambda r: _fmt_rate(r, "ftc_false_alarm"),
+            "fault declared (FTC run)": lambda r: "–" if not r["faulty_draws"] else
+            f"{r['ftc_detected_runs']}/{r['faulty_draws']} [{r['ftc_detected_lo']:.3f}, {r['ftc_detected_hi']:.3f}]"}
     return markdown_table([{k: f(r) for k, f in cols.items()} for r in rows], list(cols))
 
 
@@ -271,7 +306,7 @@ def run_safety(draws: int = 1000, root_seed: int = ROOT_SEED, out_dir: str | os.
                workers: int = 2) -> dict[str, list[dict]]:
     """Run (or resume) the sweep, write the tables and the figure.
 
-    :param draws: number of draws (each runs nominal and FTC).
+    :param draws: number of draws (each runs nominal, FTC and the oracle).
     :param root_seed: root of every draw's generator.
     :param out_dir: output folder; cells already under ``out_dir/cells`` are reused.
     :param workers: processes running the cells.
@@ -308,16 +343,17 @@ def plot_safety(rows: list[dict], path: Path, subtitle: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, ax = plt.subplots(figsize=(12, 4.8))
     x = np.arange(len(rows))
-    width = 0.38
-    for k, (ctrl, label) in enumerate((("nominal", "nominal (no FTC)"), ("ftc", "collaborative FTC"))):
+    width = 0.27
+    for k, (ctrl, label) in enumerate((("nominal", "nominal (no FTC)"), ("ftc", "collaborative FTC"),
+                                       ("oracle_brake", "unavoidable (oracle_brake)"))):
         rate = np.array([r[f"{ctrl}_collision_rate"] for r in rows])
         lo = np.array([r[f"{ctrl}_collision_lo"] for r in rows])
         hi = np.array([r[f"{ctrl}_collision_hi"] for r in rows])
-        pos = x + (k - 0.5) * width
+        pos = x + (k - 1.0) * width
         ax.bar(pos, rate, width, label=label, yerr=np.vstack([rate - lo, hi - rate]), capsize=4)
-    ax.set_xticks(x, [f"{r['group']}\n(n = {r['draws']})" for r in rows])
+    ax.set_xticks(x, [f"{r['group']}\n(n = {r['draws']})" for r in rows], fontsize=8)
     ax.set_ylabel("runs with a collision (95 % Wilson)")
     ax.set_ylim(bottom=0.0)
     ax.grid(axis="y", alpha=0.3)

@@ -140,13 +140,13 @@ def test_draw_i_does_not_depend_on_how_many_draws_are_run(monkeypatch):
     assert few[0] != sample_draw(9, 0) and few[0] != few[1]
     sampled = []
     monkeypatch.setattr(safety_sweep, "run_cells", lambda cells, *a, **k: sampled.extend(cells) or
-                        [{"collisions": 0, "false_alarms": 0, "speeding_s": 0.0, "speeding_healthy_s": 0.0}
+                        [{"collisions": 0, "false_alarms": 0, "speeding_s": 0.0, "governor_s": 0.0, "detected": True}
                          for _ in cells])
     monkeypatch.setattr(safety_sweep, "plot_safety", lambda *a: None)
     monkeypatch.setattr(safety_sweep, "write_text", lambda *a: None)
     safety_sweep.run_safety(draws=3, root_seed=8, workers=1)
-    assert [(c.config, c.seed) for c in sampled[::2]] == [(d.config(), d.seed) for d in few]
-    assert [c.controller for c in sampled] == ["nominal", "ftc"] * 3
+    assert [(c.config, c.seed) for c in sampled[::3]] == [(d.config(), d.seed) for d in few]
+    assert [c.controller for c in sampled] == ["nominal", "ftc", "oracle_brake"] * 3
 
 
 def test_the_draw_distribution_stays_in_its_ranges():
@@ -160,13 +160,15 @@ def test_the_draw_distribution_stays_in_its_ranges():
         assert set(getattr(d, attr) for d in draws) == set(values) and abs(share - 0.5) < 0.1, attr
     for d in draws:
         cfg = d.config()
-        assert cfg.horizon == 100.0 and 0 <= d.seed < 2 ** 31
+        assert 0 <= d.seed < 2 ** 31 and cfg.vehicle.limits and cfg.max_delta_r == 1000.0
         assert cfg.vehicle.kp == (1.0 if d.plant == "paper" else 0.25)
         assert cfg.vehicle.kd == (2.0 if d.plant == "paper" else 1.0)
         if d.demand == "poisson":
-            assert cfg.demand.mode == "poisson" and cfg.demand.n_max == 40 and 0.05 <= d.rate <= 0.2
+            assert cfg.demand.mode == "poisson" and cfg.demand.n_max == 256 and 0.05 <= d.rate <= 0.3
+            assert cfg.horizon == 300.0 and d.batch == 0
         else:
-            assert cfg.demand.mode == "batch" and cfg.demand.n_min == cfg.demand.n_max == 10 and d.vehicles == 10
+            assert cfg.demand.mode == "batch" and cfg.demand.n_min == cfg.demand.n_max == d.batch == d.vehicles
+            assert 10 <= d.batch <= 40 and cfg.horizon == 100.0
         if d.channel == "lossy":
             ch = cfg.channel
             assert ch.drop_model == "bernoulli" and ch.drop_rate == d.drop_rate and 0.0 <= d.drop_rate <= 0.3
@@ -184,12 +186,16 @@ def test_the_draw_distribution_stays_in_its_ranges():
             assert -2.0 <= d.magnitude <= 1.0 and abs(d.magnitude) >= 0.05 and fc.magnitude == d.magnitude
         elif d.kind == "loss_of_effectiveness":
             assert 0.2 <= d.magnitude <= 1.0 and fc.magnitude == d.magnitude
+        elif d.kind == "sensor_bias":
+            assert -5.0 <= d.magnitude <= 5.0 and abs(d.magnitude) >= 0.5 and fc.magnitude == d.magnitude
         else:
             assert math.isnan(d.magnitude)
         assert (1.0 <= d.duration <= 10.0 and fc.duration == d.duration) if d.kind == "ramp" \
             else math.isnan(d.duration)
     signs = [d.magnitude > 0 for d in draws if d.kind in ("bias", "ramp")]
     assert 0.2 < np.mean(signs) < 0.47  # U(-2, 1): a third positive
+    batches = [d.batch for d in draws if d.demand == "batch"]
+    assert min(batches) == 10 and max(batches) == 40  # U{10, ..., 40}: both ends in 250 draws
     for d in draws[:60]:  # the onset: 2-15 s after the faulty vehicle enters
         if d.kind != "none":
             cfg = d.config(with_fault=False)
@@ -201,7 +207,7 @@ def test_the_draw_distribution_stays_in_its_ranges():
 def test_the_cli_has_a_safety_command_with_the_documented_defaults():
     args = _parser().parse_args(["safety"])
     assert (args.draws, args.root_seed, args.workers, str(args.out)) == (1000, 4242, 2, "out/safety")
-    assert safety_sweep.ROOT_SEED == 4242
+    assert safety_sweep.ROOT_SEED == 4242 and safety_sweep.HELD_OUT_ROOT_SEED == 20261218
 
 
 # ---------------------------------------------------------------- the CI-sized sweep (12 draws, root seed 8)
@@ -216,11 +222,11 @@ def test_ci_sweep_writes_its_tables_and_figure(ci_sweep):
     for name in ("summary.md", "summary.csv", "draws.csv", "safety.png"):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader((out / "draws.csv").open()))
-    assert [int(r["index"]) for r in rows] == list(range(12)) and len(list((out / "cells").iterdir())) == 24
+    assert [int(r["index"]) for r in rows] == list(range(12)) and len(list((out / "cells").iterdir())) == 36
     summary = {r["group"]: r for r in csv.DictReader((out / "summary.csv").open())}
     assert list(summary) == list(safety_sweep.GROUPS)
-    assert int(summary["ideal, no stop"]["draws"]) + int(summary["lossy, no stop"]["draws"]) + \
-        int(summary["stop, ideal"]["draws"]) + int(summary["stop, lossy"]["draws"]) == 12
+    assert sum(int(summary[g]["draws"]) for g in ("ideal, no stop", "lossy, no stop", "stop, ideal", "stop, lossy",
+                                                  "sensor bias")) == 12
 
 
 def test_ci_sweep_ftc_never_collides_where_nominal_does_not(ci_sweep):
@@ -229,13 +235,14 @@ def test_ci_sweep_ftc_never_collides_where_nominal_does_not(ci_sweep):
     assert worse == []
 
 
-def test_ci_sweep_ftc_speeds_no_more_than_a_few_seconds(ci_sweep):
-    """Speeding is not 0 with or without FTC (README, "Safety on fresh draws": a follower that
-    fell behind its plan catches up above M); the claim held here is the README's, that the FTC
-    keeps it to seconds per run, as without FTC (1,000 draws: 1.9 against 2.0 veh*s on average)."""
-    runs = [r for r in ci_sweep[1]["draws"] if r["kind"] != "stop"]
-    assert np.mean([r["ftc_speeding_s"] for r in runs]) <= 5.0
-    assert max(r["ftc_speeding_s"] for r in runs) <= 40.0  # at most 32.5 in those 1,000
+def test_ci_sweep_nobody_speeds_and_nobody_brakes_past_the_limit(ci_sweep):
+    """The governor makes speeding impossible (cavenv.vehicle_limits), for every controller; and no
+    controller, the oracle included, brakes a car harder than b_max."""
+    for r in ci_sweep[1]["draws"]:
+        b_max = sample_draw(8, r["index"]).config().vehicle.max_brake
+        for c in safety_sweep.CONTROLLERS:
+            assert r[f"{c}_speeding_s"] == 0.0, (r["index"], c)
+            assert r[f"{c}_max_decel_mps2"] <= b_max + 1e-9, (r["index"], c)
 
 
 def test_ci_sweep_has_no_false_alarms(ci_sweep):
