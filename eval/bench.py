@@ -13,7 +13,9 @@ One call of :func:`run_bench` measures, each for a fixed wall time after a warm-
    with ``n_sub = 100`` over the first 2000 physics steps, again and again; vehicle-steps
    count every vehicle slot, on the road or not.
 4. The plain numpy limit for the same batch: one (1024, 40) @ (40, 40) matmul plus all
-   pairwise distances of the 10 vehicles per step, and the ratio batched / numpy.
+   pairwise distances of the 10 vehicles per step, and the ratio batched / numpy; and the cost
+   of the plant's physical limits (:mod:`cavenv.vehicle_limits`): the same batched kernel with
+   and without them, in alternation, as a ratio (target >= 0.9).
 5. highway-env ``intersection-multi-agent-v1`` env steps/s with random actions (``external``).
 6. SUMO through libsumo: 10 vehicles on a generated ring of 4 roads and 4 junctions at step
    length 0.01 s, raw ``simulationStep`` and with ``vehicle.setSpeed`` for every vehicle at
@@ -80,6 +82,9 @@ KEY_ROLLOUT_PREBUILT = "cavftc_rollout_prebuilt_physics_steps_per_s"
 KEY_KERNEL = "cavftc_kernel_single_physics_steps_per_s"
 KEY_BATCHED = "cavftc_batched_vehicle_steps_per_s"
 KEY_BATCHED_UNCERTAIN = "cavftc_batched_uncertain_vehicle_steps_per_s"
+KEY_LIMITS = "limited_over_linear_kernel"
+LIMITS_TARGET = 0.9  # the plant's physical limits cost at most 10 % of the kernel's speed
+LIMITS_ROUNDS = 3
 KEY_NUMPY = "numpy_limit_vehicle_steps_per_s"
 KEY_RATIO = "batched_over_numpy"
 KEY_HIGHWAY = "highway_env_steps_per_s"
@@ -102,7 +107,8 @@ SCALING_CELLS_FULL, SCALING_CELLS_QUICK = 24, 6
 SCALING_HORIZON_FULL, SCALING_HORIZON_QUICK = 100.0, 20.0  # [s]
 SCALING_TARGET = 1.8
 INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_BATCHED_UNCERTAIN, KEY_NUMPY,
-                 KEY_RATIO, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE, KEY_SCALING, KEY_PPO, KEY_PPO_ENV_SHARE)
+                 KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE, KEY_SCALING, KEY_PPO,
+                 KEY_PPO_ENV_SHARE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
 
 
@@ -424,6 +430,23 @@ def _bench_batched(params, batch, build_seconds: float, seconds: float, warmup: 
                 vehicle_steps=vsteps, physics_steps=vsteps // (B * N), seconds=elapsed, batch=B, vehicles=N,
                 n_sub=BATCH_NSUB, driving_share=share, build_seconds=build_seconds, threading_layer=layer,
                 numba_threads=numba.get_num_threads(), load=load, threads=numba.get_num_threads())
+
+
+def _bench_limits(params, batch, build_seconds: float, seconds: float, warmup: float) -> dict:
+    """The batched kernel with the plant's limits (the default) over the same without
+    (``vehicle.limits: false``, the linear plant of (2)-(5)), measured in alternation,
+    LIMITS_ROUNDS times each, and the ratio of the medians (one run: the machine's drift cancels)."""
+    linear = type(params).from_config(params.cfg.replace(vehicle={"limits": False}))
+    rates: dict[str, list[float]] = {"limited": [], "linear": []}
+    for _ in range(LIMITS_ROUNDS):
+        for name, p in (("limited", params), ("linear", linear)):
+            row = _bench_batched(p, batch, build_seconds, seconds / LIMITS_ROUNDS, warmup)
+            rates[name].append(row["value"])
+    lim, lin = (float(np.median(rates[k])) for k in ("limited", "linear"))
+    note = (f"batched kernel ({batch.present.shape[0]} scenarios), median of {LIMITS_ROUNDS} alternating rounds: "
+            f"{_fmt(lim)} vehicle-steps/s with the limits, {_fmt(lin)} without")
+    return _row("kernel with physical limits / without", lim / lin, "ratio", f">= {LIMITS_TARGET:g}", note,
+                limited=rates["limited"], linear=rates["linear"])
 
 
 def _bench_vector(n_envs: int, pool: int | None, seconds: float, warmup: float) -> dict:
@@ -785,6 +808,7 @@ def _judge(results: dict) -> None:
               KEY_KERNEL: lambda v: v >= reference,
               KEY_BATCHED: lambda v: v >= BATCHED_TARGET and (ratio is None or ratio >= RATIO_TARGET),
               KEY_RATIO: lambda v: v >= RATIO_TARGET,
+              KEY_LIMITS: lambda v: v >= LIMITS_TARGET,
               KEY_REPRODUCE: lambda v: v <= REPRODUCE_TARGET,
               KEY_SCALING: lambda v: v >= SCALING_TARGET,
               KEY_PPO_ENV_SHARE: lambda v: v <= PPO_ENV_SHARE_TARGET,
@@ -843,8 +867,8 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     started = time.perf_counter()
     machine = _machine()
     results: dict[str, dict] = {}
-    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "uncertain", "vector", "ppo", "reproduce",
-                "scaling"] + (["highway-env", "sumo"] if external else [])
+    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
+                "reproduce", "scaling"] + (["highway-env", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
     for name in bar:
@@ -869,6 +893,9 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
             if any("MACHINE BUSY" in results[k]["note"] for k in (KEY_BATCHED, KEY_NUMPY)):
                 note += "; UNRELIABLE: the machine was busy during one of the two figures"
             results[KEY_RATIO] = _row("batched / numpy limit", ratio, "ratio", f">= {RATIO_TARGET:g}", note)
+        elif name == "limits":
+            params, batch, build_seconds = built
+            results[KEY_LIMITS] = _bench_limits(params, batch, build_seconds, seconds, warmup)
         elif name == "uncertain":
             from cavenv.simulator import SimParams
 
