@@ -278,7 +278,7 @@ class CAVConfig:
     delta: float = _f(1.8, 0.0, 50.0, "m", "safe distance between vehicle centres, (6)", lo_open=True)
     speed_limit: float = _f(30 * MPH, 1.0, 60.0, "m/s", "speed limit M, (8)")
     speed_tolerance: float = _f(0.05, 0.0, 10.0, "m/s", "speeding is p_dot > M + this")
-    max_delta_r: float = _f(30.0, 0.0, 1000.0, "m", "bound on each component of the set-point increment "
+    max_delta_r: float = _f(30.0, 0.0, 1e5, "m", "bound on each component of the set-point increment "
                             "|dr| (env actions and rollout controllers are clipped to it)", lo_open=True)
     n_neighbors: int = _f(4, 0, 64, "", "K nearest received vehicles in an observation")
     v2v_range: float = _f(150.0, 0.0, 1e5, "m", "V2V communication range")

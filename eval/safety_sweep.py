@@ -97,6 +97,7 @@ HELD_OUT_ROOT_SEED = 20261218  # chosen before the present distribution was ever
 PLANTS = {"paper": CONFIGS / "paper.yaml", "reproduce": CONFIGS / "reproduce.yaml"}
 HORIZON = 100.0  # [s], batch demand
 POISSON_HORIZON = 300.0  # [s]
+HOLD_ROOM = 10_000.0  # [m] max_delta_r: more than M * POISSON_HORIZON (4.0 km) plus the loop's lead
 N_MAX_POISSON = 256
 BATCH_RANGE = (10, 40)  # vehicles of a batch, both included
 RATE_RANGE = (0.05, 0.3)  # [veh/s per approach]
@@ -129,9 +130,11 @@ GROUPS: dict[str, Callable[[dict], bool]] = {
 
 @cache
 def _preset(plant: str) -> CAVConfig:
-    """The plant's preset without its fault, over :data:`HORIZON`, with room to brake to a standstill
-    (``max_delta_r`` 1000 m, which the oracle needs; the FTC keeps its own bound on Delta r)."""
-    return CAVConfig.from_yaml(PLANTS[plant]).replace(faults=[], horizon=HORIZON, max_delta_r=1000.0)
+    """The plant's preset without its fault, over :data:`HORIZON`, with room to hold a car behind a
+    wreck to the end of the longest horizon (``max_delta_r`` :data:`HOLD_ROOM`: r* runs on at up to M
+    while the car stands, so the set-point must move back by M t; the oracle needs it, the FTC keeps
+    its own bound on Delta r, ``CollaborativeFTC.bound``)."""
+    return CAVConfig.from_yaml(PLANTS[plant]).replace(faults=[], horizon=HORIZON, max_delta_r=HOLD_ROOM)
 
 
 @dataclass(frozen=True)

@@ -160,7 +160,7 @@ def test_the_draw_distribution_stays_in_its_ranges():
         assert set(getattr(d, attr) for d in draws) == set(values) and abs(share - 0.5) < 0.1, attr
     for d in draws:
         cfg = d.config()
-        assert 0 <= d.seed < 2 ** 31 and cfg.vehicle.limits and cfg.max_delta_r == 1000.0
+        assert 0 <= d.seed < 2 ** 31 and cfg.vehicle.limits and cfg.max_delta_r == 10_000.0
         assert cfg.vehicle.kp == (1.0 if d.plant == "paper" else 0.25)
         assert cfg.vehicle.kd == (2.0 if d.plant == "paper" else 1.0)
         if d.demand == "poisson":

@@ -281,7 +281,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
     the observation the action was taken on (checked against a twin vector env stepped with the
     same Delta r); over the logged steps the rewards sum to that."""
     from cavenv.objective import reward_scale
-    from controllers.learned import AHEAD
+    from controllers.learned import AHEAD, hold_margin
 
     env = {**SMALL_ENV, "horizon": 20.0, "max_delta_r": 1000.0,
            "reward": {"delta_penalty": 0.0, "collision_penalty": 0.0, "speeding_penalty": 0.0}}
@@ -300,7 +300,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
         dr = np.zeros((2, vec.N, 2), np.float32)
         v = twin.config.vehicle
         dr[..., 0] = vec.action_map(a, obs[..., AHEAD].astype(np.float64), obs[..., 2].astype(np.float64),
-                                    v.kp, v.kd)
+                                    v.kp, v.kd, hold_margin(twin.config))
         obs, rew_env, _, _, info = twin.step(dr)
         _, rew, _, _ = vec.step(a.reshape(-1, 1).astype(np.float32))
         rew = rew.reshape(2, vec.N)
