@@ -295,7 +295,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
     rng = np.random.default_rng(1)
     total = logged = 0.0
     for _ in range(150):
-        a = rng.uniform(-1, 1, (2, vec.N))
+        a = rng.uniform(-1, 1, (2, vec.N)).astype(np.float32).astype(np.float64)  # what the adapter receives
         alive, closing = info["alive"], vec.closing_in(obs)
         dr = np.zeros((2, vec.N, 2), np.float32)
         v = twin.config.vehicle
