@@ -1,7 +1,7 @@
 r"""The paper's collaborative fault-tolerant controller (16)-(17), in two variants.
 
-When vehicle i has declared a fault (its adaptive observer, :mod:`cavenv.adaptive_observer`),
-every healthy vehicle j tunes its longitudinal set-point
+When vehicle i has declared a fault (its adaptive observer, :mod:`cavenv.adaptive_observer`)
+and is on the road, the healthy vehicles j in its scope (below) tune their longitudinal set-points
 
 .. math::
 
@@ -30,13 +30,15 @@ all.
 It re-optimises every ``reopt_interval`` seconds, when :math:`\hat f_i` has changed by more
 than ``reopt_change`` (relative; at most every ``reopt_min_interval``, 0.5 s, while the estimate
 converges) and at once
-when the set of faulty vehicles changes.
+when the set of faulty vehicles on the road changes.
 
 Variants:
 
 * ``paper``: the unconstrained least-squares minimiser of J; if its predicted trajectory
-  breaks (6) (distance > delta) or (8) (speed < M), theta = 0 (the paper's switch).
-* ``constrained``: J plus an exterior quadratic penalty on the predicted speeds above M and on
+  breaks (6) (distance > delta), (8) (speed < M) or the plant's limits (a command outside
+  [-b_max, a_max], below), theta = 0 (the paper's switch).
+* ``constrained``: J plus an exterior quadratic penalty on the predicted speeds above M (and
+  below 0), on the commands outside [-b_max, a_max], and on
   footprints coming closer than ``margin`` (each car covered by 3 circles; a pair may come as
   close as the reservation planned it), minimised as a bounded nonlinear least squares within
   the bounds on Delta r.  This keeps the safe distance, and the car bodies apart, where the
@@ -47,6 +49,7 @@ which runs ``tail`` seconds past the window with the last block held (so that a 
 leave a conflict just beyond its window).  A plan's rows are the speed rooms
 :math:`M - \dot p` of the vehicles [m/s] and the gap margins :math:`d - d_{ref}` of the
 footprint covers [m] (every pair that can meet, every sample, :meth:`_pair_references`), and
+the acceleration rooms :math:`a_{max} - a`, :math:`a + b_{max}` [m/s^2] (the plant's limits, below),
 the speeds themselves (:math:`\dot p \ge 0`: the linear prediction holds only while the
 plant's speed floor does not act; a plan that would stop a car and "reverse" it is not
 predicted right, and used to be accepted); its
@@ -63,7 +66,9 @@ one tolerance the penalty loop also stops at), or else
 
 * brings no pair of footprint covers closer than touching (+ 0.1 m) where z_fb keeps them
   apart, nor closer than z_fb where it does not (each row, within :math:`\epsilon`): a plan
-  may eat into the clearance ``margin`` to win elsewhere, never into contact; and
+  may eat into the clearance ``margin`` to win elsewhere, never into contact;
+* takes no speed or command row (the plant's limits, below) past its limit where z_fb keeps
+  it, nor further past it than z_fb where it does not (each row, within :math:`\epsilon`); and
 * has no larger shortfall than z_fb;
 
 and z_fb itself if none is.  The status quo matters: once the FTC has moved cars, z = 0 is a
@@ -74,6 +79,51 @@ estimate converges, the 25 % re-optimisation rule (``reopt_change``) replans.
 
 Several faulty vehicles: all are excluded from tuning (17b) and all their estimates enter the
 prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
+
+**Scope** (decided at every re-optimisation, :meth:`CollaborativeFTC._scope`).  Only a declared
+faulty vehicle that is on the road counts.  Every driving vehicle's path over the prediction
+window + tail [t, t + T_w + tail] is estimated: a faulty vehicle's by the prediction with its
+estimate held (:mod:`controllers.prediction`, with its coupled predecessors), every other one's
+as its reserved profile shifted by its present offset from it.  A healthy vehicle is *tuned* when
+
+* its route can meet a faulty vehicle's (the centre lines come within a car width + 0.5 m:
+  shared lanes, merges, crossings; :func:`routes_can_meet`), and at some sample of the window
+  while both are on the road their centres come closer than ``scope_distance`` (20 m); or
+* the FTC has displaced it (Delta r_p != 0) and its path still comes that close to another
+  vehicle's on a route that can meet its own: off its reservation, the reservation no longer
+  keeps it clear (its neighbours are predicted, not tuned: the scope does not spread along the
+  traffic).
+
+*Predicted* (their rows enter J, the constraints and the supervisor; untuned) are the tuned and
+the faulty vehicles, every vehicle whose path comes within ``scope_distance`` + ``bound`` (the
+largest displacement a tuned vehicle's set-point allows) of a tuned one's on a route that can
+meet it, the vehicles still being released, and the coupled predecessors of all of them
+(transitively: a follower's prediction needs its predecessor's).  Only pairs with a vehicle
+that z moves (a tuned one or a coupled follower of one) are constrained.  So a decision costs
+with the vehicles near the faulty one, not with the traffic on the road.
+
+**Stand-down.**  A vehicle that leaves the scope, and every vehicle once no declared faulty
+vehicle is on the road (it has left), is released: its increment ramps to 0,
+
+.. math:: \Delta r_{p,j} \leftarrow \mathrm{sgn}(\Delta r_{p,j})\,\max(|\Delta r_{p,j}| - \rho h, 0)
+
+at every decision step h, at the rate :math:`\rho` = :func:`release_rate` [m/s] at which such a
+staircase changes the vehicle's command :math:`k_p (r_p - p) - k_d \dot p` by at most
+``release_accel`` (0.5 m/s^2: :math:`\rho` = 1.19 m/s for k_p = 1, k_d = 2), on top of its
+planned acceleration (at most ``comfort_accel``).  All released vehicles ramp at the same rate,
+so the offset between two of them, :math:`|\Delta r_a - \Delta r_b|`, never grows.  While a
+faulty vehicle is on the road the optimiser predicts the ramps as known inputs.  Once every
+increment is 0 and no declared faulty vehicle is on the road, the FTC returns exactly 0 and
+neither predicts nor optimises; it engages again when a faulty vehicle is declared on the road.
+
+**The plant's limits** (:mod:`cavenv.vehicle_limits`).  The prediction stays linear
+(:mod:`controllers.prediction`) and the limits are constraint rows: the command
+:math:`a = k_p (r^* + \Delta r - p) - k_d \dot p + u^c + \hat f` of every vehicle z moves at every
+physics step within :math:`[-b_{max}, a_{max}]` and its speed within [0, M] at every sample, in the
+same rows as the speed rooms (the supervisor's at every physics step, the solver's penalty at the
+first step of every sample).  A plan that keeps them is predicted exactly by the linear model,
+because on it the limited plant is the linear one.  A set-point jump shows in these rows: a
+jump of Delta r by d changes the command by k_p d at once.
 """
 
 from __future__ import annotations
@@ -87,9 +137,10 @@ from threadpoolctl import ThreadpoolController
 from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.controller import ControllerInput
 from cavenv.geometry import C_LTOT, Intersection, route_pose
+from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import profile_eval
 
-from .prediction import WindowPrediction, predict_window
+from .prediction import WindowPrediction, predict_window, route_lengths
 
 VARIANTS = ("paper", "constrained")
 # one tolerance [m, m/s] for "feasible": where the penalty loop stops and what the supervisor accepts
@@ -117,20 +168,29 @@ class CollaborativeFTC:
     :param penalty: weight [1/(m^2 s)] of the squared constraint violations (``constrained``).
     :param tail: the prediction (J, constraints, supervisor) goes on this long [s] after the
         window with the last block held: a plan must not leave a conflict just past its window.
+    :param scope_distance: [m] centre distance within which a vehicle's path comes to a faulty
+        one's for the vehicle to be in scope (module docstring, "Scope").
+    :param release_accel: [m/s^2] the most the stand-down ramp may change a vehicle's command
+        (:func:`release_rate`).
+    :param bound: [m] the FTC's bound on |Delta r_p| (the config's ``max_delta_r`` if smaller).
     """
 
     def __init__(self, variant: str = "constrained", window: float = 10.0, n_blocks: int = 5,
                  reopt_interval: float = 2.0, reopt_change: float = 0.25, margin: float = 1.0,
                  speed_stride: int = 1, penalty: float = 1e3, reopt_min_interval: float = 0.5,
-                 tail: float = 5.0):
+                 tail: float = 5.0, scope_distance: float = 20.0, release_accel: float = 0.5,
+                 bound: float = 30.0):
         if variant not in VARIANTS:
             raise ValueError(f"variant: {variant!r} is not one of {list(VARIANTS)}")
         if window <= 0 or n_blocks < 1 or reopt_interval <= 0 or reopt_change <= 0 or margin < 0 \
-                or speed_stride < 1 or reopt_min_interval < 0 or tail < 0:
-            raise ValueError("window, reopt_interval, reopt_change must be > 0, n_blocks and speed_stride >= 1, "
+                or speed_stride < 1 or reopt_min_interval < 0 or tail < 0 or not scope_distance > 0 \
+                or not release_accel > 0 or not bound > 0:
+            raise ValueError("window, reopt_interval, reopt_change, scope_distance, release_accel must be > 0, "
+                             "n_blocks and speed_stride >= 1, "
                              f"margin >= 0; got window={window}, n_blocks={n_blocks}, "
                              f"reopt_interval={reopt_interval}, reopt_change={reopt_change}, margin={margin}, "
-                             f"speed_stride={speed_stride}, tail={tail} (>= 0)")
+                             f"speed_stride={speed_stride}, tail={tail} (>= 0), scope_distance={scope_distance}, "
+                             f"release_accel={release_accel}, bound={bound} (> 0)")
         self.variant = variant
         self.name = "ftc" if variant == "constrained" else "ftc_paper"
         self.window, self.n_blocks = window, n_blocks
@@ -138,95 +198,191 @@ class CollaborativeFTC:
         self.reopt_min_interval = reopt_min_interval
         self.margin, self.speed_stride = margin, speed_stride
         self.penalty, self.tail = penalty, tail
+        self.scope_distance, self.release_accel, self.bound = scope_distance, release_accel, bound
         self.cfg: CAVConfig | None = None
         self.log: list[dict] = []
 
     # ------------------------------------------------------------------ Controller API
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         self.cfg = config
-        self._bound = config.max_delta_r
+        self._bound = min(self.bound, config.max_delta_r)
         self.inter = Intersection(config.intersection)
         self._can_meet = routes_can_meet(config.intersection, config.vehicle.width + 0.5)
+        self.release_rate = release_rate(config, self.release_accel)
+        N = config.max_vehicles
         self._plan: np.ndarray | None = None    # (K, N) the increments [m] of the accepted plan
+        self._plan_tuned = np.zeros(N, dtype=bool)  # the vehicles that plan tunes
+        self._tuned = np.zeros(N, dtype=bool)   # in scope (module docstring): tuned by the optimiser
         self._t_opt = -np.inf
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
         self._block = -1
         self._block_dt = self.window / self.n_blocks
-        self._hold = np.zeros(config.max_vehicles)
+        self._hold = np.zeros(N)                # Delta r_p [m] applied now
         self.log = []
+        self.scope_log: list[dict] = []         # every scope decision: t, tuned, predicted (global indices)
 
     def act(self, obs: ControllerInput) -> np.ndarray:
         if self.cfg is None:
             raise RuntimeError("CollaborativeFTC.act() before reset()")
         N = obs.X.shape[0]
         dr = np.zeros((N, 2))
-        # a declared fault stays declared, also after the faulty vehicle has left: the healthy
-        # vehicles it displaced keep their tuning (re-optimised without it) instead of jumping
-        # back to a stale r*
-        faulty = obs.detected.copy()
+        self._hold[~obs.active] = 0.0
+        # only a declared fault on the road counts: once the faulty vehicle has left, the FTC stands down
+        faulty = obs.detected & obs.active
         if not faulty.any():
-            self._plan = None
-            self._hold[:] = 0.0
-            return dr  # (17): no fault declared, no tuning: exactly zero
+            self._plan, self._faulty_opt = None, ()
+            self._tuned[:] = False
+            self._plan_tuned[:] = False
+            self._release_step()
+            if not self._hold.any():
+                return dr  # (17): no fault on the road and nothing to release: exactly zero
+            dr[:, 0] = np.where(obs.active, self._hold, 0.0)
+            return np.clip(dr, -self._bound, self._bound)
         primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
         f = float(obs.f_hat[primary])
         key = tuple(np.flatnonzero(faulty))
         since = obs.t - self._t_opt
         changed = (abs(f - self._f_opt) > self.reopt_change * max(abs(self._f_opt), 1e-3)
                    and since >= self.reopt_min_interval - 1e-9)
-        stale = (self._plan is None or since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
+        stale = (since >= self.reopt_interval - 1e-9 or changed or key != self._faulty_opt)
         if stale:
-            with _blas().limit(limits=1, user_api="blas"):
-                self._optimise(obs, faulty, f)
+            tuned, predicted = self._scope(obs, faulty)
+            self.scope_log.append({"t": obs.t, "tuned": np.flatnonzero(tuned), "predicted": np.flatnonzero(predicted)})
+            self._tuned = tuned
+            self._release_step()  # the vehicles out of scope ramp to 0, from now on
+            if tuned.any():
+                with _blas().limit(limits=1, user_api="blas"):
+                    self._optimise(obs, faulty, f, tuned, predicted)
+            else:
+                self._plan = None
+                self._plan_tuned[:] = False
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
             self._block = -1
-        k = int((obs.t - self._t_opt + 1e-9) // self._block_dt)
-        if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
-            self._block = k
-            self._hold[:] = 0.0
-            if k < self.n_blocks:
-                healthy = obs.active & ~faulty
-                self._hold[healthy] = self._plan[k, healthy]
+        else:
+            self._release_step()
+        if self._plan is not None:
+            k = int((obs.t - self._t_opt + 1e-9) // self._block_dt)
+            if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
+                self._block = k
+                # the last block goes on after the window, as predicted (the tail)
+                self._hold[self._plan_tuned] = self._plan[min(k, self.n_blocks - 1), self._plan_tuned]
         dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
         return np.clip(dr, -self._bound, self._bound)
 
-    # ------------------------------------------------------------------ optimisation
-    def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float) -> None:
+    def _release_step(self) -> None:
+        """One decision step of the stand-down ramp of every vehicle out of scope:
+        Delta r_p <- sgn(Delta r_p) max(|Delta r_p| - rho h, 0), rho = ``release_rate`` [m/s]."""
+        rel = ~self._tuned
+        h = self.release_rate * self.cfg.decision_dt
+        self._hold[rel] = np.sign(self._hold[rel]) * np.maximum(np.abs(self._hold[rel]) - h, 0.0)
+
+    # ------------------------------------------------------------------ scope
+    def _samples(self) -> int:
+        """Samples of the window + tail, as :func:`predict_window` takes them."""
+        h, K = self.cfg.decision_dt, self.n_blocks
+        S = max(K, int(round(self.window / h)))
+        return S - S % K + int(round(self.tail / h))
+
+    def _scope(self, obs: ControllerInput, faulty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tuned, predicted) (N,) bool: the scope rule of the module docstring."""
         cfg = self.cfg
-        P = predict_window(cfg, obs.t, obs.X, obs.active, obs.pred, obs.plan, obs.f_hat, faulty,
-                           self.window, self.n_blocks, route=obs.route, tail=self.tail)
+        t = obs.t + cfg.decision_dt * np.arange(self._samples() + 1)
+        act = np.flatnonzero(obs.active)
+        length = route_lengths(cfg.intersection)[obs.route[act]]
+        # every driving vehicle's path over the window: its reserved profile shifted by its present offset
+        plan_p = _plan_positions(obs.plan, act, t)
+        est = plan_p + (obs.X[act, 0] - plan_p[0])[None]
+        # the faulty vehicles': predicted with their estimates (and their predecessors, which they follow)
+        core = _with_leaders(faulty, obs.pred, obs.active)
+        Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, obs.f_hat, faulty, self.window,
+                            self.n_blocks, route=obs.route, tail=self.tail, tuned=np.zeros_like(faulty),
+                            bound=self._bound)
+        pos = {int(g): k for k, g in enumerate(act)}
+        for k, g in enumerate(Pf.idx):
+            if faulty[g]:
+                est[:, pos[int(g)]] = Pf.x_nom[:, k, 0]
+        on = est < length[None]
+        xy = self.inter.poses(np.broadcast_to(obs.route[act], est.shape), est)[..., :2]
+
+        def near(a: np.ndarray, reach: float) -> np.ndarray:
+            """(n_act,) bool: may meet one of the vehicles ``a`` (positions in ``act``): routes that
+            meet, both on the road, centres closer than ``reach`` [m] at some sample."""
+            out = np.zeros(len(act), dtype=bool)
+            for k in a:
+                d = np.linalg.norm(xy - xy[:, k:k + 1], axis=-1)
+                d = np.where(on & on[:, k:k + 1], d, np.inf).min(axis=0)
+                out |= (d < reach) & self._can_meet[obs.route[act], obs.route[act[k]]]
+            return out
+
+        f_pos = np.array([pos[int(g)] for g in np.flatnonzero(faulty)])
+        healthy = ~faulty[act]
+        tuned_l = near(f_pos, self.scope_distance) & healthy
+        # a vehicle the FTC has displaced (Delta r != 0) stays tuned while its path comes near another's:
+        # it is off its reservation, so the reservation no longer keeps it clear of its neighbours (its
+        # neighbours are predicted, not tuned: the scope does not spread along the traffic)
+        for k in np.flatnonzero((self._hold[act] != 0.0) & healthy & ~tuned_l):
+            others = near(np.array([k]), self.scope_distance)
+            others[k] = False
+            tuned_l[k] = others.any()
+        tuned = np.zeros_like(faulty)
+        tuned[act[tuned_l]] = True
+        # predicted: the tuned and faulty vehicles, every vehicle a tuned one may meet when moved by up to
+        # max_delta_r, every vehicle still being released, and the predecessors of all of them
+        t_pos = np.flatnonzero(tuned_l)
+        pred_l = tuned_l | ~healthy | near(t_pos, self.scope_distance + self._bound) \
+            | (self._hold[act] != 0.0)
+        predicted = np.zeros_like(faulty)
+        predicted[act[pred_l]] = True
+        return tuned, _with_leaders(predicted, obs.pred, obs.active)
+
+    # ------------------------------------------------------------------ optimisation
+    def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float, tuned: np.ndarray,
+                  predicted: np.ndarray) -> None:
+        cfg = self.cfg
+        P = predict_window(cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, obs.f_hat, faulty,
+                           self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
+                           release=self._hold, release_rate=self.release_rate, bound=self._bound)
         self._block_dt = P.block_dt
-        if len(P.tuned) == 0:
-            self._plan = np.zeros((self.n_blocks, obs.X.shape[0]))
-            return
+        z_keep = self._status_quo(obs.t, P)
         if self.variant == "paper":
             z_ls = self._least_squares(P)
             ok = self._constraints_hold(P, z_ls, obs.route)
             z = z_ls if ok else np.zeros_like(z_ls)
             info = {"switch_on": bool(ok)}
         else:
-            z, info = self._constrained(P, obs, self._status_quo(obs.t, P))
+            z, info = self._constrained(P, obs, z_keep)
         Z = z.reshape(self.n_blocks, len(P.tuned))
         self._plan = np.zeros((self.n_blocks, obs.X.shape[0]))
         self._plan[:, P.idx[P.tuned]] = Z
+        self._plan_tuned[:] = False
+        self._plan_tuned[P.idx[P.tuned]] = True
         # the paper's gains of (17a), theta = Delta r / (f_hat p_dot) at each block start (reported;
         # NaN where the car is nearly stopped and (17a) has no gain: its increment applies as planned)
         speed = P.states(z)[np.arange(self.n_blocks) * P.per][:, P.tuned, 2]
         theta = np.where(np.abs(speed) > 0.5, Z / np.where(np.abs(speed) > 0.5, f * speed, 1.0), np.nan)
+        a = P.accel(z)[P.a_on_road]
         self.log.append({"t": obs.t, "f_hat": f, "theta": theta, "J_pred": self._J(P, z),
-                         "J_pred_zero": self._J(P, 0 * z), **info})
+                         "J_pred_zero": self._J(P, 0 * z), "tuned": P.idx[P.tuned].copy(),
+                         "n_predicted": len(P.idx), "accel_range": (float(a.min(initial=0.0)),
+                                                                    float(a.max(initial=0.0))),
+                         "speed_max": float(np.where(P.on_road, P.states(z)[..., 2], -np.inf)[1:, P.affected]
+                                            .max(initial=0.0)), **info})
 
     def _status_quo(self, t: float, P: WindowPrediction) -> np.ndarray:
-        """The plan applied now, continued: the blocks of the last accepted plan that are still
-        ahead (shifted to start now), its last block held after them; stacked like z.  The
-        receding-horizon fallback: it was predicted feasible when it was accepted."""
+        """The plan applied now, continued: for the vehicles the last accepted plan tuned, its
+        blocks still ahead (shifted to start now) and its last block held after them; for the
+        others their increment now, held; stacked like z.  The receding-horizon fallback: it was
+        predicted feasible when it was accepted."""
         K = self.n_blocks
-        if self._plan is None:
-            return np.zeros(K * len(P.tuned))
-        shift = int((t - self._t_opt + 1e-9) // self._block_dt)
-        rows = np.minimum(np.arange(K) + shift, K - 1)
-        return self._plan[rows][:, P.idx[P.tuned]].ravel()
+        g = P.idx[P.tuned]
+        out = np.tile(self._hold[g], (K, 1))
+        if self._plan is not None:
+            shift = int((t - self._t_opt + 1e-9) // self._block_dt)
+            rows = np.minimum(np.arange(K) + shift, K - 1)
+            was = self._plan_tuned[g]
+            out[:, was] = self._plan[rows][:, g[was]]
+        return out.ravel()
 
     def _weights(self, P: WindowPrediction) -> tuple[float, np.ndarray]:
         """The sample length h [s] and the weight vartheta x (time each entry of z is held) of
@@ -258,11 +414,20 @@ class CollaborativeFTC:
         X = P.states(z)
         if np.any(X[1:, P.tuned, 2] > cfg.speed_limit + cfg.speed_tolerance):
             return False
+        a_max, b_max = self._accel_limits()
+        a = P.accel(z)[P.a_on_road]
+        if np.any(a > a_max + ACCEPT_TOL) or np.any(a < -b_max - ACCEPT_TOL):
+            return False  # the linear prediction would not be the limited plant's
         xy = self._poses(P, X, route)[..., :2]
         d = np.linalg.norm(xy[:, :, None] - xy[:, None, :], axis=-1)
         n = len(P.idx)
         d[:, np.arange(n), np.arange(n)] = np.inf
         return bool(np.all(d > cfg.delta))
+
+    def _accel_limits(self) -> tuple[float, float]:
+        """(a_max, b_max) [m/s^2] of the plant's actuators; infinite with ``vehicle.limits`` off."""
+        v = self.cfg.vehicle
+        return (v.max_accel, v.max_brake) if v.limits else (np.inf, np.inf)
 
     def _circles(self):
         """Offsets [m] along the heading and radius [m] of the 3 circles covering a footprint."""
@@ -273,16 +438,20 @@ class CollaborativeFTC:
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
-        Every pair of predicted (driving) vehicles at every sample while both are on their
-        routes, except pairs whose routes never come within a car width + 0.5 m of each other (parallel lanes: with
+        Every pair of predicted (driving) vehicles of which z moves at least one (the others are the
+        same in every plan) at every sample while both are on their routes, except pairs whose
+        routes never come within a car width + 0.5 m of each other (parallel lanes: with
         Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
         footprint covers the reference ``max(min(2 r + margin, planned distance - 0.1 m), 2 r + 0.1 m)``.
         """
         n = len(P.idx)
-        plan_p = np.array([[profile_eval(obs.plan[g], t)[0] for g in P.idx] for t in P.t])
+        plan_p = _plan_positions(obs.plan, P.idx, P.t)
         ia, ib = np.triu_indices(n, 1)
         ra, rb = obs.route[P.idx[ia]], obs.route[P.idx[ib]]
-        sel = self._can_meet[ra, rb][None] & P.on_road[:, ia] & P.on_road[:, ib]  # a car that left is gone
+        moved = np.zeros(n, dtype=bool)
+        moved[P.affected] = True
+        # a car that left is gone; a pair that z does not move is the same in every plan
+        sel = (self._can_meet[ra, rb] & (moved[ia] | moved[ib]))[None] & P.on_road[:, ia] & P.on_road[:, ib]
         sel[0] = False
         s_idx, p_idx = np.nonzero(sel)
         rows = np.repeat(np.arange(len(s_idx)), 9)
@@ -319,10 +488,27 @@ class CollaborativeFTC:
         # speed rows of every predicted vehicle on the road (a faulty car's too, which the others
         # change through the coupling): M - p_dot >= 0 (8), and p_dot >= 0, so that the plant's
         # speed floor (a car braked to a stop stays there) never acts inside the linear prediction
-        Gv_s = Gv[stride].reshape(-1, Gv.shape[-1])
-        Gs = np.vstack([Gv_s, -Gv_s])
-        v_nom = np.where(P.on_road[stride], P.x_nom[stride][:, :, 2], np.nan).ravel()
-        v_room = np.nan_to_num(np.concatenate([cfg.speed_limit - v_nom, v_nom]), nan=np.inf)
+        aff = P.affected
+        Gv_s = Gv[stride][:, aff].reshape(-1, Gv.shape[-1])
+        v_nom = np.where(P.on_road[stride][:, aff], P.x_nom[stride][:, aff, 2], np.nan).ravel()
+        # the plant's limits (controllers.prediction): the command of every affected vehicle at every
+        # physics step within [-b_max, a_max], so that on a feasible plan the linear prediction is the
+        # limited plant's (the speed rows keep the governor and the floor from acting): at every physics
+        # step in the supervisor's rows; the solver's penalty takes them at the first step of
+        # every sample, where a block's increment is switched in (ten times fewer rows)
+        a_max, b_max = self._accel_limits()
+
+        def limit_rows(stride):
+            lim, room = [Gv_s, -Gv_s], [cfg.speed_limit - v_nom, v_nom]
+            if np.isfinite(a_max):
+                Ga, a_nom = P.Ga[::stride][P.a_on_road[::stride]], P.a_nom[::stride][P.a_on_road[::stride]]
+                lim += [Ga, -Ga]
+                room += [a_max - a_nom, b_max + a_nom]
+            return np.vstack(lim), np.nan_to_num(np.concatenate(room), nan=np.inf)
+
+        Gs, v_room = limit_rows(cfg.substeps)
+        Gs_all, v_room_all = limit_rows(1)
+        n_speed_rows = 2 * len(v_nom)
         # J = |e0 - Jv z|^2 + z^T W z = |U z - c|^2 + const with U^T U = Jv^T Jv + W: a small
         # residual instead of one per predicted speed keeps the least-squares steps cheap
         Jv = np.sqrt(h) * Gv[1:].reshape(-1, Gv.shape[-1])
@@ -332,39 +518,44 @@ class CollaborativeFTC:
         U, c = Lc.T, np.linalg.solve(Lc, Jv.T @ e0)
         rho = [self.penalty]
         sel = [np.zeros(len(ref_all), dtype=bool)]
+        sub: dict = {"ver": 0}  # the selected pair-samples' arrays, taken once per selection
+
+        def set_sel(mask):
+            sel[0] = mask
+            sub.update(rows=tuple(x[mask] for x in (a_all, b_all, s_all, ca_all, cb_all)), ref=ref_all[mask],
+                       ver=sub["ver"] + 1)
 
         route_idx = np.ascontiguousarray(obs.route[P.idx])
         table = self.inter.table
         offsets, _ = self._circles()
         p_nom = np.ascontiguousarray(P.x_nom[:, :, 0])
 
-        def distances(z, mask):
-            """Circle-pair distances [m] of the masked entries, their offsets and both headings."""
+        def distances(z, pairs):
+            """Circle-pair distances [m] of the pair-samples ``pairs`` (a, b, s, ca, cb), their
+            offsets and both headings."""
             p = p_nom + Gp @ z
-            return _circle_gaps(table, route_idx, p, offsets, a_all[mask], b_all[mask], s_all[mask], ca_all[mask],
-                                cb_all[mask])
+            return _circle_gaps(table, route_idx, p, offsets, *pairs)
 
         # residuals and Jacobian keep only the violated rows (the others are 0 in both), of the
         # same masks: both are evaluated at the same z by the solver
         last: list = [None, None]  # the solver asks for the Jacobian where it just took residuals
 
         def active_rows(z):
-            key = (z.tobytes(), rho[0], sel[0].tobytes())
+            key = (z.tobytes(), rho[0], sub["ver"])
             if last[0] != key:
-                m_ = sel[0]
-                gaps = distances(z, m_)
+                gaps = distances(z, sub["rows"])
                 speed = Gs @ z - v_room
-                last[:] = key, (m_, gaps, speed > 0.0, (ref_all[m_] - gaps[0]) > 0.0, speed)
+                last[:] = key, (None, gaps, speed > 0.0, (sub["ref"] - gaps[0]) > 0.0, speed)
             return last[1]
 
         def residuals(z):
-            m_, (d, *_), over, short, speed = active_rows(z)
+            _, (d, *_), over, short, speed = active_rows(z)
             return np.concatenate([U @ z - c, np.sqrt(rho[0]) * speed[over],
-                                   np.sqrt(rho[0]) * (ref_all[m_][short] - d[short])])
+                                   np.sqrt(rho[0]) * (sub["ref"][short] - d[short])])
 
         def jacobian(z):
-            m_, (d, dx, dy, ha, hb), over, short, _ = active_rows(z)
-            a, b, s = a_all[m_][short], b_all[m_][short], s_all[m_][short]
+            _, (d, dx, dy, ha, hb), over, short, _ = active_rows(z)
+            a, b, s = (x[short] for x in sub["rows"][:3])
             d, dx, dy, ha, hb = d[short], dx[short], dy[short], ha[short], hb[short]
             dd = np.maximum(d, 1e-9)
             # circle centres move with p along the heading (curvature neglected: Gauss-Newton)
@@ -373,15 +564,17 @@ class CollaborativeFTC:
             dd_dz = ta[:, None] * Gp[s, a] - tb[:, None] * Gp[s, b]
             return np.vstack([U, np.sqrt(rho[0]) * Gs[over], -np.sqrt(rho[0]) * dd_dz])
 
-        everything = np.ones(len(ref_all), dtype=bool)
-        n_speed = len(v_room)
+        everything = (a_all, b_all, s_all, ca_all, cb_all)
+        n_speed = len(v_room_all)
 
         def rows(z):
-            """Every constraint's margin: speed rooms [m/s], then circle pair-samples [m]."""
-            return np.concatenate([v_room - Gs @ z, distances(z, everything)[0] - ref_all])
+            """Every constraint's margin: speed rooms [m/s], acceleration rooms [m/s^2], then circle
+            pair-samples [m]."""
+            return np.concatenate([v_room_all - Gs_all @ z, distances(z, everything)[0] - ref_all])
 
         def margins(z):
-            """Smallest speed room [m/s] and the margin of every circle pair-sample [m]."""
+            """Smallest speed [m/s] or acceleration [m/s^2] room and the margin of every circle
+            pair-sample [m]."""
             r = rows(z)
             return r[:n_speed].min(initial=np.inf), r[n_speed:]
 
@@ -397,13 +590,16 @@ class CollaborativeFTC:
             if np.all(r >= -ACCEPT_TOL):
                 return True
             gap, gap_fb = r[n_speed:], r_fb[n_speed:]
-            return bool(np.all(gap >= np.minimum(gap_fb, touch) - ACCEPT_TOL)) and shortfall(r) <= shortfall(r_fb)
+            # and no speed or command row further past its limit than the fallback's
+            lim_ok = np.all(r[:n_speed] >= np.minimum(r_fb[:n_speed], 0.0) - ACCEPT_TOL)
+            return bool(lim_ok and np.all(gap >= np.minimum(gap_fb, touch) - ACCEPT_TOL)) \
+                and shortfall(r) <= shortfall(r_fb)
 
         m = self._bound
         r_keep, r_zero = rows(z_keep), rows(np.zeros(nz))
         fallback, r_fallback = (z_keep, r_keep) if shortfall(r_keep) <= shortfall(r_zero) else (np.zeros(nz), r_zero)
         z, status = fallback, 0
-        sel[0] = margins(fallback)[1] < 5.0
+        set_sel(margins(fallback)[1] < 5.0)
         for _ in range(5):
             z, status = _levenberg_marquardt(residuals, jacobian, z, -m, m)
             v_margin, d_margin = margins(z)
@@ -412,7 +608,8 @@ class CollaborativeFTC:
                 break
             if (grown == sel[0]).all():
                 rho[0] *= 10.0
-            sel[0] = grown
+            else:
+                set_sel(grown)
         # the optimum, else the largest step towards it from the fallback that is acceptable
         for share in (1.0, 0.5, 0.25):
             candidate = fallback + share * (z - fallback)
@@ -422,6 +619,9 @@ class CollaborativeFTC:
         else:
             candidate, share, r_cand = fallback, 0.0, r_fallback
         low = {name: float(r.min(initial=np.inf)) for name, r in (("worst_margin", r_cand),
+                                                                  ("worst_accel_room", r_cand[n_speed_rows:n_speed]),
+                                                                  ("worst_accel_room_fallback",
+                                                                   r_fallback[n_speed_rows:n_speed]),
                                                                   ("worst_margin_keep", r_keep),
                                                                   ("worst_margin_zero", r_zero))}
         return candidate, {"solver_status": status, "accepted": share, **low,
@@ -511,3 +711,47 @@ def _circle_gaps(table, route, p, offsets, a, b, s, ca, cb):
         d[k] = np.sqrt(dx[k] * dx[k] + dy[k] * dy[k])
         ha[k], hb[k] = pa[2], pb[2]
     return d, dx, dy, ha, hb
+
+
+def release_rate(cfg: CAVConfig, accel: float, horizon: float = 30.0) -> float:
+    """The stand-down ramp's rate rho [m/s] (module docstring): the largest at which a set-point
+    ramp, one step of rho h per decision step h as the FTC applies it, changes the command
+    k_p (r - p) - k_d p_dot of the vehicle's loop by at most ``accel`` [m/s^2].
+
+    The loop is linear, so that change is rho times the one of a unit-rate staircase, which is
+    simulated with the plant's exact ZOH of the loop (:class:`cavenv.group_model.DiscreteVehicle`)
+    from rest over ``horizon`` [s] (k_p = 1 /s^2, k_d = 2 /s: 0.42 m/s^2 per m/s, rho = 1.2 m/s for
+    0.5 m/s^2)."""
+    v = cfg.vehicle
+    d = DiscreteVehicle.from_config(v, cfg.dt)
+    x = np.zeros(4)
+    peak = 0.0
+    for k in range(int(round(horizon / cfg.dt))):
+        r = cfg.decision_dt * (k // cfg.substeps + 1)  # +h [m] at the start of every decision step
+        peak = max(peak, abs(v.kp * (r - x[0]) - v.kd * x[2]))
+        x = d.Phi @ x + d.Gamma_r[:, 0] * r
+    return accel / peak
+
+
+def _with_leaders(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``mask`` (N,) bool with the coupled predecessors of its vehicles, transitively (the ones
+    driving): a follower's prediction needs its predecessor's."""
+    out = mask & active
+    while True:
+        j = pred[out]
+        j = j[(j >= 0)]
+        j = j[active[j] & ~out[j]]
+        if len(j) == 0:
+            return out
+        out = out.copy()
+        out[j] = True
+
+
+@njit(cache=True)
+def _plan_positions(phases, idx, t):
+    """(len(t), len(idx)) reserved positions s [m] of vehicles ``idx`` at times t [s]."""
+    out = np.empty((t.shape[0], idx.shape[0]))
+    for a in range(t.shape[0]):
+        for b in range(idx.shape[0]):
+            out[a, b] = profile_eval(phases[idx[b]], t[a])[0]
+    return out

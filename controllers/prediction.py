@@ -3,31 +3,59 @@ r"""Closed-form prediction of the CAV group over a window, for the FTC optimiser
 Over the window :math:`[t_0, t_0 + S h]` sampled every h = ``decision_dt`` (n = h / dt physics
 steps per sample) the plant's own group model (4), the exact ZOH at dt of
 :func:`cavenv.group_model.group_discrete` with the coupling sampled every physics step, gives
-per sample
 
 .. math::
 
-    x_{s+1} = A_h x_s + \sum_{m<n} W_m\, r^*(t_s + (m + \tfrac12) dt) + E_h \hat f + B_h S\,\Delta r_{k(s)},
-    \qquad A_h = A_d^n,\ W_m = A_d^{n-1-m} B_d,\ B_h = \sum_m W_m,\ E_h = \sum_m A_d^{n-1-m} E_d,
+    x_{k+1} = A_d x_k + B_d \big(r^*(t_k + \tfrac12 dt) + S\,\Delta r_{k}\big) + E_d \hat f,
 
-so that :math:`x_s = x^{nom}_s + G_s z`, with :math:`\Delta r` piecewise constant over K
-equal sub-intervals (the paper's zero-order-hold approximation of (12), Sec. V.C; they cover
-``horizon`` rounded down to a multiple of K samples, and an optional ``tail`` after it holds
-the last one), S placing the longitudinal increments of
-the tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K blocks of n_tuned).
-r* enters at every physics mid-step, as in the simulator (its planned acceleration switches
-fall between samples), so without noise, drag, channel effects and the speed floor this is the
-plant exactly: over 10 s windows within 0.3 mm and 0.3 mm/s (tested; sampling r* once per 0.1
-s sample was 5 cm and 0.1 m/s off after 2 s).  ``x_nom`` and the sensitivity ``G`` (S+1, 4n,
-K n_tuned) are computed by one recursion each, a matrix product per sample: no per-candidate
-simulation inside the optimiser.  The fault estimates are held constant over the window.  The
-coupling graph changes inside the window as the plant's does: a follower's coupling (and its
-feedforward in r*) switches off at the first sample where its predecessor is predicted past
-the end of its route (it has left), so the model of sample s is that of the couplings on at s.
-``on_road`` marks the samples at which a vehicle may still be on its route under some plan
-within the bounds (its lowest reachable position has not passed the route's end); after that
-its rows mean nothing (the plant has removed it).  The coupling switches use the nominal
-prediction.
+stepped at every physics step k (so that :math:`x_{s+1} = A_d^n x_s + \sum_{m<n} A_d^{n-1-m}
+B_d\, r_{s,m} + \dots` per sample), so that :math:`x_s = x^{nom}_s + G_s z`, with
+:math:`\Delta r` piecewise constant over K equal sub-intervals (the paper's zero-order-hold
+approximation of (12), Sec. V.C; they cover ``horizon`` rounded down to a multiple of K
+samples, and an optional ``tail`` after it holds the last one), S placing the longitudinal
+increments of the tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K
+blocks of n_tuned).  r* enters at every physics mid-step, as in the simulator (its planned
+acceleration switches fall between samples), so without noise, drag, channel effects and the
+plant's limits this is the plant exactly: over 10 s windows within 0.3 mm and 0.3 mm/s
+(tested; sampling r* once per 0.1 s sample was 5 cm and 0.1 m/s off after 2 s).  ``x_nom``
+and the sensitivity ``G`` (S+1, n, 4, K n_tuned) are computed by one recursion each over the
+physics steps (:func:`_window_kernel`, per vehicle: the group matrices are block diagonal plus
+the one-way coupling to the predecessor, so a step costs O(n) and the sensitivity O(n_aff K
+n_tuned)): no per-candidate simulation inside the optimiser.  The fault estimates are held
+constant over the window.  The coupling graph changes inside the window as the plant's does:
+a follower's coupling (and its feedforward in r*) switches off at the first sample where its
+predecessor is predicted past the end of its route (it has left), so the model of sample s is
+that of the couplings on at s.  ``on_road`` marks the samples at which a vehicle may still be
+on its route under some plan within the bounds (its lowest reachable position has not passed
+the route's end); after that its rows mean nothing (the plant has removed it).  The coupling
+switches use the nominal prediction.
+
+**Which vehicles.**  ``active`` selects the vehicles predicted, ``tuned`` those whose
+increments are unknowns.  A predicted vehicle whose coupled predecessor is not predicted is
+taken as uncoupled and without the coupling's feedforward, i.e. as if its predecessor drove
+exactly its reserved profile (the feedforward cancels the planned coupling term,
+:func:`cavenv.schedule.setpoint_p`); the FTC predicts every predecessor of a predicted
+vehicle, so this only happens when the predecessor is off the road.  Only the *affected*
+vehicles, the tuned ones and their coupled followers (transitively, within the predicted set),
+have non-zero rows of G: the coupling is one-way (a follower reacts to its predecessor), so
+nothing else moves with z.  Vehicles being released (``release``, not tuned) get the known
+increments :math:`\Delta r_{p,j}(t_0 + s h) = \mathrm{sgn}(d_j)\max(|d_j| - \rho\, s h, 0)`
+[m] of the FTC's stand-down ramp at rate :math:`\rho` = ``release_rate`` [m/s] in their set-points.
+
+**The plant's limits** (:mod:`cavenv.vehicle_limits`).  The plant applies
+:math:`\mathrm{sat}_{[-b_{max}, a_{max}]}(a)` of the command
+:math:`a = k_p (r_p - p) - k_d \dot p + u^c + \hat f` (with :math:`u^c = k_c(\dot p_{pred} - \dot p)`
+while coupled) and its governor keeps :math:`\dot p \le M`; both are nonlinear, and the
+prediction above is the linear loop.  It is kept linear (the optimiser's problem stays a
+least squares in z), and the commands are predicted with it: ``a_nom`` (S n, n_aff) and
+``Ga`` (S n, n_aff, K n_tuned) give the command of every affected vehicle at every physics
+step, :math:`a = a^{nom} + G_a z`, evaluated, like the plant's limiter, at the start of the
+step.  While every command is inside :math:`[-b_{max}, a_{max}]`, the speed inside
+:math:`[0, M]` (the floor and the governor do not act) the limited plant *is* the linear one,
+so on a plan that keeps those rows (the FTC's constraint rows,
+:mod:`controllers.collaborative_ftc`) this prediction is the plant's, limits included.
+Vehicles whose rows z cannot change are not limited by the FTC's plans; their prediction is
+the linear one.
 """
 
 from __future__ import annotations
@@ -36,10 +64,11 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.geometry import C_LTOT, Intersection
-from cavenv.group_model import group_discrete
+from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import plan_setpoints
 
 
@@ -50,31 +79,45 @@ class WindowPrediction:
     idx: np.ndarray      # (n,) global indices of the vehicles predicted
     tuned: np.ndarray    # (m,) positions in ``idx`` of the vehicles whose set-points are tuned
     t: np.ndarray        # (S+1,) sample times [s]
-    x_nom: np.ndarray    # (S+1, n, 4) prediction with Delta r = 0
+    x_nom: np.ndarray    # (S+1, n, 4) prediction with Delta r = 0 (the releases included)
     G: np.ndarray        # (S+1, n, 4, K*m) sensitivity of x to z
     block: np.ndarray    # (S+1,) sub-interval index of each sample (the one starting there)
     K: int
     block_dt: float      # length of one sub-interval [s]
     per: int             # samples per sub-interval
     on_road: np.ndarray  # (S+1, n) bool: may still be on its route at the sample (see predict_window)
+    affected: np.ndarray  # (n_aff,) positions in ``idx`` of the vehicles z moves (tuned and their followers)
+    a_nom: np.ndarray    # (S*n_sub, n_aff) their commands a [m/s^2] at every physics step for z = 0
+    Ga: np.ndarray       # (S*n_sub, n_aff, K*m) sensitivity of the commands to z [1/s^2]
+    a_on_road: np.ndarray  # (S*n_sub, n_aff) bool: on_road at the sample of the physics step
 
     def states(self, z: np.ndarray) -> np.ndarray:
         """Predicted states (S+1, n, 4) for stacked increments z (K*m,)."""
         return self.x_nom + self.G @ z
 
+    def accel(self, z: np.ndarray) -> np.ndarray:
+        """Predicted commands a (S*n_sub, n_aff) [m/s^2] of the affected vehicles (before the
+        plant's limiter) for stacked increments z."""
+        return self.a_nom + self.Ga @ z
 
 
 def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray, pred: np.ndarray,
                    plan: np.ndarray, f_hat: np.ndarray, faulty: np.ndarray, horizon: float, K: int,
-                   present: np.ndarray | None = None, *, route: np.ndarray, tail: float = 0.0) -> WindowPrediction:
-    """Predict the active vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s].
+                   present: np.ndarray | None = None, *, route: np.ndarray, tail: float = 0.0,
+                   tuned: np.ndarray | None = None, release: np.ndarray | None = None,
+                   release_rate: float = 0.0, bound: float | None = None) -> WindowPrediction:
+    """Predict the ``active`` vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s].
 
     :param route: (N,) route of each vehicle: a coupling ends when the predecessor leaves its
         route (module docstring).
     :param tail: predict this much longer [s], with the last block's increments held.
-
     :param faulty: (N,) bool, vehicles whose estimate f_hat enters as a fault and whose
-        set-points are not tuned (17b); every other active vehicle is tuned.
+        set-points are not tuned (17b).
+    :param tuned: (N,) bool, the vehicles whose increments are the unknowns z (only the
+        predicted, healthy ones count); None: every predicted healthy vehicle.
+    :param release: (N,) [m] increments now of predicted, untuned vehicles that ramp to 0 at
+        ``release_rate`` [m/s] (module docstring); None: none.
+    :param bound: [m] the bound on |z| the plans keep (``on_road``); None: ``max_delta_r``.
     """
     h = cfg.decision_dt
     S = max(K, int(round(horizon / h)))
@@ -83,65 +126,114 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     S += int(round(tail / h))
     idx = np.flatnonzero(active)
     n = len(idx)
-    local = {int(g): k for k, g in enumerate(idx)}
-    pred_local = np.array([local.get(int(pred[g]), -1) for g in idx], dtype=np.int64)
-    tuned = np.array([k for k, g in enumerate(idx) if not faulty[g]], dtype=int)
-    m = len(tuned)
+    local = np.full(len(active), -1, dtype=np.int64)
+    local[idx] = np.arange(n)
+    pred_local = np.where(pred[idx] >= 0, local[np.maximum(pred[idx], 0)], -1)
+    want = active & ~faulty if tuned is None else (tuned & active & ~faulty)
+    tuned_pos = np.flatnonzero(want[idx])
     t = t0 + h * np.arange(S + 1)
-    # r* sampled at the middle of each sample interval, as the simulator does (no ramp lag), with
-    # the coupling feedforward while the coupling is on (the predecessor is driving), else without
+    # r* at the middle of every physics step, as the simulator does (no ramp lag), with the
+    # coupling feedforward while the coupling is on (the predecessor is driving), else without
     pred_now = np.where((pred >= 0) & active[np.maximum(pred, 0)], pred, -1)
     who = active if present is None else present
     n_sub = cfg.substeps
     t_fine = (t[:-1, None] + cfg.dt * (np.arange(n_sub) + 0.5)).ravel()  # the plant's mid-steps
-    rstar_on = plan_setpoints(cfg, plan, pred_now, who, t_fine)[:, idx].reshape(S, n_sub, 2 * n)
-    rstar_off = plan_setpoints(cfg, plan, np.full_like(pred_now, -1), who, t_fine)[:, idx].reshape(S, n_sub, 2 * n)
+    rs_on = plan_setpoints(cfg, plan, pred_now, who, t_fine)[:, idx].reshape(S, n_sub, n, 2)
+    rs_off = plan_setpoints(cfg, plan, np.full_like(pred_now, -1), who, t_fine)[:, idx].reshape(S, n_sub, n, 2)
+    dr_known = np.zeros((S, n))
+    if release is not None and release_rate > 0:
+        d = np.where(want[idx] | faulty[idx], 0.0, release[idx])
+        dr_known = np.sign(d)[None] * np.maximum(np.abs(d)[None] - release_rate * h * np.arange(S)[:, None], 0.0)
     length = route_lengths(cfg.intersection)[route[idx]]
     f_in = np.where(faulty[idx], f_hat[idx], 0.0)
-    models: dict[tuple, tuple] = {}
-    x = np.empty((S + 1, 4 * n))
-    x[0] = X[idx].ravel()
-    coupled = np.empty((S, n), dtype=np.int64)
-    for s in range(S):
-        on = x[s].reshape(n, 4)[:, 0] < length  # the nominal prediction decides the coupling switches
-        cp = np.where((pred_local >= 0) & on[np.maximum(pred_local, 0)], pred_local, -1)
-        coupled[s] = cp
-        key = tuple(cp)
-        if key not in models:
-            models[key] = _sample_model(cfg, cp)
-        Ah, W, Bh, Eh = models[key]
-        rs = np.where(np.repeat(cp >= 0, 2), rstar_on[s], rstar_off[s])  # (n_sub, 2n)
-        x[s + 1] = Ah @ x[s] + np.einsum("mij,mj->i", W, rs) + Eh @ f_in
-    # sensitivity: column (k, j) is a unit longitudinal increment of tuned vehicle j in block k
-    G = np.zeros((S + 1, 4 * n, K * m))
+    # affected: the tuned vehicles and, transitively, their coupled followers among the predicted
+    aff = np.zeros(n, dtype=bool)
+    aff[tuned_pos] = True
+    for _ in range(n):
+        grown = aff | ((pred_local >= 0) & aff[np.maximum(pred_local, 0)])
+        if (grown == aff).all():
+            break
+        aff = grown
+    affected = np.flatnonzero(aff)
+    aff_pos = np.full(n, -1, dtype=np.int64)
+    aff_pos[affected] = np.arange(len(affected))
     block = np.minimum(np.arange(S + 1) // per, K - 1)  # the last block goes on over the tail
-    for s in range(S):
-        Ah, _, Bh, _ = models[tuple(coupled[s])]
-        G[s + 1] = Ah @ G[s]
-        k = block[s]
-        G[s + 1][:, k * m:(k + 1) * m] += Bh[:, 2 * tuned]  # the tuned vehicles' longitudinal set-points
-    x, G = x.reshape(S + 1, n, 4), G.reshape(S + 1, n, 4, K * m)
+    d = DiscreteVehicle.from_config(cfg.vehicle, cfg.dt)
+    v = cfg.vehicle
+    x, G, a_nom, Ga = _window_kernel(np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length,
+                                     np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known,
+                                     d.Phi, d.Gamma_r, d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64),
+                                     block.astype(np.int64), K, aff_pos, len(affected))
     # on the road while a plan may still hold it there: the lowest position any increments within
-    # +-max_delta_r give (positions grow with every increment) has not passed the route's end
-    lowest = x[:, :, 0] - cfg.max_delta_r * np.abs(G[:, :, 0, :]).sum(axis=-1)
-    return WindowPrediction(idx, tuned, t, x, G, block, K, per * h, per, lowest < length)
+    # +-bound give (positions grow with every increment) has not passed the route's end
+    lowest = x[:, :, 0] - (cfg.max_delta_r if bound is None else bound) * np.abs(G[:, :, 0, :]).sum(axis=-1)
+    on_road = lowest < length
+    a_on = np.repeat(on_road[:-1][:, affected], n_sub, axis=0)
+    return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on)
 
 
-def _sample_model(cfg: CAVConfig, pred_local: np.ndarray) -> tuple[np.ndarray, ...]:
-    """One decision sample of the plant, exactly: ``n_sub`` physics steps of the group model
-    with the coupling ``pred_local`` on.  Returns A_h = A_d^n (4n, 4n), the weights
-    W_m = A_d^(n-1-m) B_d (n_sub, 4n, 2n) of the set-point at physics step m, B_h = sum W_m
-    (for a set-point held over the sample) and E_h = sum A_d^(n-1-m) E_d."""
-    Ad, Bd, Ed = group_discrete(cfg.vehicle, pred_local, cfg.dt)
-    n_sub = cfg.substeps
-    W = np.empty((n_sub,) + Bd.shape)
-    Eh = np.zeros(Ed.shape)
-    power = np.eye(Ad.shape[0])
-    for m in range(n_sub - 1, -1, -1):
-        W[m] = power @ Bd
-        Eh += power @ Ed
-        power = Ad @ power
-    return power, W, W.sum(axis=0), Eh
+@njit(cache=True)
+def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned, block,
+                   K, aff_pos, n_aff):
+    """x_nom (S+1, n, 4), G (S+1, n, 4, K m), and the commands a_nom (S n_sub, n_aff), Ga
+    (S n_sub, n_aff, K m) of the affected vehicles, stepping the group model (module
+    docstring) physics step by physics step.  Column k m + j of z is a unit longitudinal
+    increment of tuned vehicle ``tuned[j]`` over block k."""
+    S, n_sub, n, _ = rs_on.shape
+    m = tuned.shape[0]
+    nz = K * m
+    x = np.zeros((S + 1, n, 4))
+    G = np.zeros((S + 1, n, 4, nz))
+    a_nom = np.zeros((S * n_sub, n_aff))
+    Ga = np.zeros((S * n_sub, n_aff, nz))
+    col_of = np.full(n, -1, dtype=np.int64)  # tuned position -> j
+    for j in range(m):
+        col_of[tuned[j]] = j
+    cur = x0.copy()
+    nxt = np.empty_like(cur)
+    dcur = np.zeros((n, 4, nz))
+    dnxt = np.zeros((n, 4, nz))
+    cp = np.empty(n, dtype=np.int64)
+    x[0] = cur
+    for s in range(S):
+        for i in range(n):  # the nominal prediction decides the coupling switches
+            j = pred_local[i]
+            cp[i] = j if j >= 0 and x[s, j, 0] < length[j] else -1
+        k_blk = block[s]
+        for sub in range(n_sub):
+            row = s * n_sub + sub
+            for i in range(n):
+                j = cp[i]
+                rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]
+                rq = rs_on[s, sub, i, 1] if j >= 0 else rs_off[s, sub, i, 1]
+                u = f_in[i]
+                if j >= 0:
+                    u += kc * (cur[j, 2] - cur[i, 2])
+                for c in range(4):
+                    acc = Gr[c, 0] * rp + Gr[c, 1] * rq + Gu[c] * u
+                    for e in range(4):
+                        acc += Phi[c, e] * cur[i, e]
+                    nxt[i, c] = acc
+                ai = aff_pos[i]
+                if ai >= 0:
+                    a_nom[row, ai] = kp * (rp - cur[i, 0]) - kd * cur[i, 2] + u
+                    jt = col_of[i]
+                    for col in range(nz):
+                        du = 0.0
+                        if j >= 0:
+                            du = kc * (dcur[j, 2, col] - dcur[i, 2, col])
+                        dr = 1.0 if (jt >= 0 and col == k_blk * m + jt) else 0.0
+                        for c in range(4):
+                            acc = Gr[c, 0] * dr + Gu[c] * du
+                            for e in range(4):
+                                acc += Phi[c, e] * dcur[i, e, col]
+                            dnxt[i, c, col] = acc
+                        Ga[row, ai, col] = kp * (dr - dcur[i, 0, col]) - kd * dcur[i, 2, col] + du
+            cur, nxt = nxt, cur
+            dcur, dnxt = dnxt, dcur
+        x[s + 1] = cur
+        G[s + 1] = dcur
+    return x, G, a_nom, Ga
 
 
 @functools.lru_cache(maxsize=16)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,12 +11,13 @@ from cavenv import CAVConfig, make_config, rollout, summarize
 from cavenv.group_model import group_discrete
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
-from controllers.collaborative_ftc import CollaborativeFTC
+from controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
 from controllers.nominal import NominalController
 from controllers.prediction import predict_window
 from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
 REPRO = make_config(REPRODUCE_CONFIG)
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 N_FAULTS = 50  # the random faults of the full sweep (marked slow: ~150 rollouts)
 N_PER_GROUP = 3  # the default suite's sample: this many faults of the sweep that break safety without FTC,
 # and as many that do not (sample_of_the_sweep)
@@ -30,6 +33,33 @@ def random_faults(n: int, seed: int = 0) -> list[tuple[CAVConfig, int]]:
                  "magnitude": float(rng.uniform(-1.0, -0.3))}
         out.append((REPRO.replace(faults=[fault]), int(rng.integers(0, 1000))))
     return out
+
+
+# Two draws of the held-out safety sweep (root seed 551177, draws 9 and 69) as eval.safety_sweep
+# drew them at b74372a, pinned here field by field so that they do not change with the sweep's
+# distribution: both FTC-only collisions of that sweep (on the unlimited plant), each after the
+# faulty vehicle had left.
+_LOSSY = {"channel": {"drop_model": "bernoulli", "beacon_period": 0.1},
+          "noise": {"process_accel": 0.02, "position": 0.01, "speed": 0.01}, "diagnosis": {"threshold": 0.2}}
+HELD_OUT = {
+    9: dict(plant="reproduce", demand=None, drop_rate=0.25993620136470735, delay=0.0,
+            fault={"vehicle": 0, "onset": 11.880222017766034, "kind": "bias", "magnitude": 0.33122485796146517},
+            seed=1591296580),
+    69: dict(plant="paper", demand={"mode": "poisson", "rate": 0.16107669527427987, "n_max": 40},
+             drop_rate=0.21986244457074314, delay=0.1,
+             fault={"vehicle": 15, "onset": 27.269850051424193, "kind": "bias", "magnitude": -1.6899634504736438},
+             seed=1138571002),
+}
+
+
+def held_out_draw(index: int) -> tuple[CAVConfig, int]:
+    """(config, seed) of ``sample_draw(551177, index)`` of b74372a (see HELD_OUT)."""
+    d = HELD_OUT[index]
+    changes = dict(_LOSSY, channel={**_LOSSY["channel"], "drop_rate": d["drop_rate"], "delay": d["delay"]},
+                   faults=[d["fault"]], horizon=100.0)
+    if d["demand"] is not None:
+        changes["demand"] = d["demand"]
+    return make_config(CONFIGS / f"{d['plant']}.yaml").replace(**changes), d["seed"]
 
 
 def _unsafe(summary: dict) -> bool:
@@ -163,7 +193,10 @@ def _state_at(cfg, seed, k):
 
 
 def test_prediction_matches_the_simulator_over_the_window():
-    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}]})
+    # the linear plant (the limits off): the prediction is its exact model; with the limits on it is
+    # the plant's on the plans that keep the limit rows (test_accepted_plans_keep_the_plant_limits)
+    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}],
+                               "vehicle": {"limits": False}})
     params, sc, batch, st = _state_at(cfg, 0, 300)
     active = st.status[0] == DRIVING
     faulty = np.zeros(cfg.max_vehicles, dtype=bool)
@@ -201,6 +234,124 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
         for _ in range(cfg.substeps):
             x = Ad @ x + Bd @ u
         np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-10)
+
+
+def test_predicted_commands_are_the_loops_acceleration():
+    """a_nom and Ga are the commands k_p (r - p) - k_d p_dot + u_c + f of the affected vehicles: on
+    the linear plant their sum over a sample is the predicted change of speed (to O(dt))."""
+    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}],
+                               "vehicle": {"limits": False}})
+    params, sc, batch, st = _state_at(cfg, 0, 300)
+    active = st.status[0] == DRIVING
+    faulty = np.zeros(cfg.max_vehicles, dtype=bool)
+    faulty[1] = True
+    tuned = active & ~faulty
+    tuned[np.flatnonzero(tuned)[::2]] = False  # half of them: the others are affected only as followers
+    P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.full(10, -0.5), faulty,
+                       10.0, 5, route=sc.route, tuned=tuned)
+    z = np.random.default_rng(0).uniform(-3.0, 3.0, P.G.shape[-1])
+    n_sub = cfg.substeps
+    dv = np.diff(P.states(z)[:, P.affected, 2], axis=0)  # (S, n_aff)
+    a = P.accel(z).reshape(-1, n_sub, len(P.affected)).sum(axis=1) * cfg.dt
+    ok = P.on_road[1:, P.affected]
+    assert np.abs(a - dv)[ok].max() < 0.02
+    assert np.abs(P.Ga).max() > 0.1  # z does move the commands
+
+
+# ---------------------------------------------------------------------- scope, stand-down, limits
+def batch40() -> CAVConfig:
+    """``configs/paper.yaml`` with a batch of 40 vehicles and a -1 m/s^2 bias on vehicle 5 at 5 s."""
+    return make_config(CONFIGS / "paper.yaml").replace(
+        demand={"n_min": 40, "n_max": 40}, faults=[{"vehicle": 5, "onset": 5.0, "kind": "bias", "magnitude": -1.0}])
+
+
+@pytest.fixture(scope="module")
+def batch40_runs():
+    cfg = batch40()
+    ftc = CollaborativeFTC()
+    return cfg, ftc, rollout(cfg, NominalController(), 0), rollout(cfg, ftc, 0)
+
+
+def test_batch_40_ftc_is_safe_where_nominal_is_and_reports_the_governor(batch40_runs):
+    cfg, _, nominal, ftc = batch40_runs
+    s_nom, s_ftc = summarize(nominal), summarize(ftc)
+    assert np.isfinite(ftc.detected_at[5])  # the fault is declared: the FTC acts
+    assert s_nom["collisions"] == 0 and s_ftc["collisions"] == 0
+    assert s_ftc["speeding_s"] == 0.0
+    for s in (s_nom, s_ftc):
+        assert np.isfinite(s["governor_s"]) and s["governor_s"] >= 0.0
+    print(f"governor_s nominal {s_nom['governor_s']:.2f}, ftc {s_ftc['governor_s']:.2f}; "
+          f"limit_s nominal {s_nom['limit_s']:.2f}, ftc {s_ftc['limit_s']:.2f}")
+
+
+def test_ftc_stands_down_once_the_faulty_vehicle_has_left(batch40_runs):
+    cfg, c, _, tr = batch40_runs
+    i = 5
+    left = tr.t[np.flatnonzero(tr.active[:, i])[-1]]  # the faulty vehicle's last step on the road
+    assert left < tr.t[-1] - 10.0  # the run goes on without it
+    assert c.log and max(e["t"] for e in c.log) <= left  # no optimisation after it has left
+    assert all(e["t"] <= left for e in c.scope_log)
+    dr = np.where(tr.active, tr.r[..., 0] - tr.r_nominal[..., 0], 0.0)
+    after = tr.t > left
+    assert np.abs(dr[tr.t <= left]).max() > 0.1  # it did tune before
+    # the ramp: |Delta r| only falls after the exit, by at most rho h per decision step, to exactly 0
+    mag = np.abs(dr[after])
+    both = tr.active[after][1:] & tr.active[after][:-1]  # a vehicle that leaves the road drops out
+    step = np.where(both, np.diff(mag, axis=0), 0.0)
+    assert step.max() <= 1e-9
+    assert -step.min() <= c.release_rate * cfg.decision_dt + 1e-9
+    done = np.flatnonzero(~(mag > 0).any(axis=1))
+    assert len(done) and np.all(mag[done[0]:] == 0.0)  # then exactly zero, and it stays zero
+    assert tr.t[after][done[0]] < tr.t[-1] - 1.0
+
+
+def test_a_far_vehicle_on_a_path_that_cannot_meet_the_faulty_ones_is_never_tuned(batch40_runs):
+    cfg, c, _, tr = batch40_runs
+    i = 5
+    meet = routes_can_meet(cfg.intersection, cfg.vehicle.width + 0.5)
+    apart = [j for j in range(cfg.max_vehicles) if not meet[tr.route[j], tr.route[i]]]
+    assert apart
+    tuned_ever = set(np.concatenate([e["tuned"] for e in c.log]).tolist())
+    assert tuned_ever and not tuned_ever & set(apart)
+    dr = tr.r[..., 0] - tr.r_nominal[..., 0]
+    assert np.all(dr[:, apart] == 0.0)
+    # and the scope is not everyone on the road: at most a third of the cars driving at each decision
+    for e in c.log:
+        driving = tr.active[np.searchsorted(tr.t, e["t"] + 1e-9)].sum()
+        assert len(e["tuned"]) <= driving / 3, (e["t"], len(e["tuned"]), driving)
+
+
+def test_accepted_plans_keep_the_plant_limits(batch40_runs):
+    cfg, c, _, tr = batch40_runs
+    tol = ACCEPT_TOL
+    feasible = [e for e in c.log if e["worst_margin"] >= -tol]
+    assert feasible
+    for e in feasible:  # the predicted commands within [-b_max, a_max] and the speeds <= M
+        lo, hi = e["accel_range"]
+        assert -cfg.vehicle.max_brake - tol <= lo and hi <= cfg.vehicle.max_accel + tol, e["t"]
+        assert e["speed_max"] <= cfg.speed_limit + tol, e["t"]
+        assert e["worst_accel_room"] >= -tol
+    # a plan accepted by the supervisor's second rule (some gap the fault ate into cannot be restored)
+    # takes no command past its limit where the fallback keeps it, nor further past than the fallback
+    for e in c.log:
+        assert e["worst_accel_room"] >= min(e["worst_accel_room_fallback"], 0.0) - tol, e["t"]
+    # the plant then stays off its limits but for the boundary of a feasible row
+    assert summarize(tr)["limit_s"] <= 0.5
+
+
+# ---------------------------------------------------------------------- held-out reproducers
+@pytest.mark.parametrize("index", [9, 69])
+def test_held_out_reproducers_ftc_does_not_collide_where_nominal_does_not(index):
+    cfg, seed = held_out_draw(index)
+    nominal = summarize(rollout(cfg, NominalController(), seed))
+    assert nominal["collisions"] == 0
+    c = CollaborativeFTC()
+    tr = rollout(cfg, c, seed)
+    assert summarize(tr)["collisions"] == 0
+    # the FTC never acts while no declared faulty vehicle is on the road
+    faulty = np.isfinite(tr.detected_at)
+    on = (tr.active[:, faulty] & (tr.t[:, None] >= tr.detected_at[faulty][None])).any(axis=1)
+    assert all(on[np.searchsorted(tr.t, e["t"] + 1e-9)] or e["t"] < tr.t[0] for e in c.log)
 
 
 # ---------------------------------------------------------------------- bad input
