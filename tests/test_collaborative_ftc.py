@@ -162,13 +162,21 @@ def test_paper_variant_switches_off_when_its_constraints_fail(reproduce_runs, re
         assert np.all(tr.r == tr.r_nominal)
 
 
-def test_local_accommodation_cancels_the_fault():
-    cfg = REPRO.replace(demand={"n_min": 1, "n_max": 1}, horizon=25.0,
+@pytest.mark.parametrize("limits", [False, True])
+def test_local_accommodation_cancels_the_fault(limits):
+    """The steady lag f/k_p (3.6 m here) is gone.  On the limited plant the governor keeps the car
+    from catching up the ground it lost before the fault was declared (0.30 m measured), as a real
+    car at the speed limit would."""
+    cfg = REPRO.replace(demand={"n_min": 1, "n_max": 1}, horizon=25.0, vehicle={"limits": limits},
                         faults=[{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.9}])
     free = rollout(cfg.replace(faults=[]), None, 0, stop_when_done=False)
     tr = rollout(cfg, LocalAccommodation(), 0, stop_when_done=False)
     late = (tr.t > 18.0) & tr.active[:, 0]
-    np.testing.assert_allclose(tr.X[late, 0, 0], free.X[late, 0, 0], atol=0.02)  # the lag f/kp is gone
+    lag = free.X[late, 0, 0] - tr.X[late, 0, 0]
+    if limits:
+        assert np.all(lag >= 0.0) and lag.max() < 0.1 * 0.9 / cfg.vehicle.kp
+    else:
+        np.testing.assert_allclose(lag, 0.0, atol=0.02)
 
 
 def test_two_simultaneous_faults_are_handled():
