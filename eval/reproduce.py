@@ -37,8 +37,8 @@ from .run_example import markdown_table
 REPRODUCE_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "reproduce.yaml"
 REPRODUCE_SEED = 688
 TABLE_KEYS = ["controller", "collisions", "min_distance_m", "delta_violation_steps", "delta_violation_s",
-              "speeding_s", "max_decel_mps2", "limit_s", "governor_s", "mean_speed_ratio", "J", "energy_kJ", "detection_delay_s",
-              "f_hat_settle_s", "f_hat_steady_error"]
+              "speeding_s", "max_decel_mps2", "limit_s", "governor_s", "mean_speed_ratio", "J", "energy_kJ",
+              "detection_delay_s", "f_hat_settle_s", "f_hat_steady_error"]
 
 
 def controllers() -> list:

@@ -9,7 +9,7 @@ description: "learned policy vs nominal / FTC / CBF-QP, held-out seeds, 40 s"
 overrides:
   horizon: 40.0
   max_delta_r: 1000.0
-controllers: [nominal, ftc, cbf_qp, learned]
+controllers: [nominal, ftc, cbf_qp, learned, oracle_brake]  # oracle_brake: the unavoidable collisions
 baseline: nominal
 seeds: 32
 root_seed: 20261217

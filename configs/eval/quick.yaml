@@ -1,7 +1,8 @@
 # `cavftc eval` quick preset (scripts/run.sh): the reproduction plant (configs/reproduce.yaml: 10 CAVs,
 # slow loop k_p = 0.25 1/s^2, k_d = 1 1/s) over 50 s, fault-free, a bias family from the paper's small
 # fault to a large one, and an accident (`stop`); no FTC, local accommodation, the collaborative FTC
-# and the CBF-QP safety filter on 8 common seeds (160 episodes); and the throughput-delay curve of the
+# and the CBF-QP safety filter on 8 common seeds, beside the oracle_brake bound of the collisions physics makes
+# unavoidable (200 episodes); and the throughput-delay curve of the
 # FCFS reservation against a fixed-time light and an all-way stop over Poisson demand rates (fault-free,
 # 120 s, the nominal controller alone: 72 episodes).
 description: "quick eval: reproduction plant, 50 s, 8 seeds"
@@ -9,7 +10,7 @@ base: ../reproduce.yaml
 overrides:
   horizon: 50.0
   max_delta_r: 1000.0   # room to brake to a standstill (the CBF-QP needs it; README)
-controllers: [nominal, local, ftc, cbf_qp]
+controllers: [nominal, local, ftc, cbf_qp, oracle_brake]  # oracle_brake: the unavoidable collisions
 baseline: nominal
 seeds: 8
 root_seed: 20261215
