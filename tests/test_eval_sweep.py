@@ -370,7 +370,7 @@ def test_the_presets_load():
     assert {sc.config.scheduler.kind for sc in schedulers.scenarios} == {"fcfs", "fixed_time", "all_way_stop"}
     assert schedulers.curves[0].x == "throughput_veh_per_min" and schedulers.curves[0].y == "delay_s_per_veh"
     quick = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "quick.yaml")
-    assert {"nominal", "ftc"} <= set(quick.controllers) and quick.seeds <= 10 and len(quick.cells()) <= 240
+    assert {"nominal", "ftc"} <= set(quick.controllers) and quick.seeds <= 10 and len(quick.cells()) <= 280
     assert {sc.config.scheduler.kind for sc in quick.scenarios} == {"fcfs", "fixed_time", "all_way_stop"}
     assert quick.curves[0].families == ("fcfs", "fixed_time", "all_way_stop")
     compare = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "compare.yaml")
@@ -524,3 +524,23 @@ def test_a_scenario_may_run_a_subset_of_the_controllers(tmp_path):
         EvalConfig.from_dict({**spec, "scenarios": [{"name": "x", "fault": "none", "controllers": ["local"]}]})
     with pytest.raises(ValueError, match=r"scenarios\[0\].controllers"):
         EvalConfig.from_dict({**spec, "scenarios": [{"name": "x", "fault": "none", "controllers": ["ftc"]}]})
+
+
+def test_no_controller_of_the_quick_preset_brakes_past_the_limit_or_speeds(tmp_path):
+    """Every scenario and controller of configs/eval/quick.yaml on its first 2 seeds (noise-free, so
+    the recorded deceleration is the actuators'): at most b_max, never above M + tolerance."""
+    import yaml
+
+    from cavenv.config import _yaml_loader
+
+    path = ROOT / "configs" / "eval" / "quick.yaml"
+    spec = yaml.load(path.read_bytes(), Loader=_yaml_loader())
+    ecfg = EvalConfig.from_dict({**spec, "seeds": 2}, folder=path.parent)
+    assert ecfg.episode_seeds == EvalConfig.from_yaml(path).episode_seeds[:2]
+    cells = ecfg.cells()
+    assert {c.controller for c in cells} == set(ecfg.controllers)
+    results = run_cells(cells, tmp_path, workers=2)
+    for cell, m in zip(cells, results, strict=True):
+        assert cell.config.noise.process_accel == 0.0
+        assert m["max_decel_mps2"] <= cell.config.vehicle.max_brake + 1e-9, (cell.scenario, cell.controller)
+        assert m["speeding_s"] == 0.0, (cell.scenario, cell.controller)

@@ -237,12 +237,18 @@ def test_ci_sweep_ftc_never_collides_where_nominal_does_not(ci_sweep):
 
 def test_ci_sweep_nobody_speeds_and_nobody_brakes_past_the_limit(ci_sweep):
     """The governor makes speeding impossible (cavenv.vehicle_limits), for every controller; and no
-    controller, the oracle included, brakes a car harder than b_max."""
+    controller, the oracle included, brakes a car harder than b_max.  The recorded deceleration
+    includes the process noise of the lossy draws, a disturbance outside the actuator: there it may
+    exceed b_max by 5 standard deviations of the noise's speed change per step (q / sqrt(dt))."""
+    noisy = 0
     for r in ci_sweep[1]["draws"]:
-        b_max = sample_draw(8, r["index"]).config().vehicle.max_brake
+        cfg = sample_draw(8, r["index"]).config()
+        allowance = 5.0 * cfg.noise.process_accel / np.sqrt(cfg.dt) + 1e-9
+        noisy += allowance > 1e-9
         for c in safety_sweep.CONTROLLERS:
             assert r[f"{c}_speeding_s"] == 0.0, (r["index"], c)
-            assert r[f"{c}_max_decel_mps2"] <= b_max + 1e-9, (r["index"], c)
+            assert r[f"{c}_max_decel_mps2"] <= cfg.vehicle.max_brake + allowance, (r["index"], c)
+    assert 0 < noisy < len(ci_sweep[1]["draws"])  # both kinds of draws are checked
 
 
 def test_ci_sweep_has_no_false_alarms(ci_sweep):
