@@ -84,29 +84,25 @@ class OracleBrake:
 
     def braking_set(self, obs: ControllerInput) -> np.ndarray:
         """(N,) bool: the vehicles that brake now (module docstring), grown to its fixed point from
-        the faulty ones; vehicles that joined stay in it."""
+        the faulty ones; vehicles that joined stay in it.  Each round tests every driving vehicle
+        not yet braking against every braking one at once (arrays over the pairs)."""
         lanes, route, p = self.lanes, obs.route, obs.X[:, 0]
-        stop_at = p + obs.X[:, 2] ** 2 / (2.0 * self.cfg.vehicle.max_brake)  # braking at b_max [m]
         on = obs.active
         B = (self._braking | self._faulty) & on
+        stop_at = p + obs.X[:, 2] ** 2 / (2.0 * self.cfg.vehicle.max_brake)  # braking at b_max [m]
         while True:
-            grow = np.zeros_like(B)
-            for j in np.flatnonzero(B):
-                b = route[j]
-                for i in np.flatnonzero(on & ~B & ~grow):
-                    a = route[i]
-                    if np.isnan(lanes.gap[a, b]):
-                        continue
-                    if a == b:
-                        hit = p[i] < p[j]
-                    else:
-                        reach = self._faulty[j] or stop_at[j] - lanes.ref[b, a] >= lanes.zone_lo[b, a]
-                        u_i, u_j = p[i] - lanes.ref[a, b], p[j] - lanes.ref[b, a]
-                        hit = reach and u_j <= lanes.zone_hi[b, a] and (u_i < lanes.zone_lo[a, b] or u_i < u_j)
-                    grow[i] |= hit
+            i, j = np.flatnonzero(on & ~B), np.flatnonzero(B)
+            if not len(i) or not len(j):
+                return B
+            a, b = route[i][:, None], route[j][None, :]
+            u_i, u_j = p[i][:, None] - lanes.ref[a, b], p[j][None, :] - lanes.ref[b, a]
+            reach = self._faulty[j][None, :] | (stop_at[j][None, :] - lanes.ref[b, a] >= lanes.zone_lo[b, a])
+            cross = reach & (u_j <= lanes.zone_hi[b, a]) & ((u_i < lanes.zone_lo[a, b]) | (u_i < u_j))
+            hit = np.where(a == b, p[i][:, None] < p[j][None, :], cross) & ~np.isnan(lanes.gap[a, b])
+            grow = hit.any(axis=1)
             if not grow.any():
                 return B
-            B |= grow
+            B[i[grow]] = True
 
     def act(self, obs: ControllerInput) -> np.ndarray:
         dr = np.zeros((len(obs.active), 2))
