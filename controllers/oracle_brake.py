@@ -4,11 +4,13 @@ r"""The physical limit of safety: an oracle that brakes every vehicle that needs
 (:mod:`cavenv.vehicle_limits`): it knows every fault of the schedule from its onset (a privileged
 controller, like ``oracle_ftc``) and, one decision step after the first onset, brakes at the
 plant's limit b_max = ``vehicle.max_brake`` every vehicle whose path can still meet a faulty or a
-braking one, and holds it at a standstill to the end.  A collision this oracle still has is
-taken as **unavoidable** for that draw: no controller that acts through the set-points (and so
-through the same brakes) after the same delay could have stopped in time.  The tables show each
-controller's collisions beside it ("k of n, unavoidable u").  It is a bound for reading the
-tables, not a controller to deploy (it stops the traffic).
+braking one, and holds it at a standstill to the end.  It is one strong attempt at avoiding
+a collision with the brakes alone; the tables count a draw as **unavoidable** when no controller
+they ran, this oracle included, got through it without a collision ("k of n, unavoidable u": an
+upper bound of what physics makes unavoidable).  The oracle alone is no bound: braking everyone in
+dense traffic can cause collisions that a milder law avoids (measured: 8 crashed cars on a
+near-capacity Poisson run with a -1 m/s^2 bias, where nominal has none).  It is a reference for
+reading the tables, not a controller to deploy (it stops the traffic).
 
 **Who brakes.**  The set B starts as the faulty vehicles (their own actuators do what they can
 with the fault) and grows to a fixed point: a driving vehicle i on route a joins B when, for some

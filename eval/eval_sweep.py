@@ -50,9 +50,11 @@ Outputs in ``--out`` (besides ``cells/`` and ``episodes.parquet``):
   finite (``min_distance_m`` is inf when no two cars were ever on the road together, a
   ``detection_delay_s`` NaN when the fault was not declared): the CSV also has ``<m>_lo``,
   ``<m>_hi`` and ``<m>_n`` (episodes counted).  Where a scenario also runs ``oracle_brake``
-  (:mod:`controllers.oracle_brake`), every row of it shows the episodes the oracle collides in too,
-  as the collisions physics makes unavoidable on the same draws ("k/n ...; unavoidable u/n",
-  CSV column ``unavoidable``; empty where the oracle did not run);
+  (:mod:`controllers.oracle_brake`), every row of it shows how many of the seeds no controller of
+  the scenario got through without a collision, the oracle included ("k/n ...; unavoidable u/n",
+  CSV column ``unavoidable``; empty where the oracle did not run): an upper bound of the collisions
+  physics makes unavoidable on those draws (the oracle alone is no bound: braking everyone can cause
+  collisions a milder law avoids);
 * ``paired.md`` / ``paired.csv``: per scenario and controller other than the baseline, the mean
   paired difference controller - baseline over the common seeds (the collision indicator and
   every metric; a seed counts for a metric when both values are finite) with its bootstrap interval;
@@ -452,8 +454,8 @@ def summary_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
     rows, n, k = [], ecfg.seeds, 0
     for sc in ecfg.scenarios:
         names = ecfg.controllers_of(sc)
-        at = k + n * names.index(ORACLE) if ORACLE in names else None
-        unavoidable = "" if at is None else sum(int(r["collisions"] > 0) for r in results[at:at + n])
+        hit = np.array([[r["collisions"] > 0 for r in results[k + n * c:k + n * (c + 1)]] for c in range(len(names))])
+        unavoidable = int(hit.all(axis=0).sum()) if ORACLE in names else ""
         for ctrl in names:
             runs = results[k:k + n]
             k += n

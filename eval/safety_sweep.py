@@ -59,7 +59,9 @@ Tables (``summary.md``, ``summary.csv``; one row per draw in ``draws.csv``) for 
 channels: these draws are also in the first two groups), and, over the kinds of the first two
 groups, ``batch N >= 25`` and ``poisson >= 0.2 veh/s`` (the dense end of the distribution).  Per
 group: the draws n; runs where the FTC collides and nominal does not (count, rate, 95 % Wilson
-interval); the collision rate of each controller (Wilson) and of the oracle (unavoidable); the
+interval); the collision rate of each controller (Wilson), the oracle's, and the draws on which
+all three collide (unavoidable, an upper bound of what physics makes unavoidable; the oracle alone
+is no bound, :mod:`controllers.oracle_brake`); the
 paired difference FTC - nominal of the collision rate (95 % BCa bootstrap over draws); the
 vehicle-seconds at the speed governor of nominal and FTC (mean with bootstrap interval) and the
 runs with any speeding above M + tolerance (0 by construction); runs with a false alarm for each
@@ -255,6 +257,7 @@ def summarize_group(name: str, records: list[dict]) -> dict:
     diff = bootstrap_mean_ci(ftc.astype(float) - nom.astype(float))
     row = {"group": name, "draws": n, **_rate("ftc_only_collision", int(np.sum(ftc & ~nom)), n),
            **{k: v for c in CONTROLLERS for k, v in _rate(f"{c}_collision", int(hit[c].sum()), n).items()},
+           **_rate("unavoidable", int(np.all([hit[c] for c in CONTROLLERS], axis=0).sum()), n),
            "collision_rate_diff": diff[0], "collision_rate_diff_lo": diff[1], "collision_rate_diff_hi": diff[2]}
     for ctrl in ("nominal", "ftc"):
         for key in ("governor_s", "speeding_s"):
@@ -284,7 +287,7 @@ def markdown_summary(rows: list[dict]) -> str:
             "FTC collides, nominal not": lambda r: _fmt_rate(r, "ftc_only_collision"),
             "collision rate nominal": lambda r: _fmt_rate(r, "nominal_collision"),
             "collision rate FTC": lambda r: _fmt_rate(r, "ftc_collision"),
-            "unavoidable (oracle)": lambda r: _fmt_rate(r, "oracle_brake_collision"),
+            "unavoidable (all three collide)": lambda r: _fmt_rate(r, "unavoidable"),
             "FTC − nominal": lambda r: "–" if not r["draws"] else
             f"{r['collision_rate_diff']:.3f} [{r['collision_rate_diff_lo']:.3f}, {r['collision_rate_diff_hi']:.3f}]",
             "governor nominal [veh·s]": lambda r: _fmt_mean(r, "nominal_governor_s"),

@@ -414,11 +414,13 @@ def test_summary_and_paired_rows_known_answers():
 def test_rows_show_the_oracles_collisions_as_unavoidable():
     ecfg = EvalConfig.from_dict(_spec(seeds=3, controllers=["nominal", "oracle_brake"],
                                       scenarios=[{"name": "s", "fault": "none"}], metrics=["min_distance_m"]))
-    runs = [{"collisions": c, "min_distance_m": 3.0, "J": 1.0} for c in (1, 2, 0, 0, 1, 0)]  # nominal 2/3, oracle 1/3
+    # nominal collides on seeds 0, 1, the oracle on 1, 2: only seed 1 nobody got through
+    runs = [{"collisions": c, "min_distance_m": 3.0, "J": 1.0} for c in (1, 2, 0, 0, 1, 3)]
     rows = summary_rows(ecfg, runs)
     assert [(r["controller"], r["episodes_with_collision"], r["unavoidable"]) for r in rows] == [
-        ("nominal", 2, 1), ("oracle_brake", 1, 1)]
+        ("nominal", 2, 1), ("oracle_brake", 2, 1)]
     assert "2/3 = 0.667 [" in summary_markdown(ecfg, rows) and "; unavoidable 1/3 |" in summary_markdown(ecfg, rows)
+    # the oracle alone is no bound: where it collides and nominal does not, the draw is not unavoidable
     plain = EvalConfig.from_dict(_spec(seeds=3, scenarios=[{"name": "s", "fault": "none"}], metrics=["J"]))
     assert summary_rows(plain, runs)[0]["unavoidable"] == ""
     assert "unavoidable" not in summary_markdown(plain, summary_rows(plain, runs))
