@@ -200,15 +200,21 @@ def _state_at(cfg, seed, k):
     return params, sc, batch, st
 
 
-def test_prediction_matches_the_simulator_over_the_window():
-    # the linear plant (the limits off): the prediction is its exact model; with the limits on it is
-    # the plant's on the plans that keep the limit rows (test_accepted_plans_keep_the_plant_limits)
+def _linear_plant_with_a_fault():
+    """The linear plant (limits off) at step 300 of seed 0, with a -0.5 m/s^2 bias on vehicle 1 from 0 s:
+    (cfg, params, scenario, batch, state, the driving vehicles, the faulty ones)."""
     cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}],
                                "vehicle": {"limits": False}})
     params, sc, batch, st = _state_at(cfg, 0, 300)
-    active = st.status[0] == DRIVING
     faulty = np.zeros(cfg.max_vehicles, dtype=bool)
     faulty[1] = True
+    return cfg, params, sc, batch, st, st.status[0] == DRIVING, faulty
+
+
+def test_prediction_matches_the_simulator_over_the_window():
+    # the linear plant (the limits off): the prediction is its exact model; with the limits on it is
+    # the plant's on the plans that keep the limit rows (test_accepted_plans_keep_the_plant_limits)
+    cfg, params, sc, batch, st, active, faulty = _linear_plant_with_a_fault()
     P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.full(10, -0.5), faulty,
                        10.0, 5, route=sc.route)
     sim = st
@@ -247,12 +253,7 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
 def test_predicted_commands_are_the_loops_acceleration():
     """a_nom and Ga are the commands k_p (r - p) - k_d p_dot + u_c + f of the affected vehicles: on
     the linear plant their sum over a sample is the predicted change of speed (to O(dt))."""
-    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 1, "onset": 0.0, "kind": "bias", "magnitude": -0.5}],
-                               "vehicle": {"limits": False}})
-    params, sc, batch, st = _state_at(cfg, 0, 300)
-    active = st.status[0] == DRIVING
-    faulty = np.zeros(cfg.max_vehicles, dtype=bool)
-    faulty[1] = True
+    cfg, params, sc, batch, st, active, faulty = _linear_plant_with_a_fault()
     tuned = active & ~faulty
     tuned[np.flatnonzero(tuned)[::2]] = False  # half of them: the others are affected only as followers
     P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.full(10, -0.5), faulty,
