@@ -29,7 +29,7 @@ W_Y, W_U = W_KALMAN + KALMAN_WORK_ROWS, W_KALMAN + KALMAN_WORK_ROWS + 1
 N_WORK = W_U + 1
 
 # columns of an input record u: the set-point r_p, r_q [m], the coupling and the known drag [m/s^2], and
-# the physical limit that bound the step (cavenv.vehicle_limits LIMIT_*: the vehicle's own controller
-# knows when its brakes or drive are at their limit or its governor cuts in)
+# the physical limits that bound the step (cavenv.vehicle_limits: the actuator's LIMIT_* plus GOVERNED; the
+# vehicle's own controller knows when its brakes or drive are at their limit or its governor cuts in)
 U_RP, U_RQ, U_C, U_DRAG, U_LIMIT = range(5)
 N_U = 5

@@ -136,7 +136,16 @@ from .v2v_channel import (
     channel_step,
     ring_length,
 )
-from .vehicle_limits import GOVERNOR_TOL, LIMIT_FREE, LIMIT_GOVERNOR, constant_accel, govern, limit_slab, saturate
+from .vehicle_limits import (
+    GOVERNED,
+    GOVERNOR_TOL,
+    LIMIT_FREE,
+    LIMIT_GOVERNOR,
+    constant_accel,
+    govern,
+    limit_slab,
+    saturate,
+)
 
 # Columns of the per-vehicle accumulator filled by one call of the kernel.
 # A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].
@@ -550,7 +559,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 p1, v1, cut = govern(X[b, i, 0], X[b, i, 2], x0, v_old[i], v_gov, dt)
                 X[b, i, 0], X[b, i, 2] = p1, v1
                 if cut > 0.0:  # the message says so (the estimators hold f_hat) however small the cut
-                    u_msg[i, U_LIMIT] = LIMIT_GOVERNOR
+                    u_msg[i, U_LIMIT] += GOVERNED
                     if cut > GOVERNOR_TOL:  # the metrics count it when it is more than round-off
                         limit[i] = LIMIT_GOVERNOR
                 if noise_on:  # a disturbance, not the actuator: outside the limits

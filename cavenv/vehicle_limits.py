@@ -54,6 +54,9 @@ from .group_model import speed_floor
 
 # what bound a vehicle's step (recorded per physics step: cavenv.simulator R_LIMIT, Trajectory.limit)
 LIMIT_FREE, LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR = 0, 1, 2, 3
+# a message's limit code: the actuator's (LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE), plus GOVERNED when the
+# governor cut the step (however little), so that a step at the drive limit and then the governor is both
+GOVERNED = 4
 GOVERNOR_TOL = 1e-6  # [m/s] a step counts as governed in the metrics when the governor takes off more than this
 
 
@@ -108,18 +111,20 @@ def govern(p, v, p0, v0, v_max, dt):
 @njit(cache=True, inline="always")
 def limit_prediction(x, p0, v0, code, a_d, dm):
     """An estimator's one-step prediction ``x`` [p, q, p_dot, q_dot] (the linear ZOH step from
-    ``p0`` [m], ``v0`` [m/s], in place) through the limit that bound the plant's step, ``code``
-    (LIMIT_*, from the vehicle's message): at an actuator limit the step at constant acceleration
-    at the bound plus the drag ``a_d`` [m/s^2]; at the governor the step held at M; then the
-    speed floor.  The limits are packed in ``dm[D_LIM]`` (:func:`cavenv.diagnosis.diagnosis_matrices`).
-    Returns whether a limit bound the step: the fault is then not observable (the applied
-    acceleration does not depend on it), and the estimators hold f_hat."""
+    ``p0`` [m], ``v0`` [m/s], in place) through the limits that bound the plant's step, ``code``
+    (from the vehicle's message: LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE, plus GOVERNED): at an
+    actuator limit the step at constant acceleration at the bound plus the drag ``a_d`` [m/s^2];
+    if governed, then the step held at M; then the speed floor.  The limits are packed in
+    ``dm[D_LIM]`` (:func:`cavenv.diagnosis.diagnosis_matrices`).  Returns whether a limit bound the
+    step: the fault is then not observable (the applied acceleration does not depend on it), and the
+    estimators hold f_hat."""
     a_max, b_max, v_max, dt = dm[D_LIM, 0, 2], dm[D_LIM, 0, 3], dm[D_LIM, 0, 4], dm[D_LIM, 1, 0]
-    if code == LIMIT_ACCEL:
+    actuator = code % GOVERNED
+    if actuator == LIMIT_ACCEL:
         x[0], x[2] = constant_accel(p0, v0, a_max + a_d, dt)
-    elif code == LIMIT_BRAKE:
+    elif actuator == LIMIT_BRAKE:
         x[0], x[2] = constant_accel(p0, v0, -b_max + a_d, dt)
-    if code != LIMIT_FREE:
+    if code >= GOVERNED:
         p, v, _ = govern(x[0], x[2], p0, v0, v_max, dt)
         x[0], x[2] = p, v
     speed_floor(x, p0)
