@@ -69,7 +69,7 @@ class VehicleConfig(_Validated):
                                 "(at most max_brake when the limits are on)")
     limits: bool = _f(True, doc="physical limits of the plant (the nonlinearity aleph(x) of (22), "
                       "cavenv.vehicle_limits): the applied acceleration within [-max_brake, max_accel] and a speed "
-                      "governor at speed_limit; off: the unlimited linear plant of (2)-(5)")
+                      "governor at speed_limit + speed_tolerance; off: the unlimited linear plant of (2)-(5)")
     max_accel: float = _f(3.0, 0.1, 20.0, "m/s^2", "largest applied acceleration (a mid-size passenger car: "
                           "0-100 km/h in about 9 s, 3.1 m/s^2 on average)", lo_open=True)
     max_brake: float = _f(9.0, 0.1, 20.0, "m/s^2", "largest applied deceleration (emergency braking on dry "

@@ -246,7 +246,7 @@ class SimParams:
             dt=cfg.dt, kp=v.kp, kd=v.kd, kc=v.kc, speed_limit=cfg.speed_limit, speed_tolerance=cfg.speed_tolerance,
             delta=cfg.delta, half_length=0.5 * v.length, half_width=0.5 * v.width, emergency_decel=v.emergency_decel,
             max_accel=v.max_accel if v.limits else np.inf, max_brake=v.max_brake if v.limits else np.inf,
-            governor=cfg.speed_limit if v.limits else np.inf,
+            governor=cfg.speed_limit + cfg.speed_tolerance if v.limits else np.inf,
             estimator=_ESTIMATOR_CODES[d.estimator], gamma=observer.gamma, threshold=d.threshold, hold=d.hold,
             f_max=d.f_max, observer_pole=d.observer_pole, mass=e.mass, aero=aero,
             rolling=e.rolling_resistance * e.mass * e.gravity, efficiency=e.drivetrain_efficiency,

@@ -10,11 +10,17 @@ the speed at or below M:
 
     a^{act}_i = k_p (r_{p,i} - p_i) - k_d \dot p_i + u^c_i + f_i,\qquad
     \ddot p_i = \mathrm{sat}_{[-b_{max},\, a_{max}]}\big(a^{act}_i\big) + a^d_i,
-    \qquad 0 \le \dot p_i \le M,
+    \qquad 0 \le \dot p_i \le M + \epsilon_v,
 
 with :math:`a_{max}` = ``vehicle.max_accel``, :math:`b_{max}` = ``vehicle.max_brake`` [m/s^2],
 :math:`a^d_i` the air drag (21) (a resistance, not the actuator's) and the governor at
-M = ``speed_limit`` [m/s].  The lateral loop is not limited (Delta r_q = 0 for every shipped
+M + :math:`\epsilon_v`, M = ``speed_limit`` [m/s] and :math:`\epsilon_v` = ``speed_tolerance``
+(0.05 m/s, the tolerance of the speeding count of (8)), so that speeding is impossible while a car
+cruising at M on its plan does not push against the governor at every wobble of its loop or of the
+process noise.  With the governor at M itself, a cruising car was cut on about half its steps,
+and the steps the noise had not pushed up, the only ones the estimators learn from there, biased
+f_hat: false alarms in 21 of 104 lossy-channel safety draws (root seed 4242, 320 draws), none
+without the limits.  The lateral loop is not limited (Delta r_q = 0 for every shipped
 controller).  ``vehicle.limits: false`` gives the unlimited linear plant of (2)-(5), bit for bit.
 
 **Integration.**  The limits are applied per physics step, the way a sampled actuator limiter
@@ -70,7 +76,7 @@ def limit_slab(cfg: CAVConfig | None) -> np.ndarray:
         v = cfg.vehicle
         slab[0, 0], slab[0, 1], slab[1, 0] = v.kp, v.kd, cfg.dt
         if v.limits:
-            slab[0, 2:5] = v.max_accel, v.max_brake, cfg.speed_limit
+            slab[0, 2:5] = v.max_accel, v.max_brake, cfg.speed_limit + cfg.speed_tolerance
     return slab
 
 

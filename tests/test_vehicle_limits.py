@@ -75,7 +75,7 @@ def _continuous(tr, cfg):
     and the floor, r_p held over each physics step as the kernel holds it, by solve_ivp (events at
     the standstill and at M), from the vehicle's first state on."""
     v = cfg.vehicle
-    M, dt = cfg.speed_limit, cfg.dt
+    M, dt = cfg.speed_limit + cfg.speed_tolerance, cfg.dt  # the governor
     k = np.flatnonzero(tr.active[:, 0])
     x = np.array([tr.X[k[0], 0, 0], tr.X[k[0], 0, 2]])
     out = [x.copy()]
@@ -128,7 +128,7 @@ def test_no_applied_acceleration_beyond_the_limits_and_no_speed_above_m():
     moving = tr.active[1:, 0] & tr.active[:-1, 0]
     assert a[moving].min() >= -cfg.vehicle.max_brake - 1e-9
     assert a[moving].max() <= cfg.vehicle.max_accel + 1e-9
-    assert tr.X[tr.active[:, 0], 0, 2].max() <= cfg.speed_limit
+    assert tr.X[tr.active[:, 0], 0, 2].max() <= cfg.speed_limit + cfg.speed_tolerance
     m = summarize(tr)
     assert m["max_decel_mps2"] == pytest.approx(cfg.vehicle.max_brake)
     assert m["speeding_s"] == 0.0 and m["limit_s"] > 0.0 and m["governor_s"] > 0.0
@@ -143,7 +143,7 @@ def test_any_set_point_sequence_stays_within_the_limits(steps, a_max, b_max):
     moving = tr.active[1:, 0] & tr.active[:-1, 0]
     assert a[moving].min(initial=0.0) >= -b_max - 1e-9
     assert a[moving].max(initial=0.0) <= a_max + 1e-9
-    assert tr.X[:, 0, 2].max() <= cfg.speed_limit and tr.X[:, 0, 2].min() >= 0.0
+    assert tr.X[:, 0, 2].max() <= cfg.speed_limit + cfg.speed_tolerance and tr.X[:, 0, 2].min() >= 0.0
 
 
 def test_limits_off_is_the_unlimited_linear_plant():
