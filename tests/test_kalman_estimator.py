@@ -13,7 +13,7 @@ from cavenv.group_model import DiscreteVehicle
 from cavenv.kalman_estimator import design_kalman, kalman_predict, kalman_update
 from cavenv.schedule import build_scenario
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
-from cavenv.vehicle_limits import LIMIT_GOVERNOR, limit_slab
+from cavenv.vehicle_limits import limit_slab
 
 NOISY = {"process_accel": 0.02, "position": 0.01, "speed": 0.01}
 
@@ -97,21 +97,18 @@ def test_the_kalman_estimate_converges_under_noise():
 
 
 @pytest.mark.parametrize("est", ["kalman", "adaptive_observer"])
-def test_on_the_limited_plant_a_car_cruising_at_the_governor_holds_its_estimate(est):
-    """With the limits on, a car cruising at M pushes against the governor now and then (noise),
-    and on those steps the fault does not act: f_hat holds (cavenv.vehicle_limits.limit_prediction).
-    No false alarm before the fault, detection within a second, and late f_hat within 10 % of the
-    fault on average (measured: the Kalman filter -0.026 m/s^2 off, against -0.01 on the linear
-    plant: the steps the governor cuts are those the noise pushed up, so the free steps the
-    estimate learns from lean the other way)."""
+def test_on_the_limited_plant_a_cruising_car_reads_as_before(est):
+    """With the limits on (the governor at M + speed_tolerance, cavenv.vehicle_limits), a car cruising
+    at M under noise does not push against the governor, so its estimate is the linear plant's: no
+    false alarm before the fault, detection within a second, late f_hat unbiased.  (With the
+    governor at M itself the estimators learnt only from the steps the noise had not pushed up:
+    f_hat drifted, a prior swing stuck at +0.8 m/s^2.)"""
     tr = _faulty_run(est, NOISY)
     early = tr.active[:, 0] & (tr.t < 5.0)
-    assert (tr.limit[early, 0] == LIMIT_GOVERNOR).any()  # the case exercises the governor
     assert np.abs(tr.f_hat[early, 0][100:]).max() < 0.2
     assert 5.0 < tr.detected_at[0] < 6.0
     late = tr.active[:, 0] & (tr.t > 12.0)
-    assert (tr.limit[late, 0] == LIMIT_GOVERNOR).any()
-    assert abs(np.mean(tr.f_hat[late, 0] + 0.5)) < 0.05
+    assert abs(np.mean(tr.f_hat[late, 0] + 0.5)) < 0.02
 
 
 def test_without_noise_the_kalman_filter_finds_the_fault_exactly():
