@@ -165,8 +165,8 @@ def test_bad_actions_and_order_of_calls():
 def test_rewards_and_infos_of_an_episode_sum_to_J_and_the_energy_of_summarize(fixed):
     """The reward is J of (12) / M^2 (penalties off), and a joining vehicle's partial first step
     counts: on configs/reproduce.yaml, seed 688, the infos' energy was 755.95 kJ, short of
-    summarize's 756.38 kJ, before the partial step was carried (on the linear plant; 756.29 kJ with
-    the physical limits, the governor trimming the loop's overshoots above M)."""
+    summarize's 756.38 kJ, before the partial step was carried (the same with the physical limits:
+    their governor, at M + speed_tolerance, never cuts the nominal loop's overshoots of this run)."""
     from cavenv.metrics import summarize
     from cavenv.rollout import rollout
 
@@ -180,7 +180,7 @@ def test_rewards_and_infos_of_an_episode_sum_to_J_and_the_energy_of_summarize(fi
         E += sum(i["energy_J"] for i in info.values())
         J += sum(i["objective"] for i in info.values())
     m = summarize(rollout(env.config, None, 688))
-    assert m["energy_kJ"] == pytest.approx(756.29, abs=0.005)
+    assert m["energy_kJ"] == pytest.approx(756.38, abs=0.005)
     assert E / 1e3 == pytest.approx(m["energy_kJ"], rel=1e-12)
     assert J == pytest.approx(m["J"], rel=1e-12)
     assert R == pytest.approx(-J / env.config.speed_limit ** 2, rel=1e-12)
