@@ -534,9 +534,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         :math:`w_k = L z_k` of (20) (``noise.process_accel``); a car held by a "stop" fault stays
         where it is.  While an actuator limit binds (``limit``), p and p_dot follow the exact step
         at constant acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`);
-        then the speed governor at M (:func:`~cavenv.vehicle_limits.govern`), the process noise
-        (a disturbance outside the actuator, so not limited), and speeds are floored at 0 (p
-        does not go back).  A vehicle whose p [m] passes the end of its route
+        then the process noise (a disturbance outside the actuator limits), the speed governor
+        at M + tolerance (:func:`~cavenv.vehicle_limits.govern`: it holds the speed whatever pushed
+        it, so speeding is impossible), and speeds are floored at 0 (p does not go back).  A vehicle whose p [m] passes the end of its route
         exits (``acc[A_EXITED_NOW]``).  Sets ``moved`` and ``p_old``, ``v_old`` (p [m] and
         p_dot [m/s] before the step), and the applied deceleration into ``acc[A_MAX_DECEL]``."""
         for i in range(N):
@@ -556,18 +556,18 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
                 if limit[i] != LIMIT_FREE:
                     X[b, i, 0], X[b, i, 2] = constant_accel(x0, v_old[i], a_lim[i], dt)
+                if noise_on:  # a disturbance outside the actuator limits (the governor holds the speed, below)
+                    z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
+                    z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
+                    for c in range(4):
+                        X[b, i, c] += (dm[D_NOISE, c, 0] * z0 + dm[D_NOISE, c, 1] * z1 + dm[D_NOISE, c, 2] * z2
+                                       + dm[D_NOISE, c, 3] * z3)
                 p1, v1, cut = govern(X[b, i, 0], X[b, i, 2], x0, v_old[i], v_gov, dt)
                 X[b, i, 0], X[b, i, 2] = p1, v1
                 if cut > 0.0:  # the message says so (the estimators hold f_hat) however small the cut
                     u_msg[i, U_LIMIT] += GOVERNED
                     if cut > GOVERNOR_TOL:  # the metrics count it when it is more than round-off
                         limit[i] = LIMIT_GOVERNOR
-                if noise_on:  # a disturbance, not the actuator: outside the limits
-                    z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
-                    z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)
-                    for c in range(4):
-                        X[b, i, c] += (dm[D_NOISE, c, 0] * z0 + dm[D_NOISE, c, 1] * z1 + dm[D_NOISE, c, 2] * z2
-                                       + dm[D_NOISE, c, 3] * z3)
                 if X[b, i, 2] < 0.0:
                     X[b, i, 2] = 0.0
                     if X[b, i, 0] < x0:

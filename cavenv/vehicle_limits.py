@@ -28,10 +28,11 @@ works: the command is evaluated at the start of the step, t_k.  If it is inside 
 step is the exact ZOH step of the linear loop (:mod:`cavenv.group_model`).  If it is outside, the
 step is one of constant acceleration at the bound, which is integrated exactly
 (:func:`constant_accel`; a car braking to a standstill inside the step stops there).  Then the
-governor (:func:`govern`): when the step would end above M, the speed reaches M at
-:math:`t_s = (M - \dot p_k)/\bar a` with the step's mean acceleration :math:`\bar a` and is held at
-M for the rest of the step (exact for a constant-acceleration step); then the speed floor
-:math:`\dot p \ge 0` as before.  The error of evaluating the limit at t_k rather than at the
+process noise (a disturbance, outside the actuator limits), then the governor (:func:`govern`):
+when the step would end above :math:`v_g` = M + :math:`\epsilon_v`, the speed reaches :math:`v_g` at
+:math:`t_s = (v_g - \dot p_k)/\bar a` with the step's mean acceleration :math:`\bar a` and is held
+there for the rest of the step (exact for a constant-acceleration step; the governor holds the
+speed whatever pushed it, so no run speeds); then the speed floor :math:`\dot p \ge 0` as before.  The error of evaluating the limit at t_k rather than at the
 instant the command crosses it is one step's worth of the command's change at each switch: against
 ``scipy.integrate.solve_ivp`` with events on the continuous saturated loop (an emergency stop at
 the brake limit, then the drive limit and the governor) it is 0.34 mm in position and 0.16 mm/s in
