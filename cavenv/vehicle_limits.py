@@ -32,11 +32,12 @@ process noise (a disturbance, outside the actuator limits), then the governor (:
 when the step would end above :math:`v_g` = M + :math:`\epsilon_v`, the speed reaches :math:`v_g` at
 :math:`t_s = (v_g - \dot p_k)/\bar a` with the step's mean acceleration :math:`\bar a` and is held
 there for the rest of the step (exact for a constant-acceleration step; the governor holds the
-speed whatever pushed it, so no run speeds); then the speed floor :math:`\dot p \ge 0` as before.  The error of evaluating the limit at t_k rather than at the
-instant the command crosses it is one step's worth of the command's change at each switch: against
-``scipy.integrate.solve_ivp`` with events on the continuous saturated loop (an emergency stop at
-the brake limit, then the drive limit and the governor) it is 0.34 mm in position and 0.16 mm/s in
-speed at dt = 0.01 s, and falls as dt^2 (3.7 um at dt = 0.001 s) (``tests/test_vehicle_limits.py``).
+speed whatever pushed it, so no run speeds); then the speed floor :math:`\dot p \ge 0` as before.
+The error of evaluating the limit at t_k rather than at the instant the command crosses it is one step's
+worth of the command's change at each switch: against ``scipy.integrate.solve_ivp`` with events on the
+continuous saturated loop (an emergency stop at the brake limit, then the drive limit and the governor) it
+is 0.34 mm in position and 0.16 mm/s in speed at dt = 0.01 s, and falls as dt^2 (3.7 um at dt = 0.001 s)
+(``tests/test_vehicle_limits.py``).
 
 **Diagnosis.**  A vehicle's own controller knows when its drive or brakes are at their limit or its
 governor cuts in, so its message carries the limit that bound each step
