@@ -537,8 +537,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         then the process noise (a disturbance outside the actuator limits), the speed governor
         at M + tolerance (:func:`~cavenv.vehicle_limits.govern`: it holds the speed whatever pushed
         it, so speeding is impossible), and speeds are floored at 0 (p does not go back).  A vehicle
-whose p [m] passes the end of its route exits (``acc[A_EXITED_NOW]``). Sets ``moved`` and ``p_old``,
-``v_old`` (p [m] and p_dot [m/s] before the step), and the applied deceleration into ``acc[A_MAX_DECEL]``."""
+        whose p [m] passes the end of its route exits (``acc[A_EXITED_NOW]``).  Sets ``moved`` and
+        ``p_old``, ``v_old`` (p [m] and p_dot [m/s] before the step), and the applied deceleration
+        into ``acc[A_MAX_DECEL]``."""
         for i in range(N):
             drives = status[b, i] == DRIVING
             moved[i] = drives
