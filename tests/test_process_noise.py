@@ -41,8 +41,9 @@ def test_noise_factor_of_zero_is_zero():
 
 def test_the_simulator_draws_noise_with_the_van_loan_covariance():
     # the same state advanced one step with and without noise, in 4000 scenarios of a batch:
-    # the differences are the draws w_k, with covariance Q_d
-    base = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 1.0})
+    # the differences are the draws w_k, with covariance Q_d (on the linear plant: the car enters at M, where
+    # the governor of the limited plant would cut the draws that push it above M + tolerance)
+    base = CAVConfig.from_dict({"demand": {"n_min": 1, "n_max": 1}, "horizon": 1.0, "vehicle": {"limits": False}})
     noisy = base.replace(noise={"process_accel": 0.5})
     params0, params1 = SimParams.from_config(base), SimParams.from_config(noisy)
     rng = np.random.default_rng(0)
