@@ -240,7 +240,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
         else:
             view = controller_input(params, batch, state, 0, f_now.copy() if privileged else None)
             dr = check_delta_r(controller.act(view), N, f"{name}.act", cfg.max_delta_r)
-        state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True)
+        state, _, rec = advance(params, batch, state, dr[None], n_sub, record=True, inplace=True)
         k = d * n_sub % rows
         if k == 0:
             chunks.append(_new_chunk(min(rows, T - d * n_sub), N))

@@ -291,7 +291,7 @@ class SimState:
     fault was declared (inf: not declared); ``P`` (B, N, 5, 5) the Kalman covariance.  The
     channel (:mod:`cavenv.v2v_channel`; empty arrays, and a ring of one unused slot, for the
     ideal channel): ``ring`` (B, N, D, N_MSG) the messages of the last D steps, ``arrivals``
-    (B, N + 1, N, D), and per receiver (rows 0..N-1 the vehicles, row N the coordinator)
+    (B, N + 1, D, N), and per receiver (rows 0..N-1 the vehicles, row N the coordinator)
     ``rx_s`` (send step of the newest message received, -1: none), ``rx_y`` its state,
     ``rx_new``, and the links' Gilbert-Elliott ``ge``.
     """
@@ -318,7 +318,7 @@ class SimState:
         else:
             D, R, L = ring_length(params.cfg), N + 1, N
         st = cls(0, np.zeros((B, N, 4)), np.zeros((B, N), dtype=np.int8), np.zeros((B, N, 4)), new_estimators(B, N),
-                 np.zeros((B, N, 5, 5)), np.zeros((B, N, D, N_MSG)), np.full((B, R, L, D), -1, dtype=np.int64),
+                 np.zeros((B, N, 5, 5)), np.zeros((B, N, D, N_MSG)), np.full((B, R, D, L), -1, dtype=np.int64),
                  np.full((B, R, L), -1, dtype=np.int64), np.zeros((B, R, L, 4)),
                  np.zeros((B, R, L), dtype=np.bool_), np.full((B, R, L), -1, dtype=np.int8))
         _advance_serial(0, True, np.zeros((B, N, 2)), np.zeros((B, N, N_ACC)), _EMPTY_RECORD,
@@ -682,8 +682,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 if channel_on:  # a vehicle that left during this env step still listens, where it left
                     slot = kn % D
                     ring[b, i, slot, M_KIND] = MSG_LISTENING if left else MSG_NONE
-                    x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
-                    ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
+                    if left:  # a listener's position is read by the channel; MSG_NONE's is not
+                        x, y, _ = route_pose(table, route[b, i], Y[b, i, 0], Y[b, i, 1])
+                        ring[b, i, slot, M_XY], ring[b, i, slot, M_XY + 1] = x, y
                 continue
             for c in range(4):
                 Y[b, i, c] = X[b, i, c]

@@ -144,8 +144,11 @@ def channel_step(b, s, cpar, key, ring, arrivals, rx_s, rx_y, rx_new, ge_state):
     """Send the messages of step s (already in ``ring[b, :, s % D]``; only every
     ``beacon_period``) and deliver what arrives at s.
 
-    ``arrivals`` (B, N + 1, N, D) holds, per link and arrival slot, the newest send step due
-    then (-1: none).  Updates the receivers' ``rx_s``, ``rx_y``, ``rx_new`` in place.
+    ``arrivals`` (B, N + 1, D, N) holds, per receiver, arrival slot and sender, the newest send
+    step due then (-1: none; the senders last, so that a step's deliveries read contiguous rows).
+    Updates the receivers' ``rx_s``, ``rx_y``, ``rx_new`` in place.  A vehicle off the road at s
+    (MSG_NONE: not yet entered, or gone since an earlier env step) is no receiver: it never
+    drives again, so its rows are left as they are, pending arrivals included.
     """
     N = ring.shape[1]
     D = ring.shape[2]
@@ -168,12 +171,14 @@ def channel_step(b, s, cpar, key, ring, arrivals, rx_s, rx_y, rx_new, ge_state):
             if link_dropped(cpar, key, s, i, j, ge_state, b):
                 continue
             a = (s + link_delay(cpar, key, s, i, j)) % D
-            if arrivals[b, i, j, a] < s:
-                arrivals[b, i, j, a] = s
+            if arrivals[b, i, a, j] < s:
+                arrivals[b, i, a, j] = s
     for i in range(N + 1):
+        if i < N and ring[b, i, slot, M_KIND] == MSG_NONE:  # off the road for good: nothing to deliver
+            continue
         for j in range(N):
-            a = arrivals[b, i, j, slot]
-            arrivals[b, i, j, slot] = -1
+            a = arrivals[b, i, slot, j]
+            arrivals[b, i, slot, j] = -1
             rx_new[b, i, j] = False
             if a > rx_s[b, i, j]:
                 rx_s[b, i, j] = a
