@@ -21,7 +21,8 @@ biased).  For vehicle i with measured (received) state :math:`y_k`, applied set-
 
 The prediction :math:`\hat x^-` then passes through the plant's nonlinearities
 (:func:`cavenv.vehicle_limits.limit_prediction`): on a step the vehicle's message reports at an
-acceleration or braking limit or at the speed governor, the step the plant made there, and always
+acceleration or braking limit, at the speed governor or held standing on its brakes, the step
+the plant made there, and always
 the speed floor (:math:`\dot p < 0 \to 0` and p held, a car whose brakes hold it at a
 standstill); inside the linear range they change nothing.  While a limit binds the applied
 acceleration does not depend on the fault, so the adaptive law is off on that step,

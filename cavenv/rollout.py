@@ -52,7 +52,7 @@ class Trajectory:
     nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each
     vehicle declared a fault (inf: never); ``limit`` which physical limit bound the step
     (:mod:`cavenv.vehicle_limits`: 0 none, 1 the acceleration limit, 2 the braking limit, 3 the
-    speed governor).
+    speed governor, 8 held standing on its brakes).
     """
 
     t: np.ndarray

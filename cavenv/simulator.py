@@ -139,8 +139,12 @@ from .v2v_channel import (
 from .vehicle_limits import (
     GOVERNED,
     GOVERNOR_TOL,
+    HOLD_RELEASE,
+    LIMIT_ACCEL,
+    LIMIT_BRAKE,
     LIMIT_FREE,
     LIMIT_GOVERNOR,
+    LIMIT_HELD,
     constant_accel,
     govern,
     limit_slab,
@@ -434,6 +438,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
     mass, aero, roll, eta, regen = par[P_MASS], par[P_AERO], par[P_ROLL], par[P_ETA], par[P_REGEN]
     grade, weight, vartheta = par[P_GRADE], par[P_WEIGHT], par[P_VARTHETA]
     a_max, b_max, v_gov = par[P_AMAX], par[P_BMAX], par[P_GOV]
+    limits_on = b_max < np.inf  # vehicle.limits (off: the linear plant, bounds infinite)
     c_drag, channel_on, literal = par[P_DRAG], par[P_CHANNEL] > 0.0, cpar[C_LITERAL] > 0.0
     noise_on = par[P_NOISE] > 0.0
     sig_p, sig_v = par[P_SIG_P], par[P_SIG_V]
@@ -511,6 +516,8 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             acc[b, i, A_FAULT] = f
             acc[b, i, A_RNOM] = rn
             a_lim[i], limit[i] = saturate(a_cmd + f, a_max, b_max)
+            if limits_on and X[b, i, 2] <= 0.0 and a_lim[i] <= HOLD_RELEASE:  # standing: the brakes hold
+                limit[i] = LIMIT_HELD
             u_msg[i, U_LIMIT] = limit[i]  # the vehicle knows what its own limits do
             rq = dr[b, i, 1]
             for c in range(4):  # the fault-free exact-ZOH step
@@ -532,8 +539,10 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         r"""Phase 2: the exact ZOH step of every driving vehicle,
         :math:`X^+ = \text{base} + \Gamma_u u + w_k`, with the process noise
         :math:`w_k = L z_k` of (20) (``noise.process_accel``); a car held by a "stop" fault stays
-        where it is.  While an actuator limit binds (``limit``), p and p_dot follow the exact step
-        at constant acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`);
+        where it is, and so does a standing car its brakes hold (``LIMIT_HELD``: speed 0 and an
+        applied acceleration <= HOLD_RELEASE, :mod:`cavenv.vehicle_limits`), the noise included.
+        While an actuator limit binds (``limit``), p and p_dot follow the exact step at constant
+        acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`);
         then the process noise (a disturbance outside the actuator limits), the speed governor
         at M + tolerance (:func:`~cavenv.vehicle_limits.govern`: it holds the speed whatever pushed
         it, so speeding is impossible), and speeds are floored at 0 (p does not go back).  A vehicle
@@ -552,6 +561,9 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             if held:  # a stopped car ("stop" fault) stays where it is
                 X[b, i, 2] = 0.0
                 X[b, i, 3] = 0.0
+            elif limit[i] == LIMIT_HELD:  # standing on its brakes: nothing moves it along its route
+                X[b, i, 1], X[b, i, 3] = base[i, 1], base[i, 3]
+                X[b, i, 2] = 0.0
             else:
                 for c in range(4):
                     X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
@@ -639,7 +651,7 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
             lim = limit[i]
             if lim == LIMIT_GOVERNOR:
                 acc[b, i, A_GOVERNOR_TIME] += dt
-            elif lim != LIMIT_FREE:
+            elif lim == LIMIT_ACCEL or lim == LIMIT_BRAKE:
                 acc[b, i, A_LIMIT_TIME] += dt
             if near < acc[b, i, A_MIN_DIST]:
                 acc[b, i, A_MIN_DIST] = near

@@ -33,6 +33,18 @@ when the step would end above :math:`v_g` = M + :math:`\epsilon_v`, the speed re
 :math:`t_s = (v_g - \dot p_k)/\bar a` with the step's mean acceleration :math:`\bar a` and is held
 there for the rest of the step (exact for a constant-acceleration step; the governor holds the
 speed whatever pushed it, so no run speeds); then the speed floor :math:`\dot p \ge 0` as before.
+**Brake hold**: a car that stands (:math:`\dot p_k = 0`) and whose applied acceleration is at most
+:data:`HOLD_RELEASE` (0.1 m/s^2) stays where it is for the whole step (``LIMIT_HELD``), the process
+noise included, as brakes hold a standing car against gusts and road roughness until the drive
+asks for more than the noise of its command.  Without noise and with a command <= 0 this is what
+the speed floor does anyway.  With noise, the floor alone let the disturbance lift a standing car
+on about half its steps and cut it back on the others, and the estimators, which see the floor in
+their own prediction but not in the plant's, drifted: a healthy car queued at a standstill for
+3 s read as a fault of -0.2 m/s^2 (false alarms in 13 of the first 465 draws of the safety sweep
+with root seed 4242, all lossy-channel draws with process noise, each a car standing in a queue).
+A hold released at a command of 0 was not enough: a car waiting where its plan stops it has a
+command that hovers about 0 with the sensor noise, so it was held on half its steps and free on
+the others, and f_hat drifted the same way.
 The error of evaluating the limit at t_k rather than at the instant the command crosses it is one step's
 worth of the command's change at each switch: against ``scipy.integrate.solve_ivp`` with events on the
 continuous saturated loop (an emergency stop at the brake limit, then the drive limit and the governor) it
@@ -40,7 +52,7 @@ is 0.34 mm in position and 0.16 mm/s in speed at dt = 0.01 s, and falls as dt^2 
 (``tests/test_vehicle_limits.py``).
 
 **Diagnosis.**  A vehicle's own controller knows when its drive or brakes are at their limit or its
-governor cuts in, so its message carries the limit that bound each step
+governor cuts in or its brakes hold it standing, so its message carries the limit that bound each step
 (:data:`cavenv.estimator_layout.U_LIMIT`).  The estimators (:mod:`cavenv.adaptive_observer`,
 :mod:`cavenv.kalman_estimator`) predict such a step as the plant moves it (:func:`limit_prediction`),
 the way they pass every prediction through the speed floor, and hold f_hat on it: while a limit
@@ -65,6 +77,15 @@ LIMIT_FREE, LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR = 0, 1, 2, 3
 # a message's limit code: the actuator's (LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE), plus GOVERNED when the
 # governor cut the step (however little), so that a step at the drive limit and then the governor is both
 GOVERNED = 4
+# a car standing still whose applied acceleration would push it backwards: its brakes hold it, so nothing
+# moves it over the step (the process noise included) and the fault does not act; the record's and the
+# message's code (outside the actuator + GOVERNED combinations)
+LIMIT_HELD = 8
+# [m/s^2] the applied acceleration that releases the brake hold: above the noise of a standing car's
+# command (k_p sigma_p + k_d sigma_v + k_c sqrt(2) sigma_v, 0.02-0.04 m/s^2 with the lossy preset's 1 cm
+# and 1 cm/s sensor noise), so that the command's noise does not switch a standing car between held
+# and free from step to step
+HOLD_RELEASE = 0.1
 GOVERNOR_TOL = 1e-6  # [m/s] a step counts as governed in the metrics when the governor takes off more than this
 
 
@@ -120,12 +141,16 @@ def govern(p, v, p0, v0, v_max, dt):
 def limit_prediction(x, p0, v0, code, a_d, dm):
     """An estimator's one-step prediction ``x`` [p, q, p_dot, q_dot] (the linear ZOH step from
     ``p0`` [m], ``v0`` [m/s], in place) through the limits that bound the plant's step, ``code``
-    (from the vehicle's message: LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE, plus GOVERNED): at an
-    actuator limit the step at constant acceleration at the bound plus the drag ``a_d`` [m/s^2];
-    if governed, then the step held at M; then the speed floor.  The limits are packed in
+    (from the vehicle's message: LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE, plus GOVERNED; or
+    LIMIT_HELD: the brakes held it at ``p0``, standing): at an actuator limit the step at constant
+    acceleration at the bound plus the drag ``a_d`` [m/s^2]; if governed, then the step held at M;
+    then the speed floor; held, p0 and p_dot = 0.  The limits are packed in
     ``dm[D_LIM]`` (:func:`cavenv.diagnosis.diagnosis_matrices`).  Returns whether a limit bound the
     step: the fault is then not observable (the applied acceleration does not depend on it), and the
     estimators hold f_hat."""
+    if code == LIMIT_HELD:  # the brakes held the car where it stood
+        x[0], x[2] = p0, 0.0
+        return True
     a_max, b_max, v_max, dt = dm[D_LIM, 0, 2], dm[D_LIM, 0, 3], dm[D_LIM, 0, 4], dm[D_LIM, 1, 0]
     actuator = code % GOVERNED
     if actuator == LIMIT_ACCEL:

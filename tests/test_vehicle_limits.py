@@ -17,6 +17,7 @@ from cavenv.vehicle_limits import (
     LIMIT_BRAKE,
     LIMIT_FREE,
     LIMIT_GOVERNOR,
+    LIMIT_HELD,
     constant_accel,
     govern,
     saturate,
@@ -175,6 +176,38 @@ def test_a_car_held_at_m_behind_its_plan_for_20_s_is_no_fault(estimator):
     assert governed.sum() * cfg.dt > 18.0
     assert np.abs(tr.f_hat[on, 0]).max() < 1e-6
     assert not np.isfinite(tr.detected_at[0])
+
+
+NOISY = {"noise": {"process_accel": 0.02, "position": 0.01, "speed": 0.01}, "diagnosis": {"threshold": 0.2}}
+
+
+@pytest.mark.parametrize("estimator", ["adaptive_observer", "kalman"])
+def test_a_car_standing_on_its_brakes_for_20_s_under_noise_is_no_fault(estimator):
+    """Braked to a standstill with the set-point 300 m behind, it stands for about 18 s with process
+    and sensor noise (the safety sweep's lossy setting): the brakes hold it, so nothing moves it
+    and f_hat stays where it was.  Before the brake hold, the noise lifted it on about half its
+    steps and the floor cut it back on the others, and f_hat drifted to a false alarm."""
+    cfg, tr = _alone([(0.0, 0.0), (5.0, -300.0), (25.0, 0.0)],
+                     **{**NOISY, "diagnosis": {**NOISY["diagnosis"], "estimator": estimator}})
+    on = tr.active[:, 0]
+    held = on & (tr.limit[:, 0] == LIMIT_HELD)
+    assert held.sum() * cfg.dt > 15.0
+    k = np.flatnonzero(held)
+    assert np.ptp(tr.X[k, 0, 0]) == 0.0 and np.all(tr.X[k, 0, 2] == 0.0)  # it does not move
+    assert np.abs(tr.f_hat[held, 0]).max() < 0.1
+    assert not np.isfinite(tr.detected_at[0])
+    at_bound = on & ((tr.limit[:, 0] == LIMIT_ACCEL) | (tr.limit[:, 0] == LIMIT_BRAKE))
+    assert summarize(tr)["limit_s"] == pytest.approx(at_bound.sum() * cfg.dt)  # the hold is not a limit's time
+
+
+def test_the_brake_hold_is_what_the_floor_does_without_noise():
+    """Without noise a standing car pushed back stays put under the floor alone: the hold changes
+    the record's code, not the motion."""
+    _, held = _alone([(0.0, 0.0), (5.0, -300.0), (25.0, 0.0)])
+    _, linear = _alone([(0.0, 0.0), (5.0, -300.0), (25.0, 0.0)], vehicle={"limits": False})
+    standing = held.limit[:, 0] == LIMIT_HELD
+    assert standing.any()
+    assert np.all(linear.X[standing, 0, 2] == 0.0)  # the linear plant's floor holds it too
 
 
 def test_without_the_limits_in_the_estimator_the_brake_limit_reads_as_a_fault():
