@@ -13,7 +13,7 @@ controllers: [nominal, ftc, cbf_qp, learned, oracle_brake]  # oracle_brake: the 
 baseline: nominal
 seeds: 32
 root_seed: 20261217
-metrics: [delta_violation_s, min_distance_m, mean_speed_ratio, J, energy_per_vehicle_kJ, speeding_s]
+metrics: [delta_violation_s, min_distance_m, mean_speed_ratio, J, energy_per_vehicle_kJ, governor_s, limit_s]
 scenarios:
   - name: small_bias
     fault: {vehicle: 2, onset: 5.0, kind: bias, magnitude: -0.6}

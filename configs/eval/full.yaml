@@ -12,7 +12,7 @@ controllers: [nominal, local, fixed_theta, ftc_paper, ftc, oracle_ftc, cbf_qp]
 baseline: nominal
 seeds: 200
 root_seed: 20261216
-metrics: [delta_violation_s, min_distance_m, mean_speed_ratio, J, energy_per_vehicle_kJ, speeding_s,
+metrics: [delta_violation_s, min_distance_m, mean_speed_ratio, J, energy_per_vehicle_kJ, governor_s, limit_s,
           false_alarms, detection_delay_s, throughput_veh_per_min, delay_s_per_veh, stops_per_veh, ttc_min_s]
 scenarios:
   - name: fault_free
