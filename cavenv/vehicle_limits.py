@@ -77,7 +77,7 @@ LIMIT_FREE, LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR = 0, 1, 2, 3
 # a message's limit code: the actuator's (LIMIT_FREE, LIMIT_ACCEL or LIMIT_BRAKE), plus GOVERNED when the
 # governor cut the step (however little), so that a step at the drive limit and then the governor is both
 GOVERNED = 4
-# a car standing still whose applied acceleration would push it backwards: its brakes hold it, so nothing
+# a car standing still whose applied acceleration is at most HOLD_RELEASE: its brakes hold it, so nothing
 # moves it over the step (the process noise included) and the fault does not act; the record's and the
 # message's code (outside the actuator + GOVERNED combinations)
 LIMIT_HELD = 8

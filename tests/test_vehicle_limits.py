@@ -185,8 +185,9 @@ NOISY = {"noise": {"process_accel": 0.02, "position": 0.01, "speed": 0.01}, "dia
 def test_a_car_standing_on_its_brakes_for_20_s_under_noise_is_no_fault(estimator):
     """Braked to a standstill with the set-point 300 m behind, it stands for about 18 s with process
     and sensor noise (the safety sweep's lossy setting): the brakes hold it, so nothing moves it
-    and f_hat stays where it was.  Before the brake hold, the noise lifted it on about half its
-    steps and the floor cut it back on the others, and f_hat drifted to a false alarm."""
+    and f_hat stays where it was.  Before the brake hold the noise lifted it on about half its
+    steps and the floor cut it back on the others (it crept 7.6 mm here), and in the safety sweep's
+    longer queues f_hat drifted to false alarms."""
     cfg, tr = _alone([(0.0, 0.0), (5.0, -300.0), (25.0, 0.0)],
                      **{**NOISY, "diagnosis": {**NOISY["diagnosis"], "estimator": estimator}})
     on = tr.active[:, 0]
