@@ -199,8 +199,9 @@ after a new set-up it is warm-started from the previous :math:`\Delta r` of the 
 tuned. Per episode ``log`` counts: ``qp_solved`` (QPs solved to OSQP status *solved*),
 ``slack_active`` (solves with a slack above ``slack_tol``), ``pair_slack_active`` /
 ``speed_slack_active`` (the same per kind of row), ``failed`` (any other status, e.g. primal
-infeasible; then the **fallback** holds the last applied increments of the vehicles still tuned,
-0 for new ones, within the bounds), ``setups``, ``max_slack`` (largest slack, [m/s] or [m/s^2]),
+infeasible, or the iteration limit on an ill-conditioned problem; then the **fallback** solves the
+same QP exactly by its separation into one bisection per vehicle,
+:meth:`CBFSafetyFilter.solve_separable`), ``setups``, ``max_slack`` (largest slack, [m/s] or [m/s^2]),
 ``max_violation`` (largest violation of a slack-free row by the returned Δr over all solves;
 within OSQP's tolerance), ``solve_time_s`` (wall time inside OSQP), ``flips`` (pairs locked
 against the plan order), ``lane_rows`` (rows imposed, summed over the solves), ``zone_rows`` (of
@@ -707,7 +708,45 @@ class CBFSafetyFilter:
         key = (tuple(idx[tuned]), tuple(gslot[follower]), tuple(gslot[leader]))
         return {"key": key, "rows": np.concatenate(ent_r), "cols": np.concatenate(ent_c),
                 "vals": np.concatenate(ent_v), "shape": (R + m + nvar, nvar), "l": l_, "u": u_,
-                "P_diag": diag, "q": q, "m": m, "R": R, "lo": lo, "hi": hi, "a0": a0_t}
+                "P_diag": diag, "q": q, "m": m, "R": R, "lo": lo, "hi": hi, "a0": a0_t,
+                "var": var, "coef": coef.astype(float), "rhs": rhs, "speed_rhs": a0_t - room, "ref": ref}
+
+    def solve_separable(self, qp: dict, iters: int = 100) -> np.ndarray:
+        r"""The QP's minimiser, exactly, one vehicle at a time (the fallback when OSQP fails).
+
+        Every lane row carries one follower's increment and every speed row one vehicle's, so the
+        QP separates: with the slacks at their optimum (the violation of their row,
+        :math:`s = \max(0, \text{rhs} - \text{coef}\, x)`) each vehicle's increment x minimises
+        the convex piecewise-quadratic
+
+        .. math:: (x - x^{ref})^2 + \sum_{rows} (\rho s^2 + \rho_1 s) + \rho_v s_v^2 + \rho_1 s_v
+
+        on [lo, hi]; its right derivative is non-decreasing, so bisection on its sign finds the
+        minimiser to :math:`(hi - lo) / 2^{iters}` [m].  OSQP stops at its iteration limit on some
+        ill-conditioned problems (a stopped leader close ahead: the slack penalties against a
+        Delta r of hundreds of m); holding the last increment then was a follower that did not
+        brake for 0.4 s (``configs/eval/compare.yaml``'s ``stop``, seed 419503264).
+        """
+        m, kp = qp["m"], self.cfg.vehicle.kp
+        var, coef, rhs = qp["var"], qp["coef"], qp["rhs"]
+        lo, hi = qp["lo"].astype(float).copy(), qp["hi"].astype(float).copy()
+        rho, rho_v, rho_1 = self.slack_weight, self.speed_slack_weight, self.slack_linear
+
+        def slope(x):
+            """Right derivative of each vehicle's cost at x (m,)."""
+            s = rhs - coef * x[var]
+            g_rows = np.where(s >= 0.0, -coef * (2.0 * rho * np.maximum(s, 0.0) + rho_1), 0.0)
+            sv = qp["speed_rhs"] + kp * x
+            g_speed = np.where(sv >= 0.0, kp * (2.0 * rho_v * np.maximum(sv, 0.0) + rho_1), 0.0)
+            return 2.0 * (x - qp["ref"]) + np.bincount(var, weights=g_rows, minlength=m) + g_speed
+
+        x_lo, x_hi = lo.copy(), hi.copy()
+        for _ in range(iters):
+            mid = 0.5 * (x_lo + x_hi)
+            up = slope(mid) >= 0.0  # the minimiser is at or below mid
+            x_hi = np.where(up, mid, x_hi)
+            x_lo = np.where(up, x_lo, mid)
+        return np.where(slope(lo) >= 0.0, lo, x_hi)
 
     def _solve(self, qp: dict, tuned_global: np.ndarray) -> np.ndarray:
         m, R = qp["m"], qp["R"]
@@ -738,7 +777,7 @@ class CBFSafetyFilter:
         if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or res.x is None or not np.all(np.isfinite(res.x)):
             self.log["failed"] += 1
             self._key = None  # set up afresh next time
-            return self._last[tuned_global].copy()
+            return self.solve_separable(qp)
         x = res.x
         self.log["qp_solved"] += 1
         s_pair, s_speed = x[m:m + R], x[m + R:]

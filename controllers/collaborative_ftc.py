@@ -53,11 +53,25 @@ the acceleration rooms :math:`a_{max} - a`, :math:`a + b_{max}` [m/s^2] (the pla
 the speeds themselves (:math:`\dot p \ge 0`: the linear prediction holds only while the
 plant's speed floor does not act; a plan that would stop a car and "reverse" it is not
 predicted right, and used to be accepted); its
-*shortfall* is the sum of the squared negative rows (the penalty's measure).  The fallback z_fb
-is whichever of two plans has the smaller shortfall: the status quo z_keep (the plan applied
-now, continued: its blocks still ahead, then its last block held; the receding-horizon
-fallback, predicted feasible when it was accepted) and the nominal set-points z = 0.  Applied
-is the first of
+*shortfall* is the sum of the squared negative rows (the penalty's measure), its *contact* the
+sum of the squared depths by which footprint covers come closer than touching (+ 0.1 m).  The
+supervisor judges plans on the limited plant: the gap rows of every plan it compares are taken
+on :meth:`~controllers.prediction.WindowPrediction.limited_states` (the same inputs stepped
+through the actuator limits, the governor, the floor and the brake hold), the speed and command
+rows on the linear prediction, where they say how far a plan is from the regime in which the
+linear model is the plant.  (Judged on the linear prediction, a plan whose commands were past
+the actuators' reach was kept while the cars it predicted apart closed in on each other, 0.4 m
+more at every re-optimisation, until they touched: ``sample_draw(4242, 372)`` of the safety sweep.)
+The fallback z_fb is the status quo z_keep (the plan applied now, continued: its blocks still
+ahead, then its last block held; the receding-horizon fallback, predicted feasible when it was
+accepted), unless one of two alternatives brings no pair-sample closer than touching where
+z_keep keeps it apart (nor closer than z_keep where it does not) and ranks better by contact,
+then by shortfall: the nominal set-points z = 0, and the stand-down ramp of the tuned vehicles
+as a plan (:meth:`_release_plan`, each block the ramp's value at its middle: a way back within
+the actuators' reach where z = 0 jumps).  Ranked by the summed contact alone, z = 0 displaced a
+plan whose only contact was one the physics made unavoidable (a car closing on a stopped one)
+by a plan with a shallower such contact and a new one between two healthy cars, which then
+collided (``test_braking_to_a_standstill_is_no_fault``).  Applied is the first of
 
 .. math:: z_{fb} + \alpha\,(z^{opt} - z_{fb}),\qquad \alpha = 1, \tfrac12, \tfrac14,
 
@@ -66,10 +80,11 @@ one tolerance the penalty loop also stops at), or else
 
 * brings no pair of footprint covers closer than touching (+ 0.1 m) where z_fb keeps them
   apart, nor closer than z_fb where it does not (each row, within :math:`\epsilon`): a plan
-  may eat into the clearance ``margin`` to win elsewhere, never into contact;
+  may eat into the clearance ``margin`` to win elsewhere, never into contact; and either
+* has less contact than z_fb, or
 * takes no speed or command row (the plant's limits, below) past its limit where z_fb keeps
-  it, nor further past it than z_fb where it does not (each row, within :math:`\epsilon`); and
-* has no larger shortfall than z_fb;
+  it, nor further past it than z_fb where it does not (each row, within :math:`\epsilon`), and
+  has no larger shortfall than z_fb;
 
 and z_fb itself if none is.  The status quo matters: once the FTC has moved cars, z = 0 is a
 jump of the set-point by up to ``max_delta_r`` and not the nominal run any more.  The rule holds
@@ -102,8 +117,7 @@ meet it, the vehicles still being released, and the coupled predecessors of all 
 that z moves (a tuned one or a coupled follower of one) are constrained.  So a decision costs
 with the vehicles near the faulty one, not with the traffic on the road.
 
-**Stand-down.**  A vehicle that leaves the scope, and every vehicle once no declared faulty
-vehicle is on the road (it has left), is released: its increment ramps to 0,
+**Stand-down.**  A vehicle that leaves the scope is released: its increment ramps to 0,
 
 .. math:: \Delta r_{p,j} \leftarrow \mathrm{sgn}(\Delta r_{p,j})\,\max(|\Delta r_{p,j}| - \rho h, 0)
 
@@ -112,9 +126,19 @@ staircase changes the vehicle's command :math:`k_p (r_p - p) - k_d \dot p` by at
 ``release_accel`` (0.5 m/s^2: :math:`\rho` = 1.19 m/s for k_p = 1, k_d = 2), on top of its
 planned acceleration (at most ``comfort_accel``).  All released vehicles ramp at the same rate,
 so the offset between two of them, :math:`|\Delta r_a - \Delta r_b|`, never grows.  While a
-faulty vehicle is on the road the optimiser predicts the ramps as known inputs.  Once every
-increment is 0 and no declared faulty vehicle is on the road, the FTC returns exactly 0 and
-neither predicts nor optimises; it engages again when a faulty vehicle is declared on the road.
+faulty vehicle is on the road the optimiser predicts the ramps as known inputs.  Once no
+declared faulty vehicle is on the road (it has left) nothing is optimised any more, and every
+``reopt_interval`` the stand-down checks the vehicles of the accepted plan that the scope's
+second rule still holds (displaced, their path near another's, :meth:`_stand_down`): the ramp of
+all of them, predicted exactly (per decision step) on the limited plant, against the plan
+continued; the ramp is taken when no circle pair-sample of it falls below its reference where
+the plan keeps it, nor below the plan's where the plan does not, or when it has less contact,
+and the plan goes on otherwise.  (Releasing at once, a car the FTC had pushed 21 m ahead of its
+reservation and was about to hold back for a crossing car drove into that car 3 s after the
+faulty one left: ``sample_draw(4242, 686)``.)  The vehicles the scope no longer holds ramp at
+once.  Once every increment is 0 and no declared faulty vehicle is on the road, the FTC returns
+exactly 0 and neither predicts nor optimises; it engages again when a faulty vehicle is
+declared on the road.
 
 **The plant's limits** (:mod:`cavenv.vehicle_limits`).  The prediction stays linear
 (:mod:`controllers.prediction`) and the limits are constraint rows: the command
@@ -214,6 +238,7 @@ class CollaborativeFTC:
         self._plan_tuned = np.zeros(N, dtype=bool)  # the vehicles that plan tunes
         self._tuned = np.zeros(N, dtype=bool)   # in scope (module docstring): tuned by the optimiser
         self._t_opt = -np.inf
+        self._t_check = -np.inf  # the stand-down's last check [s]
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
         self._block = -1
@@ -231,12 +256,14 @@ class CollaborativeFTC:
         # only a declared fault on the road counts: once the faulty vehicle has left, the FTC stands down
         faulty = obs.detected & obs.active
         if not faulty.any():
-            self._plan, self._faulty_opt = None, ()
-            self._tuned[:] = False
-            self._plan_tuned[:] = False
-            self._release_step()
+            self._faulty_opt = ()
             if not self._hold.any():
+                self._plan = None
+                self._tuned[:] = False
+                self._plan_tuned[:] = False
                 return dr  # (17): no fault on the road and nothing to release: exactly zero
+            self._stand_down(obs)
+            self._apply_plan(obs.t)
             dr[:, 0] = np.where(obs.active, self._hold, 0.0)
             return np.clip(dr, -self._bound, self._bound)
         primary = int(np.flatnonzero(faulty)[np.argmax(np.abs(obs.f_hat[faulty]))])
@@ -258,17 +285,75 @@ class CollaborativeFTC:
                 self._plan = None
                 self._plan_tuned[:] = False
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
+            self._t_check = obs.t
             self._block = -1
         else:
             self._release_step()
-        if self._plan is not None:
-            k = int((obs.t - self._t_opt + 1e-9) // self._block_dt)
-            if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
-                self._block = k
-                # the last block goes on after the window, as predicted (the tail)
-                self._hold[self._plan_tuned] = self._plan[min(k, self.n_blocks - 1), self._plan_tuned]
+        self._apply_plan(obs.t)
         dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
         return np.clip(dr, -self._bound, self._bound)
+
+    def _apply_plan(self, t: float) -> None:
+        """The accepted plan's increments of its vehicles, block by block."""
+        if self._plan is None:
+            return
+        k = int((t - self._t_opt + 1e-9) // self._block_dt)
+        if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
+            self._block = k
+            # the last block goes on after the window, as predicted (the tail)
+            self._hold[self._plan_tuned] = self._plan[min(k, self.n_blocks - 1), self._plan_tuned]
+
+    def _stand_down(self, obs: ControllerInput) -> None:
+        """No declared faulty vehicle on the road, some increments not 0: the stand-down of the
+        module docstring.  Every ``reopt_interval`` the vehicles of the accepted plan that the
+        scope still holds (displaced, near another's path) are checked: released (the ramp) if
+        the ramp is no less safe on the limited plant than the plan, else the plan goes on."""
+        if obs.t - self._t_check < self.reopt_interval - 1e-9:
+            self._release_step()
+            return
+        self._t_check = obs.t
+        none = np.zeros_like(obs.active)
+        tuned, predicted = self._scope(obs, none)
+        tuned &= self._plan_tuned
+        self._tuned = tuned
+        self._release_step()
+        if tuned.any():
+            with _blas().limit(limits=1, user_api="blas"):
+                P = predict_window(self.cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, obs.f_hat, none,
+                                   self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
+                                   release=self._hold, release_rate=self.release_rate, bound=self._bound)
+                keep = self._status_quo(obs.t, P)
+                release = self._release_is_safe(P, obs, keep)
+            self.scope_log.append({"t": obs.t, "tuned": np.flatnonzero(tuned), "predicted": np.flatnonzero(predicted),
+                                   "stand_down": "release" if release else "keep"})
+            if not release:
+                return
+        self._tuned[:] = False
+        self._plan = None
+        self._plan_tuned[:] = False
+
+    def _release_is_safe(self, P: WindowPrediction, obs: ControllerInput, keep: np.ndarray) -> bool:
+        """Is the stand-down ramp of the tuned vehicles of P no less safe than the plan ``keep``
+        (stacked like z), both on the limited plant: no circle pair-sample of
+        :meth:`_pair_references` below its reference where the plan keeps it, nor below the plan's
+        where the plan does not, or less contact than the plan's?"""
+        a, b, s, ca, cb, ref = self._pair_references(P, obs)
+        route_idx = np.ascontiguousarray(obs.route[P.idx])
+        offsets, radius = self._circles()
+
+        def margins(X):
+            p = np.ascontiguousarray(X[:, :, 0])
+            return _circle_gaps(self.inter.table, route_idx, p, offsets, a, b, s, ca, cb)[0] - ref
+
+        d = self._hold[P.idx[P.tuned]]
+        steps = np.arange(len(P.t) - 1)[:, None]
+        ramp = np.sign(d)[None] * np.maximum(np.abs(d)[None] - self.release_rate * self.cfg.decision_dt * steps, 0.0)
+        m_rel, m_keep = margins(P.limited_states_of(ramp)), margins(P.limited_states(keep))
+        if np.all(m_rel >= np.minimum(m_keep, 0.0) - ACCEPT_TOL):
+            return True
+        touch = 2.0 * radius + 0.1 - ref
+        depth = [float(np.sum(np.minimum(m - touch, 0.0) ** 2)) for m in (m_rel, m_keep)]
+        return bool(np.all(m_rel >= np.minimum(m_keep, touch) - ACCEPT_TOL)) and depth[0] < depth[1] - ACCEPT_TOL ** 2
 
     def _release_step(self) -> None:
         """One decision step of the stand-down ramp of every vehicle out of scope:
@@ -293,15 +378,15 @@ class CollaborativeFTC:
         # every driving vehicle's path over the window: its reserved profile shifted by its present offset
         plan_p = _plan_positions(obs.plan, act, t)
         est = plan_p + (obs.X[act, 0] - plan_p[0])[None]
-        # the faulty vehicles': predicted with their estimates (and their predecessors, which they follow)
-        core = _with_leaders(faulty, obs.pred, obs.active)
-        Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, obs.f_hat, faulty, self.window,
-                            self.n_blocks, route=obs.route, tail=self.tail, tuned=np.zeros_like(faulty),
-                            bound=self._bound)
         pos = {int(g): k for k, g in enumerate(act)}
-        for k, g in enumerate(Pf.idx):
-            if faulty[g]:
-                est[:, pos[int(g)]] = Pf.x_nom[:, k, 0]
+        if faulty.any():  # the faulty vehicles': predicted with their estimates (and the predecessors they follow)
+            core = _with_leaders(faulty, obs.pred, obs.active)
+            Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, obs.f_hat, faulty, self.window,
+                                self.n_blocks, route=obs.route, tail=self.tail, tuned=np.zeros_like(faulty),
+                                bound=self._bound)
+            for k, g in enumerate(Pf.idx):
+                if faulty[g]:
+                    est[:, pos[int(g)]] = Pf.x_nom[:, k, 0]
         on = est < length[None]
         xy = self.inter.poses(np.broadcast_to(obs.route[act], est.shape), est)[..., :2]
 
@@ -315,7 +400,7 @@ class CollaborativeFTC:
                 out |= (d < reach) & self._can_meet[obs.route[act], obs.route[act[k]]]
             return out
 
-        f_pos = np.array([pos[int(g)] for g in np.flatnonzero(faulty)])
+        f_pos = np.array([pos[int(g)] for g in np.flatnonzero(faulty)], dtype=np.int64)
         healthy = ~faulty[act]
         tuned_l = near(f_pos, self.scope_distance) & healthy
         # a vehicle the FTC has displaced (Delta r != 0) stays tuned while its path comes near another's:
@@ -383,6 +468,15 @@ class CollaborativeFTC:
             was = self._plan_tuned[g]
             out[:, was] = self._plan[rows][:, g[was]]
         return out.ravel()
+
+    def _release_plan(self, P: WindowPrediction) -> np.ndarray:
+        r"""The stand-down ramp of the tuned vehicles as a plan, stacked like z: each block holds
+        the ramp's increment at its middle, :math:`\mathrm{sgn}(d)\max(|d| - \rho (k + \tfrac12)
+        T_b, 0)` from the increments d applied now (a fallback that returns to the reservations
+        within the actuators' reach, where z = 0 jumps)."""
+        d = self._hold[P.idx[P.tuned]]
+        mid = (np.arange(self.n_blocks) + 0.5) * P.block_dt
+        return (np.sign(d)[None] * np.maximum(np.abs(d)[None] - self.release_rate * mid[:, None], 0.0)).ravel()
 
     def _weights(self, P: WindowPrediction) -> tuple[float, np.ndarray]:
         """The sample length h [s] and the weight vartheta x (time each entry of z is held) of
@@ -572,6 +666,13 @@ class CollaborativeFTC:
             pair-samples [m]."""
             return np.concatenate([v_room_all - Gs_all @ z, distances(z, everything)[0] - ref_all])
 
+        def plant_rows(z):
+            """:func:`rows` with the circle pair-samples on the limited plant's positions
+            (:meth:`WindowPrediction.limited_states`): what the supervisor judges plans by."""
+            p = np.ascontiguousarray(P.limited_states(z)[:, :, 0])
+            gaps = _circle_gaps(table, route_idx, p, offsets, *everything)[0]
+            return np.concatenate([v_room_all - Gs_all @ z, gaps - ref_all])
+
         def margins(z):
             """Smallest speed [m/s] or acceleration [m/s^2] room and the margin of every circle
             pair-sample [m]."""
@@ -584,20 +685,40 @@ class CollaborativeFTC:
 
         touch = 2.0 * self._circles()[1] + 0.1 - ref_all  # circles touching (+ 0.1 m), as a margin row
 
+        def contact(r):
+            """Squared depths [m^2] of the pair-samples whose circles come closer than touching."""
+            return float(np.sum(np.minimum(r[n_speed:] - touch, 0.0) ** 2))
+
+        def rank(r):
+            """Plans are ranked by contact first, then by the shortfall of every row."""
+            return contact(r), shortfall(r)
+
         def acceptable(r, r_fb):
             """Feasible; or no pair closer than touching where the fallback keeps it apart (nor
-            closer than the fallback where it does not) and no larger squared shortfall."""
+            closer than the fallback where it does not), and no larger squared shortfall with no
+            speed or command row further past its limit than the fallback's, or less contact."""
             if np.all(r >= -ACCEPT_TOL):
                 return True
             gap, gap_fb = r[n_speed:], r_fb[n_speed:]
+            if not np.all(gap >= np.minimum(gap_fb, touch) - ACCEPT_TOL):
+                return False
+            if contact(r) < contact(r_fb) - ACCEPT_TOL ** 2:
+                return True
             # and no speed or command row further past its limit than the fallback's
             lim_ok = np.all(r[:n_speed] >= np.minimum(r_fb[:n_speed], 0.0) - ACCEPT_TOL)
-            return bool(lim_ok and np.all(gap >= np.minimum(gap_fb, touch) - ACCEPT_TOL)) \
-                and shortfall(r) <= shortfall(r_fb)
+            return bool(lim_ok) and shortfall(r) <= shortfall(r_fb)
 
         m = self._bound
-        r_keep, r_zero = rows(z_keep), rows(np.zeros(nz))
-        fallback, r_fallback = (z_keep, r_keep) if shortfall(r_keep) <= shortfall(r_zero) else (np.zeros(nz), r_zero)
+        z_release = self._release_plan(P)
+        options = [(z_keep, plant_rows(z_keep)), (np.zeros(nz), plant_rows(np.zeros(nz))),
+                   (z_release, plant_rows(z_release))]
+        (_, r_keep), (_, r_zero) = options[:2]
+
+        def no_new_contact(r):
+            return bool(np.all(r[n_speed:] >= np.minimum(r_keep[n_speed:], touch) - ACCEPT_TOL))
+
+        fallback, r_fallback = min([options[0]] + [o for o in options[1:] if no_new_contact(o[1])],
+                                   key=lambda o: rank(o[1]))
         z, status = fallback, 0
         set_sel(margins(fallback)[1] < 5.0)
         for _ in range(5):
@@ -613,7 +734,7 @@ class CollaborativeFTC:
         # the optimum, else the largest step towards it from the fallback that is acceptable
         for share in (1.0, 0.5, 0.25):
             candidate = fallback + share * (z - fallback)
-            r_cand = rows(candidate)
+            r_cand = plant_rows(candidate)
             if acceptable(r_cand, r_fallback):
                 break
         else:

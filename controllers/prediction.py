@@ -56,12 +56,26 @@ so on a plan that keeps those rows (the FTC's constraint rows,
 :mod:`controllers.collaborative_ftc`) this prediction is the plant's, limits included.
 Vehicles whose rows z cannot change are not limited by the FTC's plans; their prediction is
 the linear one.
+
+**The limited plant, for checking plans** (:meth:`WindowPrediction.limited_states`).  When no
+plan keeps every row (a fault has eaten into a gap, or the plan in force already needs more
+than the actuators give), the linear prediction of a plan is no longer the plant's: a car asked
+for more than a_max lags it, and the error grows over the window.  So the FTC's supervisor judges
+the few candidate plans it chooses between on the plant's own nonlinear step, simulated with
+the same inputs: at every physics step the command
+:math:`a = k_p (r_p - p) - k_d \dot p + u^c + \hat f` at its start; inside
+:math:`[-b_{max}, a_{max}]` the exact ZOH step of the linear loop, outside it the exact step at
+constant acceleration at the bound (:func:`cavenv.vehicle_limits.constant_accel`); then the
+governor at M + tolerance (:func:`cavenv.vehicle_limits.govern`), the speed floor, and the brake
+hold of a standing car (:data:`cavenv.vehicle_limits.HOLD_RELEASE`), as :mod:`cavenv.simulator`
+steps the plant (without noise and drag).  On a plan that keeps the rows it equals the linear
+prediction (tested).  The coupling switches are the nominal prediction's, as above.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -70,6 +84,7 @@ from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.geometry import C_LTOT, Intersection
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import plan_setpoints
+from cavenv.vehicle_limits import HOLD_RELEASE, constant_accel, govern
 
 
 @dataclass(frozen=True)
@@ -90,6 +105,7 @@ class WindowPrediction:
     a_nom: np.ndarray    # (S*n_sub, n_aff) their commands a [m/s^2] at every physics step for z = 0
     Ga: np.ndarray       # (S*n_sub, n_aff, K*m) sensitivity of the commands to z [1/s^2]
     a_on_road: np.ndarray  # (S*n_sub, n_aff) bool: on_road at the sample of the physics step
+    plant: tuple = field(repr=False, compare=False, default=())  # the inputs of limited_states
 
     def states(self, z: np.ndarray) -> np.ndarray:
         """Predicted states (S+1, n, 4) for stacked increments z (K*m,)."""
@@ -99,6 +115,18 @@ class WindowPrediction:
         """Predicted commands a (S*n_sub, n_aff) [m/s^2] of the affected vehicles (before the
         plant's limiter) for stacked increments z."""
         return self.a_nom + self.Ga @ z
+
+    def limited_states(self, z: np.ndarray) -> np.ndarray:
+        """States (S+1, n, 4) for stacked increments z (K*m,) on the limited plant (module
+        docstring): the same inputs, stepped through the actuator limits, the governor, the speed
+        floor and the brake hold."""
+        Z = np.reshape(z, (self.K, len(self.tuned)))
+        return self.limited_states_of(Z[self.block[:-1]])
+
+    def limited_states_of(self, dr: np.ndarray) -> np.ndarray:
+        """:meth:`limited_states` for increments of the tuned vehicles given per sample, ``dr``
+        (S, m) [m] (held over each sample, as the FTC applies them), e.g. a stand-down ramp."""
+        return _limited_kernel(*self.plant, np.ascontiguousarray(dr, dtype=np.float64))
 
 
 def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray, pred: np.ndarray,
@@ -169,7 +197,27 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     lowest = x[:, :, 0] - (cfg.max_delta_r if bound is None else bound) * np.abs(G[:, :, 0, :]).sum(axis=-1)
     on_road = lowest < length
     a_on = np.repeat(on_road[:-1][:, affected], n_sub, axis=0)
-    return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on)
+    if v.limits:
+        a_max, b_max, v_gov = v.max_accel, v.max_brake, cfg.speed_limit + cfg.speed_tolerance
+    else:
+        a_max = b_max = v_gov = np.inf
+    plant = (np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length, x[:, :, 0].copy(),
+             np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known, d.Phi, d.Gamma_r,
+             d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64), cfg.dt, float(a_max), float(b_max),
+             float(v_gov), bool(v.limits))
+    return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on,
+                            plant)
+
+
+@njit(cache=True, inline="always")
+def _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u):
+    """The exact ZOH step of vehicle i of the linear loop, into ``nxt[i]``:
+    x+ = Phi x + Gamma_r (r_p, r_q) + Gamma_u u, u the coupling and fault [m/s^2]."""
+    for c in range(4):
+        acc = Gr[c, 0] * rp + Gr[c, 1] * rq + Gu[c] * u
+        for e in range(4):
+            acc += Phi[c, e] * cur[i, e]
+        nxt[i, c] = acc
 
 
 @njit(cache=True)
@@ -209,11 +257,7 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
                 u = f_in[i]
                 if j >= 0:
                     u += kc * (cur[j, 2] - cur[i, 2])
-                for c in range(4):
-                    acc = Gr[c, 0] * rp + Gr[c, 1] * rq + Gu[c] * u
-                    for e in range(4):
-                        acc += Phi[c, e] * cur[i, e]
-                    nxt[i, c] = acc
+                _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u)
                 ai = aff_pos[i]
                 if ai >= 0:
                     a_nom[row, ai] = kp * (rp - cur[i, 0]) - kd * cur[i, 2] + u
@@ -234,6 +278,57 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
         x[s + 1] = cur
         G[s + 1] = dcur
     return x, G, a_nom, Ga
+
+
+@njit(cache=True)
+def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned,
+                    dt, a_max, b_max, v_gov, hold_on, dr_tuned):
+    """States (S+1, n, 4) of the limited plant (module docstring) under the increments
+    ``dr_tuned`` (S, m) [m] of the tuned vehicles: the inputs of :func:`_window_kernel`, with the
+    coupling switches of the nominal positions ``p_nom`` (S+1, n)."""
+    S, n_sub, n, _ = rs_on.shape
+    m = tuned.shape[0]
+    col_of = np.full(n, -1, dtype=np.int64)
+    for j in range(m):
+        col_of[tuned[j]] = j
+    x = np.zeros((S + 1, n, 4))
+    cur = x0.copy()
+    nxt = np.empty_like(cur)
+    cp = np.empty(n, dtype=np.int64)
+    x[0] = cur
+    for s in range(S):
+        for i in range(n):
+            j = pred_local[i]
+            cp[i] = j if j >= 0 and p_nom[s, j] < length[j] else -1
+        for sub in range(n_sub):
+            for i in range(n):
+                j = cp[i]
+                rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]
+                if col_of[i] >= 0:
+                    rp += dr_tuned[s, col_of[i]]
+                rq = rs_on[s, sub, i, 1] if j >= 0 else rs_off[s, sub, i, 1]
+                u = f_in[i]
+                if j >= 0:
+                    u += kc * (cur[j, 2] - cur[i, 2])
+                _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u)
+                p0, v0 = cur[i, 0], cur[i, 2]
+                a = kp * (rp - p0) - kd * v0 + u
+                if hold_on and v0 <= 0.0 and min(a, a_max) <= HOLD_RELEASE:  # standing on its brakes
+                    nxt[i, 0], nxt[i, 2] = p0, 0.0
+                    continue
+                if a > a_max:
+                    nxt[i, 0], nxt[i, 2] = constant_accel(p0, v0, a_max, dt)
+                elif a < -b_max:
+                    nxt[i, 0], nxt[i, 2] = constant_accel(p0, v0, -b_max, dt)
+                p1, v1, _ = govern(nxt[i, 0], nxt[i, 2], p0, v0, v_gov, dt)
+                nxt[i, 0], nxt[i, 2] = p1, v1
+                if nxt[i, 2] < 0.0:  # the speed floor
+                    nxt[i, 2] = 0.0
+                    if nxt[i, 0] < p0:
+                        nxt[i, 0] = p0
+            cur, nxt = nxt, cur
+        x[s + 1] = cur
+    return x
 
 
 @functools.lru_cache(maxsize=16)

@@ -91,7 +91,8 @@ from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.learned import SHIPPED_POLICY, LearnedPolicy
 
 # part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 8  # 8: the brake hold of a standing car; 7: the governor at M + speed_tolerance;
+RESULTS_VERSION = 9  # 9: the FTC's supervisor on the limited plant, its checked stand-down, the CBF-QP's exact
+# fallback; 8: the brake hold of a standing car; 7: the governor at M + speed_tolerance;
 # 6: the plant's physical limits (cavenv.vehicle_limits);
 # 5: order-aware CBF-QP, a controller's fingerprint in the key; 4: the traffic metrics (throughput, delay, stops, TTC)
 # in every cell; 3: J integrates the step of a crash or an exit (metrics.driven_rows)

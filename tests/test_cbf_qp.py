@@ -473,3 +473,39 @@ def test_bad_arguments_rejected(kwargs, match):
 def test_act_before_reset():
     with pytest.raises(RuntimeError, match="reset"):
         CBFSafetyFilter().act(None)
+
+
+def _stop_behind(seed: int) -> tuple[CAVConfig, int]:
+    """``configs/eval/compare.yaml``'s ``stop`` row (vehicle 2 stops at 5 s), 14 s of it."""
+    return CAVConfig().replace(horizon=14.0, max_delta_r=1000.0,
+                               faults=[{"vehicle": 2, "onset": 5.0, "kind": "stop"}]), seed
+
+
+def test_the_separable_fallback_is_the_qps_minimiser():
+    """solve_separable (the fallback when OSQP fails) gives OSQP's solution on every QP OSQP solved."""
+    import osqp
+
+    pairs = []
+
+    class Recording(CBFSafetyFilter):
+        def _solve(self, qp, tuned_global):
+            x = super()._solve(qp, tuned_global)
+            if self.last_problem["status"] == osqp.SolverStatus.OSQP_SOLVED and qp["R"]:
+                pairs.append((x, self.solve_separable(qp)))
+            return x
+
+    rollout(*_stop_behind(7)[:1], Recording(), 7)
+    assert len(pairs) > 50
+    for x, y in pairs:
+        np.testing.assert_allclose(y, x, atol=1e-2 * max(1.0, np.abs(x).max()))
+
+
+def test_a_failed_solve_still_brakes_for_a_stopped_leader():
+    """On this seed OSQP stops at its iteration limit 14 times while a follower closes on a car
+    stopped behind the wreck; holding the last increment then ran it into that car (2 crashed);
+    the exact fallback brakes it."""
+    cfg, seed = _stop_behind(419503264)
+    ctrl = CBFSafetyFilter()
+    tr = rollout(cfg, ctrl, seed)
+    assert ctrl.log["failed"] > 0
+    assert summarize(tr)["collisions"] == 0

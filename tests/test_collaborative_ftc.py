@@ -250,6 +250,34 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
         np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-10)
 
 
+def test_limited_prediction_is_the_plant_with_its_limits():
+    """limited_states steps the plant's limits: on a plan that asks more than the actuators give
+    (+15 m, then -15 m on one vehicle: commands of 15 m/s^2 against a_max = 3 and b_max = 9) it is
+    the simulator's run to the prediction's rounding, where the linear prediction is metres off;
+    on the nominal plan, inside the limits, it is the linear one."""
+    cfg = CAVConfig()
+    params, sc, batch, st = _state_at(cfg, 1, 200)
+    active = st.status[0] == DRIVING
+    P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10),
+                       np.zeros(10, dtype=bool), 4.0, 4, route=sc.route)
+    m = len(P.tuned)
+    z = np.zeros(P.G.shape[-1])
+    z[0], z[m] = 15.0, -15.0  # the first tuned vehicle, blocks 0 and 1
+    Z = z.reshape(P.K, m)
+    X_lim, X_lin = P.limited_states(z), P.states(z)
+    sim = st
+    for s in range(len(P.t) - 1):
+        dr = np.zeros((1, 10, 2))
+        dr[0, P.idx[P.tuned], 0] = Z[P.block[s]]
+        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
+        driving = sim.status[0, P.idx] == DRIVING
+        np.testing.assert_allclose(X_lim[s + 1, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
+        np.testing.assert_allclose(X_lim[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
+    j = P.tuned[0]
+    assert np.abs(X_lin[:, j, 0] - X_lim[:, j, 0]).max() > 1.0
+    np.testing.assert_allclose(P.limited_states(0 * z), P.x_nom, atol=1e-9)
+
+
 def test_predicted_commands_are_the_loops_acceleration():
     """a_nom and Ga are the commands k_p (r - p) - k_d p_dot + u_c + f of the affected vehicles: on
     the linear plant their sum over a sample is the predicted change of speed (to O(dt))."""
@@ -299,9 +327,14 @@ def test_ftc_stands_down_once_the_faulty_vehicle_has_left(batch40_runs):
     left = tr.t[np.flatnonzero(tr.active[:, i])[-1]]  # the faulty vehicle's last step on the road
     assert left < tr.t[-1] - 10.0  # the run goes on without it
     assert c.log and max(e["t"] for e in c.log) <= left  # no optimisation after it has left
-    assert all(e["t"] <= left for e in c.scope_log)
+    # after it: only the stand-down's checks, which keep the accepted plan while its ramp is less safe,
+    # and end in releasing every vehicle
+    checks = [e for e in c.scope_log if e["t"] > left]
+    assert all("stand_down" in e for e in checks)
+    assert checks and checks[-1]["stand_down"] == "release"
+    released = checks[-1]["t"]
     dr = np.where(tr.active, tr.r[..., 0] - tr.r_nominal[..., 0], 0.0)
-    after = tr.t > left
+    after = tr.t > released
     assert np.abs(dr[tr.t <= left]).max() > 0.1  # it did tune before
     # the ramp: |Delta r| only falls after the exit, by at most rho h per decision step, to exactly 0
     mag = np.abs(dr[after])
@@ -361,6 +394,23 @@ def test_held_out_reproducers_ftc_does_not_collide_where_nominal_does_not(index)
     faulty = np.isfinite(tr.detected_at)
     on = (tr.active[:, faulty] & (tr.t[:, None] >= tr.detected_at[faulty][None])).any(axis=1)
     assert all(on[np.searchsorted(tr.t, e["t"] + 1e-9)] or e["t"] < tr.t[0] for e in c.log)
+
+
+@pytest.mark.parametrize("index", [372, 686])
+def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(index):
+    """Two FTC-only collisions of the safety sweep of root seed 4242 on the limited plant (RESULTS_VERSION
+    8): 372 (lossy, loss of effectiveness) kept a plan whose linear prediction said the cars stayed apart
+    while its commands were past the actuators' reach; 686 (ideal, ramp) released a car it had pushed
+    ahead of its reservation the moment the faulty one left, into a crossing car."""
+    from eval.safety_sweep import sample_draw
+
+    d = sample_draw(4242, index)
+    cfg = d.config()
+    assert summarize(rollout(cfg, NominalController(), d.seed))["collisions"] == 0
+    c = CollaborativeFTC()
+    assert summarize(rollout(cfg, c, d.seed))["collisions"] == 0
+    if index == 686:  # the stand-down kept the plan a while after the exit
+        assert any(e.get("stand_down") == "keep" for e in c.scope_log)
 
 
 # ---------------------------------------------------------------------- bad input
