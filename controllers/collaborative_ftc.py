@@ -347,7 +347,7 @@ class CollaborativeFTC:
 
         d = self._hold[P.idx[P.tuned]]
         steps = np.arange(len(P.t) - 1)[:, None]
-        ramp = np.sign(d)[None] * np.maximum(np.abs(d)[None] - self.release_rate * self.cfg.decision_dt * steps, 0.0)
+        ramp = self._ramped(d[None], self.release_rate * self.cfg.decision_dt * steps)
         m_rel, m_keep = margins(P.limited_states_of(ramp)), margins(P.limited_states(keep))
         if np.all(m_rel >= np.minimum(m_keep, 0.0) - ACCEPT_TOL):
             return True
@@ -359,8 +359,13 @@ class CollaborativeFTC:
         """One decision step of the stand-down ramp of every vehicle out of scope:
         Delta r_p <- sgn(Delta r_p) max(|Delta r_p| - rho h, 0), rho = ``release_rate`` [m/s]."""
         rel = ~self._tuned
-        h = self.release_rate * self.cfg.decision_dt
-        self._hold[rel] = np.sign(self._hold[rel]) * np.maximum(np.abs(self._hold[rel]) - h, 0.0)
+        self._hold[rel] = self._ramped(self._hold[rel], self.release_rate * self.cfg.decision_dt)
+
+    @staticmethod
+    def _ramped(d: np.ndarray, amount) -> np.ndarray:
+        """The stand-down ramp from increments d [m] once it has taken ``amount`` = rho t [m] off
+        (broadcast): sgn(d) max(|d| - amount, 0)."""
+        return np.sign(d) * np.maximum(np.abs(d) - amount, 0.0)
 
     # ------------------------------------------------------------------ scope
     def _samples(self) -> int:
@@ -476,7 +481,7 @@ class CollaborativeFTC:
         within the actuators' reach, where z = 0 jumps)."""
         d = self._hold[P.idx[P.tuned]]
         mid = (np.arange(self.n_blocks) + 0.5) * P.block_dt
-        return (np.sign(d)[None] * np.maximum(np.abs(d)[None] - self.release_rate * mid[:, None], 0.0)).ravel()
+        return self._ramped(d[None], self.release_rate * mid[:, None]).ravel()
 
     def _weights(self, P: WindowPrediction) -> tuple[float, np.ndarray]:
         """The sample length h [s] and the weight vartheta x (time each entry of z is held) of
