@@ -95,9 +95,11 @@ Info
     [m^2/s] the step's part of J of (12), ``x``, ``y`` [m] (the measured position: offset by a
     ``sensor_bias`` fault and by sensor noise); with ``fixed_agents``, ``present``.
 
-Vectorised view
-    ``vector_env(num_envs, seed)``: B scenarios stepped in one kernel call, arrays
-    (B, n_max, ...) (:mod:`cavenv.vector_env`).
+Vectorised views
+    ``vector_env(num_scenarios, seed)``: a :class:`gymnasium.vector.VectorEnv` with one
+    sub-environment per vehicle slot of B scenarios (:mod:`cavenv.gymnasium_vector_env`);
+    ``batched_env(num_envs, seed)``: the same B scenarios as arrays (B, n_max, ...)
+    (:mod:`cavenv.vector_env`).  Both step all scenarios in one kernel call.
 
 Version History
     * v0: initial release.  Within v0: the reward's Delta r term is now (12)'s vartheta scaled
@@ -106,7 +108,9 @@ Version History
       ``normalize_actions`` and ``max_cycles`` were added.  Within v0 (2026-12): the plant has
       physical limits by default (bounded acceleration and braking, a speed governor at M:
       :mod:`cavenv.vehicle_limits`); ``vehicle={"limits": False}`` gives the earlier dynamics bit
-      for bit; infos gained ``limit_s``, ``governor_s`` and ``max_decel``.
+      for bit; infos gained ``limit_s``, ``governor_s`` and ``max_decel``.  Within v0 (2026-12):
+      ``vector_env`` is a Gymnasium ``VectorEnv`` of vehicle slots (``vector_env(num_scenarios)``);
+      the (B, n_max, ...) arrays it returned before are ``batched_env(num_envs)``.
 """
 
 from __future__ import annotations
@@ -154,7 +158,7 @@ from .simulator import (
     advance,
 )
 
-__all__ = ["env", "parallel_env", "raw_env", "CAVFTCEnv"]
+__all__ = ["env", "parallel_env", "raw_env", "vector_env", "batched_env", "CAVFTCEnv"]
 
 
 class CAVFTCEnv(ParallelEnv):
@@ -519,11 +523,22 @@ def env(config: CAVConfig | dict | str | None = None, render_mode: str | None = 
     return OrderEnforcingWrapper(_AECView(parallel_env(config, render_mode=render_mode, **overrides)))
 
 
-def vector_env(num_envs: int, seed: int | None = None, config: CAVConfig | dict | str | None = None,
+def vector_env(num_scenarios: int, seed: int | None = None, config: CAVConfig | dict | str | None = None,
                **overrides: Any):
-    """The vectorised training view: ``num_envs`` scenarios in one kernel call, arrays
-    (num_envs, n_max, ...) (:class:`cavenv.vector_env.CAVFTCVectorEnv`; keywords
-    ``scenario_pool``, ``normalize_actions``, ``max_cycles`` and config overrides)."""
+    """The Gymnasium vector view: a :class:`gymnasium.vector.VectorEnv` whose sub-environments are
+    the n_max vehicle slots of ``num_scenarios`` scenarios, stepped in one kernel call
+    (:class:`cavenv.gymnasium_vector_env.SlotVectorEnv`; keywords ``scenario_pool``,
+    ``normalize_actions``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
+    from .gymnasium_vector_env import SlotVectorEnv
+
+    return SlotVectorEnv(num_scenarios, config, seed=seed, **overrides)
+
+
+def batched_env(num_envs: int, seed: int | None = None, config: CAVConfig | dict | str | None = None,
+                **overrides: Any):
+    """The batched view: ``num_envs`` scenarios in one kernel call, arrays (num_envs, n_max, ...)
+    (:class:`cavenv.vector_env.CAVFTCVectorEnv`; keywords ``scenario_pool``,
+    ``normalize_actions``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
     from .vector_env import CAVFTCVectorEnv
 
     return CAVFTCVectorEnv(num_envs, config, seed=seed, **overrides)

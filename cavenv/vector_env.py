@@ -1,7 +1,7 @@
 r"""The vectorised training view: B scenarios of ``n_max`` agent slots stepped in one kernel call.
 
 >>> from cavenv import cavftc_v0
->>> venv = cavftc_v0.vector_env(num_envs=8, seed=0)
+>>> venv = cavftc_v0.batched_env(num_envs=8, seed=0)
 >>> obs, info = venv.reset()
 >>> obs.shape, obs.dtype, info["alive"].shape
 ((8, 10, 43), dtype('float32'), (8, 10))

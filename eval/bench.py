@@ -450,7 +450,7 @@ def _bench_limits(params, batch, build_seconds: float, seconds: float, warmup: f
 
 
 def _bench_vector(n_envs: int, pool: int | None, seconds: float, warmup: float) -> dict:
-    """``cavftc_v0.vector_env`` at decision_dt = 0.1 s, N = 10, zero actions, auto-resets included."""
+    """``cavftc_v0.batched_env`` at decision_dt = 0.1 s, N = 10, zero actions, auto-resets included."""
     from cavenv.vector_env import CAVFTCVectorEnv
 
     t0 = time.perf_counter()
@@ -482,7 +482,7 @@ def _bench_vector(n_envs: int, pool: int | None, seconds: float, warmup: float) 
             f"{how}; {resets} resets; agent-steps count driving vehicles ({100 * agent_steps / max(slot_steps, 1):.0f} "
             f"% of the {slot_steps / elapsed / 1e6:.2f} M slot-steps/s); {numba.get_num_threads()} numba threads")
     target = f">= {VECTOR_TARGET / 1e6:g} M" if pool else "—"
-    system = "cavftc_v0.vector_env" + (" (scenario pool)" if pool else " (fresh scenarios)")
+    system = "cavftc_v0.batched_env" + (" (scenario pool)" if pool else " (fresh scenarios)")
     return _row(system, agent_steps / elapsed, "agent-steps/s", target, note, agent_steps=agent_steps,
                 slot_steps=slot_steps, seconds=elapsed, batch=n_envs, vehicles=N, resets=resets, pool=pool,
                 load=load, threads=numba.get_num_threads())

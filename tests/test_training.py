@@ -279,13 +279,14 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
     """With the safety penalties off, the adapter's reward of every driving slot is -w_J/M^2 times
     the step's J of (12) (the env's info["objective"]) minus w_tau dt times the closing-in term of
     the observation the action was taken on (checked against a twin vector env stepped with the
-    same Delta r); over the logged steps the rewards sum to that."""
+    same Delta r); over the logged steps the rewards sum to that.  tau_0 = 20 s makes the term
+    non-zero on some steps, where the term of the observation after the step differs."""
     from cavenv.objective import reward_scale
     from controllers.learned import AHEAD, hold_margin
 
     env = {**SMALL_ENV, "horizon": 20.0, "max_delta_r": 1000.0,
            "reward": {"delta_penalty": 0.0, "collision_penalty": 0.0, "speeding_penalty": 0.0}}
-    vec = SlotVecEnv(CAVFTCVectorEnv(2, env, seed=4, scenario_hook=FaultMix()), ttc_weight=2.0)
+    vec = SlotVecEnv(CAVFTCVectorEnv(2, env, seed=4, scenario_hook=FaultMix()), ttc_weight=2.0, ttc_horizon=20.0)
     twin = CAVFTCVectorEnv(2, env, seed=4, scenario_hook=FaultMix())
     vec.seed(4)
     vec.reset()
@@ -294,6 +295,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
     scale, dt = reward_scale(cfg.reward.objective_weight, cfg.speed_limit), cfg.decision_dt
     rng = np.random.default_rng(1)
     total = logged = 0.0
+    charged = 0
     for _ in range(150):
         a = rng.uniform(-1, 1, (2, vec.N)).astype(np.float32).astype(np.float64)  # what the adapter receives
         alive, closing = info["alive"], vec.closing_in(obs)
@@ -303,6 +305,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
                                     v.kp, v.kd, hold_margin(twin.config))
         obs, rew_env, _, _, info = twin.step(dr)
         _, rew, _, _ = vec.step(a.reshape(-1, 1).astype(np.float32))
+        charged += int(np.count_nonzero(alive & (closing > 0)))
         rew = rew.reshape(2, vec.N)
         np.testing.assert_allclose(rew_env[alive], -scale * info["objective"][alive], rtol=1e-6, atol=1e-12)
         want = np.where(alive, rew_env - 2.0 * dt * closing, 0.0)
@@ -310,6 +313,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
         total += float(rew.sum())
         logged += float(want.sum())
     assert total == pytest.approx(logged) and total < 0.0
+    assert charged > 10  # slot-steps on which the term is charged
 
 
 def test_the_horizon_can_be_reported_as_a_termination():

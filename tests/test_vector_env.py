@@ -16,7 +16,7 @@ def _random_actions(rng, alive, bound):
 
 
 def test_shapes_dtypes_bounds_and_the_alive_mask():
-    venv = cavftc_v0.vector_env(num_envs=3, seed=5, **SHORT)
+    venv = cavftc_v0.batched_env(num_envs=3, seed=5, **SHORT)
     obs, info = venv.reset()
     B, N, D = 3, venv.n_agents, venv.obs_dim
     assert obs.shape == (B, N, D) and obs.dtype == np.float32
@@ -43,7 +43,7 @@ def test_a_batch_of_one_matches_parallel_env_step_for_step(demand):
     """Same scenario (the episode seed), same actions: same observations, rewards, ends.  Where
     the parallel env runs on over steps with nobody on the road, the vector env returns those
     steps with no agent alive."""
-    venv = cavftc_v0.vector_env(num_envs=1, seed=11, demand=demand, horizon=60.0)
+    venv = cavftc_v0.batched_env(num_envs=1, seed=11, demand=demand, horizon=60.0)
     vobs, vinfo = venv.reset()
     env = cavftc_v0.parallel_env(demand=demand, horizon=60.0)
     obs, _ = env.reset(seed=int(vinfo["episode_seed"][0]))
@@ -83,8 +83,8 @@ def test_a_batch_of_one_matches_parallel_env_step_for_step(demand):
 
 
 def test_rows_do_not_depend_on_the_batch_size_or_on_other_rows_resets():
-    a = cavftc_v0.vector_env(num_envs=2, seed=3, **SHORT)
-    b = cavftc_v0.vector_env(num_envs=3, seed=3, **SHORT)
+    a = cavftc_v0.batched_env(num_envs=2, seed=3, **SHORT)
+    b = cavftc_v0.batched_env(num_envs=3, seed=3, **SHORT)
     oa, ia = a.reset()
     ob, ib = b.reset()
     rng = np.random.default_rng(2)
@@ -99,7 +99,7 @@ def test_rows_do_not_depend_on_the_batch_size_or_on_other_rows_resets():
 
 
 def test_scenario_pool_reuses_scenarios_with_fresh_noise_keys():
-    venv = cavftc_v0.vector_env(num_envs=16, seed=0, scenario_pool=2, noise={"position": 0.05})
+    venv = cavftc_v0.batched_env(num_envs=16, seed=0, scenario_pool=2, noise={"position": 0.05})
     venv.reset()
     routes = {tuple(r) for r in venv._batch.route.tolist()}
     assert len(routes) <= 2
@@ -107,8 +107,8 @@ def test_scenario_pool_reuses_scenarios_with_fresh_noise_keys():
 
 
 def test_normalised_actions_are_scaled_to_max_delta_r():
-    plain = cavftc_v0.vector_env(num_envs=2, seed=4)
-    unit = cavftc_v0.vector_env(num_envs=2, seed=4, normalize_actions=True)
+    plain = cavftc_v0.batched_env(num_envs=2, seed=4)
+    unit = cavftc_v0.batched_env(num_envs=2, seed=4, normalize_actions=True)
     plain.reset()
     unit.reset()
     act = np.full((2, plain.n_agents, 2), 0.25, np.float32)
@@ -119,7 +119,7 @@ def test_normalised_actions_are_scaled_to_max_delta_r():
 
 
 def test_max_cycles_truncates_every_alive_slot_and_resets_the_row():
-    venv = cavftc_v0.vector_env(num_envs=2, seed=8, max_cycles=5)
+    venv = cavftc_v0.batched_env(num_envs=2, seed=8, max_cycles=5)
     _, info = venv.reset()
     zero = np.zeros((2, venv.n_agents, 2), np.float32)
     for _ in range(4):
@@ -137,11 +137,11 @@ def test_max_cycles_truncates_every_alive_slot_and_resets_the_row():
     ({"num_envs": 2, "horizon": -1.0}, "horizon")])
 def test_bad_construction_names_the_argument(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        cavftc_v0.vector_env(**kwargs)
+        cavftc_v0.batched_env(**kwargs)
 
 
 def test_bad_actions_and_order_of_calls():
-    venv = cavftc_v0.vector_env(num_envs=2, seed=0)
+    venv = cavftc_v0.batched_env(num_envs=2, seed=0)
     with pytest.raises(RuntimeError, match="reset"):
         venv.step(np.zeros((2, venv.n_agents, 2)))
     _, info = venv.reset()

@@ -41,9 +41,10 @@ Closing-in penalty (training only)
     time to collision of neighbour k at constant velocities
     (:func:`cavenv.metrics.pair_time_to_collision` with centre distance ``ttc_distance``; inf when
     not closing), :math:`\tau_0` = ``ttc_horizon`` [s] and
-    :math:`\Delta t` = ``decision_dt``.  It is built from the vehicle's own observation (what
-    V2V delivered).  The evaluations and the exported policy's tables report J and collisions
-    without it.
+    :math:`\Delta t` = ``decision_dt``.  It is built from the observation the step's action was
+    chosen on (what V2V delivered before the step), so a slot whose vehicle ends at this step is
+    charged for the situation it acted in, never for the next episode's first observation.  The
+    evaluations and the exported policy's tables report J and collisions without it.
 
 Observations are scaled by the fixed scales of :func:`controllers.learned.observation_scale`
 and carry the presence flag last.  The action is one number a in [-1, 1] per vehicle, turned into
@@ -99,6 +100,7 @@ class SlotVecEnv(VecEnv):
         act_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
         super().__init__(self.B * self.N, obs_space, act_space)
         self._actions: np.ndarray | None = None
+        self._raw = np.zeros((self.B, self.N, venv.obs_dim), np.float32)  # the last observation, unscaled
         self._ahead = np.zeros((self.B, self.N))  # r*_p - p [m] of the last observation
         self._speed = np.zeros((self.B, self.N))  # p_dot [m/s] of the last observation
         self._alive = np.zeros((self.B, self.N), dtype=np.bool_)
@@ -135,6 +137,7 @@ class SlotVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         seed, self._seed = self._seed, None
         obs, info = self.venv.reset(seed=seed)
+        self._raw = obs
         self._alive = info["alive"]
         self._ahead = obs[..., AHEAD].astype(np.float64)
         self._speed = obs[..., SPEED].astype(np.float64)
@@ -152,9 +155,10 @@ class SlotVecEnv(VecEnv):
     def step_wait(self):
         t0 = time.perf_counter()
         alive = self._alive
+        closing = self.closing_in(self._raw) if self.ttc_weight > 0.0 else None  # on the action's observation
         obs, rew, term, trunc, info = self.venv.step(self._actions)
-        if self.ttc_weight > 0.0:
-            rew = rew - self.ttc_weight * self.venv.config.decision_dt * np.where(alive, self.closing_in(obs), 0.0)
+        if closing is not None:
+            rew = rew - self.ttc_weight * self.venv.config.decision_dt * np.where(alive, closing, 0.0)
         self._ret += rew
         self._len += alive
         ended = term | trunc
@@ -174,6 +178,7 @@ class SlotVecEnv(VecEnv):
         self.samples += alive.size
         self.padded += int(np.count_nonzero(~alive))
         self._alive = info["alive"]
+        self._raw = obs
         self._ahead = obs[..., AHEAD].astype(np.float64)
         self._speed = obs[..., SPEED].astype(np.float64)
         out = self._scaled(obs, self._alive), rew.reshape(-1), dones.reshape(-1), infos
