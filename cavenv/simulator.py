@@ -542,7 +542,10 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         where it is, and so does a standing car its brakes hold (``LIMIT_HELD``: speed 0 and an
         applied acceleration <= HOLD_RELEASE, :mod:`cavenv.vehicle_limits`), the noise included.
         While an actuator limit binds (``limit``), p and p_dot follow the exact step at constant
-        acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`);
+        acceleration ``a_lim`` instead (:func:`cavenv.vehicle_limits.constant_accel`), and so does a
+        step whose command is inside the limits at t_k but whose linear step would leave them (its
+        mean acceleration, drag aside, beyond -b_max or a_max: the command drifts within the step),
+        at the bound it would cross, with that limit in the message;
         then the process noise (a disturbance outside the actuator limits), the speed governor
         at M + tolerance (:func:`~cavenv.vehicle_limits.govern`: it holds the speed whatever pushed
         it, so speeding is impossible), and speeds are floored at 0 (p does not go back).  A vehicle
@@ -569,6 +572,15 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     X[b, i, c] = base[i, c] + dm[D_GU, 0, c] * u[i]
                 if limit[i] != LIMIT_FREE:
                     X[b, i, 0], X[b, i, 2] = constant_accel(x0, v_old[i], a_lim[i], dt)
+                elif limits_on:  # a command inside the limits at t_k that leaves them within the step
+                    a_mean = (X[b, i, 2] - v_old[i]) / dt
+                    vm = v_old[i] + 0.5 * a_mean * dt
+                    d = c_drag * vm * abs(vm)  # the drag's share of it (not the actuator's)
+                    if a_mean + d < -b_max or a_mean + d > a_max:
+                        limit[i] = LIMIT_BRAKE if a_mean + d < -b_max else LIMIT_ACCEL
+                        u_msg[i, U_LIMIT] = limit[i]
+                        a_bound = (-b_max if limit[i] == LIMIT_BRAKE else a_max) - d
+                        X[b, i, 0], X[b, i, 2] = constant_accel(x0, v_old[i], a_bound, dt)
                 if noise_on:  # a disturbance outside the actuator limits (the governor holds the speed, below)
                     z0, z1 = normal_pair(key[b], k, i, 0, S_PROCESS_0)
                     z2, z3 = normal_pair(key[b], k, i, 1, S_PROCESS_0)

@@ -25,9 +25,12 @@ controller).  ``vehicle.limits: false`` gives the unlimited linear plant of (2)-
 
 **Integration.**  The limits are applied per physics step, the way a sampled actuator limiter
 works: the command is evaluated at the start of the step, t_k.  If it is inside the limits the
-step is the exact ZOH step of the linear loop (:mod:`cavenv.group_model`).  If it is outside, the
-step is one of constant acceleration at the bound, which is integrated exactly
-(:func:`constant_accel`; a car braking to a standstill inside the step stops there).  Then the
+step is the exact ZOH step of the linear loop (:mod:`cavenv.group_model`), unless that step's mean
+acceleration (drag aside) leaves the limits (the command drifts within the step: found by the
+property test of ``tests/test_vehicle_limits.py``, -3.034 m/s^2 against b_max = 3).  If it is
+outside, or leaves them within the step, the step is one of constant acceleration at the bound,
+which is integrated exactly (:func:`constant_accel`; a car braking to a standstill inside the step
+stops there), and that limit is in the vehicle's message.  Then the
 process noise (a disturbance, outside the actuator limits), then the governor (:func:`govern`):
 when the step would end above :math:`v_g` = M + :math:`\epsilon_v`, the speed reaches :math:`v_g` at
 :math:`t_s = (v_g - \dot p_k)/\bar a` with the step's mean acceleration :math:`\bar a` and is held

@@ -518,8 +518,7 @@ class CBFSafetyFilter:
         dr_nom = np.zeros((N, 2)) if self.nominal is None else \
             np.clip(np.asarray(self.nominal.act(obs), dtype=float).reshape(N, 2), -cfg.max_delta_r, cfg.max_delta_r)
         heard = obs.active & (np.isfinite(obs.age) if obs.age is not None else True)
-        self._lock[~heard, :] = 0
-        self._lock[:, ~heard] = 0
+        self.release_unheard(heard)
         idx = np.flatnonzero(heard)
         out = dr_nom.copy()
         out[~heard, 0] = 0.0
@@ -539,6 +538,11 @@ class CBFSafetyFilter:
         return out
 
     # ------------------------------------------------------------------ order and engagement
+    def release_unheard(self, heard: np.ndarray) -> None:
+        """Unlock the order of every pair with a vehicle that is not driving or not heard (N,) bool."""
+        self._lock[~heard, :] = 0
+        self._lock[:, ~heard] = 0
+
     def reach(self, speed: np.ndarray) -> np.ndarray:
         """How far [m] before its zone a follower at ``speed`` [m/s] engages: its stopping distance at
         b_max, plus v / alpha (the barrier's headway), plus ``lookahead``."""
@@ -633,6 +637,35 @@ class CBFSafetyFilter:
             a = np.where(v >= cfg.speed_limit - 1e-6, np.minimum(a, 0.0), a)
         return np.maximum(a, np.maximum(-v / cfg.decision_dt, -self.b_l))
 
+    def engaged_rows(self, obs: ControllerInput, idx: np.ndarray, a0: np.ndarray, a_lead_all: np.ndarray) -> dict:
+        """The barrier rows of every engaged (follower, leader) pair of the heard vehicles ``idx`` and of
+        the wrecks (:meth:`ordered_pairs`, which updates the locks, and :meth:`wreck_pairs`), from their
+        accelerations ``a0`` at Delta r = 0 and as leaders ``a_lead_all`` (len(idx),) [m/s^2]:
+        ``follower``, ``leader`` (positions in [idx, wrecks]: a leader >= len(idx) is a wreck), the
+        :func:`lane_rows` terms ``rows`` at the followers' mean acceleration over the hold (module
+        docstring, "Sampling"), the leaders' accelerations ``a_leader``, the leaders' states
+        ``X_leader`` and ``route`` / ``wrecks`` (routes of [idx, wrecks], slots of the wrecks)."""
+        cfg, n = self.cfg, len(idx)
+        X = obs.X[idx]
+        follower, leader = self.ordered_pairs(obs, idx)
+        # wrecks: standing leaders (speed 0, acceleration 0), appended after the driving vehicles
+        widx = np.zeros(0, dtype=int) if obs.wrecks is None else np.flatnonzero(np.isfinite(obs.wrecks[:, 0]))
+        wf, ww = self.wreck_pairs(obs, idx, widx)
+        Xw = obs.wrecks[widx] if len(widx) else np.zeros((0, 4))
+        Xw = np.where(np.isfinite(Xw), Xw, 0.0) * np.array([1.0, 1.0, 0.0, 0.0])
+        X_all = np.vstack([X, Xw])
+        route_all = np.concatenate([obs.route[idx], obs.route[widx]])
+        # the followers' mean acceleration over the hold at Delta r = 0 (module docstring, "Sampling")
+        a_mid = self.c_mid * a0 + 0.5 * cfg.decision_dt * cfg.vehicle.kp * (cfg.speed_limit - X[:, 2])
+        a0_all = np.concatenate([a_mid, np.zeros(len(widx))])
+        follower = np.concatenate([follower, wf]).astype(int)
+        leader = np.concatenate([leader, n + ww]).astype(int)
+        a_lead = np.concatenate([a_lead_all, np.zeros(len(widx))])[leader]
+        rows = lane_rows(self.lanes, route_all, X_all, follower, leader, a0_all, a_lead, self.b_f, self.b_l,
+                         self.dv)
+        return {"follower": follower, "leader": leader, "rows": rows, "a_leader": a_lead,
+                "X_leader": X_all[leader], "route": route_all, "wrecks": widx}
+
     def _build(self, obs: ControllerInput, idx: np.ndarray, tuned: np.ndarray, dr_nom: np.ndarray) -> dict:
         """The QP of the module docstring over variables [Delta r_p (m), lane slacks (R), speed slacks (m)]."""
         cfg = self.cfg
@@ -642,29 +675,15 @@ class CBFSafetyFilter:
         col = np.full(n, -1)
         col[tuned] = np.arange(m)
         a0 = self.accelerations(obs, idx)
-        follower, leader = self.ordered_pairs(obs, idx)
-        keep = col[follower] >= 0  # only the follower carries a row; an untuned one has nothing to tune
-        follower, leader = follower[keep], leader[keep]
         # the increments held fixed: last applied for tuned vehicles, nominal for the others
         dr_fix = np.where(col >= 0, self._last[idx], dr_nom[idx, 0])
         a_lead_all = self.leader_accelerations(obs, idx, a0, dr_fix)
-        # wrecks: standing leaders (speed 0, acceleration 0), appended after the driving vehicles
-        widx = np.zeros(0, dtype=int) if obs.wrecks is None else np.flatnonzero(np.isfinite(obs.wrecks[:, 0]))
-        wf, ww = self.wreck_pairs(obs, idx, widx)
-        keep = col[wf] >= 0
-        wf, ww = wf[keep], ww[keep]
-        Xw = obs.wrecks[widx] if len(widx) else np.zeros((0, 4))
-        Xw = np.where(np.isfinite(Xw), Xw, 0.0) * np.array([1.0, 1.0, 0.0, 0.0])
-        X_all = np.vstack([X, Xw])
-        route_all = np.concatenate([obs.route[idx], obs.route[widx]])
-        # the followers' mean acceleration over the hold at Delta r = 0 (module docstring, "Sampling")
-        a_mid = self.c_mid * a0 + 0.5 * cfg.decision_dt * kp * (cfg.speed_limit - X[:, 2])
-        a0_all = np.concatenate([a_mid, np.zeros(len(widx))])
-        follower = np.concatenate([follower, wf]).astype(int)
-        leader = np.concatenate([leader, n + ww]).astype(int)
-        a_lead = np.concatenate([a_lead_all, np.zeros(len(widx))])[leader]
-        rows = lane_rows(self.lanes, route_all, X_all, follower, leader, a0_all, a_lead, self.b_f, self.b_l,
-                         self.dv)
+        eng = self.engaged_rows(obs, idx, a0, a_lead_all)
+        keep = col[eng["follower"]] >= 0  # only the follower carries a row; an untuned one has nothing to tune
+        follower, leader = eng["follower"][keep], eng["leader"][keep]
+        rows = {key: value[keep] for key, value in eng["rows"].items()}
+        a_lead, route_all, widx = eng["a_leader"][keep], eng["route"], eng["wrecks"]
+        wf = follower[leader >= n]
         R = rows["h"].shape[0]
         rhs = -(rows["h_dot0"] + self.alpha * rows["h"])
         var = col[follower]

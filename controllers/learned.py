@@ -17,9 +17,13 @@ multilayer perceptron trained by PPO (:mod:`training`) and evaluated without tor
 
 with :math:`o_j` the vehicle's observation (the layout of :mod:`cavenv.observations`: its own
 state and what V2V delivers about its K nearest neighbours, their fault estimates, detection
-flags and message ages) followed by the presence flag 1, and :math:`s` the fixed scales of
-:func:`observation_scale` (from the config, so nothing has to be learned about units).  At
-evaluation the policy is deterministic: the mean of PPO's Gaussian.
+flags and message ages) followed by the presence flag 1 and, for a policy trained with them
+(``meta["route_features"]``, the behaviour-cloned policy of :mod:`training.behaviour_cloning`),
+the 14 route features of :mod:`controllers.route_features` (the most urgent braking-distance
+barrier of the vehicle in the CBF-QP's virtual lanes, on its own route and on crossing ones);
+:math:`s` are fixed scales stored with the policy (:func:`observation_scale` from the config, so
+nothing has to be learned about units).  At evaluation the policy is deterministic (for PPO: the
+mean of its Gaussian).
 
 **The action map** (:class:`ActionMap`) is a design choice of this library, not the paper's: the
 network's output a in [-1, 1] gives a *braking fraction* beta below -d_0 (``deadzone``) and a
@@ -72,7 +76,11 @@ from cavenv.geometry import Intersection
 from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM, build_observations, obs_dim
 from cavenv.status import CRASHED, DRIVING, WAITING
 
-SHIPPED_POLICY = Path(__file__).resolve().parent / "policies" / "ppo_default.npz"  # README, "Learned baseline"
+from .route_features import N_FEATURES, RouteFeatures
+
+# README, "Learned baseline": the shipped policy (behaviour cloning of the CBF-QP) and the PPO one
+SHIPPED_POLICY = Path(__file__).resolve().parent / "policies" / "cloned_default.npz"
+PPO_POLICY = Path(__file__).resolve().parent / "policies" / "ppo_default.npz"
 FORMAT = "cavftc-mlp-policy-v2"  # v2: one output, the braking-fraction action map
 AHEAD = 4  # index of r*_p - p [m] in an observation (cavenv.observations)
 SPEED = 2  # index of p_dot [m/s]
@@ -156,6 +164,10 @@ class LearnedPolicy:
             self.action_map = ActionMap(**am)
         except ValueError as exc:
             raise ValueError(f"LearnedPolicy: meta['action_map']: {exc}") from None
+        self.route_features = self.meta.get("route_features", False)
+        if not isinstance(self.route_features, bool):
+            raise ValueError(f"LearnedPolicy: meta['route_features'] must be true or false, got "
+                             f"{self.route_features!r}")
         for (W, b), (W2, _) in zip(self.weights, self.weights[1:], strict=False):
             if W.shape[0] != b.shape[0] or W2.shape[1] != W.shape[0]:
                 raise ValueError("LearnedPolicy: the layer shapes do not chain")
@@ -200,15 +212,20 @@ class LearnedPolicy:
     @classmethod
     def shipped(cls) -> LearnedPolicy:
         """The policy shipped with the library (:data:`SHIPPED_POLICY`, trained by ``cavftc train
-        --config configs/train/default.yaml``)."""
+        --config configs/train/cloning.yaml``)."""
         return cls.load(SHIPPED_POLICY)
 
     # ------------------------------------------------------------------ the Controller interface
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         """Check the policy fits ``config`` (observation size) and prepare the geometry."""
-        if obs_dim(config) + 1 != len(self.scale):
-            raise ValueError(f"LearnedPolicy: trained for observations of {len(self.scale) - 1} values, but this "
-                             f"config gives {obs_dim(config)} (n_neighbors = {config.n_neighbors})")
+        extra = N_FEATURES if self.route_features else 0
+        if obs_dim(config) + 1 + extra != len(self.scale):
+            raise ValueError(f"LearnedPolicy: trained for observations of {len(self.scale) - 1 - extra} values, but "
+                             f"this config gives {obs_dim(config)} (n_neighbors = {config.n_neighbors})")
+        self._features = None
+        if self.route_features:
+            self._features = RouteFeatures()
+            self._features.reset(config, seed)
         self.cfg = config
         self._table = Intersection(config.intersection).table
         n = config.max_vehicles
@@ -217,7 +234,9 @@ class LearnedPolicy:
         self._hold = hold_margin(config)
 
     def observations(self, obs: ControllerInput) -> np.ndarray:
-        """(N, obs_dim + 1) the vehicles' observations from the coordinator's view (module docstring)."""
+        """(N, obs_dim + 1) the vehicles' observations from the coordinator's view (module docstring),
+        followed by the route features of :mod:`controllers.route_features` (N, obs_dim + 1 + 14) for a
+        policy trained with them (``meta["route_features"]``)."""
         cfg = self.cfg
         if cfg is None:
             raise RuntimeError("LearnedPolicy: call reset(config) before act()")
@@ -234,7 +253,10 @@ class LearnedPolicy:
         build_observations(X, status, obs.route, self._table, obs.plan, obs.pred, obs.f_hat, obs.detected, k,
                            cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range, rx_s, rx_y, cfg.channel.max_age,
                            self._obs, self._pose)
-        return np.concatenate([self._obs, obs.active[:, None].astype(np.float64)], axis=1)
+        parts = [self._obs, obs.active[:, None].astype(np.float64)]
+        if self._features is not None:
+            parts.append(self._features(obs))
+        return np.concatenate(parts, axis=1)
 
     def act(self, obs: ControllerInput) -> np.ndarray:
         """Delta r (N, 2) [m]; 0 for vehicles that are not driving."""

@@ -129,7 +129,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="local process pool (default) or Ray tasks (extra 'ray')")
     ev.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: a local Ray)")
 
-    tr = sub.add_parser("train", help="train the PPO set-point law h(X_j) of (18) (needs the 'rl' extra)")
+    tr = sub.add_parser("train", help="train the set-point law h(X_j) of (18) by PPO or by cloning the CBF-QP "
+                        "(the config's method; needs the 'rl' extra)")
     tr.add_argument("--config", type=_train_config_file, default="configs/train/default.yaml",
                     help="training YAML (default configs/train/default.yaml)")
     tr.add_argument("--out", type=_out_folder, default=Path("out/train"), help="output folder (default out/train)")
@@ -176,6 +177,14 @@ def main(argv: list[str] | None = None) -> int:
                 run_eval(args.config, args.out, workers=args.workers, backend=args.backend, address=args.address)
             except ImportError as exc:  # the ray extra is missing
                 raise ValueError(str(exc)) from None
+        elif args.command == "train" and args.config.method == "cloning":
+            try:
+                from training.behaviour_cloning import train_cloning
+            except ImportError as exc:
+                raise ValueError(f"needs the 'rl' extra (torch): {exc}") from None
+            done = train_cloning(args.config, args.out)
+            print(f"fitted on {done.samples:,} demonstrations in {done.seconds / 60:.1f} min (episodes with a "
+                  f"collision per round: {list(done.crashed)}); policy: {done.policy}")
         elif args.command == "train":
             try:
                 from training.ppo_trainer import train

@@ -53,8 +53,10 @@ Controllers (:data:`CONTROLLERS`): ``nominal`` (Delta r = 0), ``ftc`` (the const
 variant), ``local``, ``fixed_theta`` and ``oracle_ftc`` (:mod:`controllers.baselines`) and
 ``cbf_qp`` (:class:`controllers.cbf_qp.CBFSafetyFilter` on the nominal Delta r = 0),
 ``oracle_brake`` (the bound of unavoidable collisions, :mod:`controllers.oracle_brake`) and
-``learned`` (the shipped PPO policy, :meth:`controllers.learned.LearnedPolicy.shipped`; the SHA-256
-of its file is part of the cell key, :data:`CONTROLLER_FINGERPRINTS`).
+``learned`` (the shipped policy, :meth:`controllers.learned.LearnedPolicy.shipped`), ``learned_ppo``
+(the PPO policy, :data:`controllers.learned.PPO_POLICY`) and ``learned_shielded`` (the shipped policy
+under the CBF-QP filter); the SHA-256 of a policy file is part of the cell key
+(:data:`CONTROLLER_FINGERPRINTS`).
 
 Statistics for the tables are in :mod:`eval.statistics`.
 """
@@ -88,10 +90,11 @@ from cavenv.rollout import Trajectory
 from cavenv.schedule import build_scenario
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from controllers.collaborative_ftc import CollaborativeFTC
-from controllers.learned import SHIPPED_POLICY, LearnedPolicy
+from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy
 
 # part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 9  # 9: the FTC's supervisor on the limited plant, its checked stand-down, the CBF-QP's exact
+RESULTS_VERSION = 10  # 10: a physics step that leaves the actuator limits within the step is taken at the bound;
+# 9: the FTC's supervisor on the limited plant, its checked stand-down, the CBF-QP's exact
 # fallback; 8: the brake hold of a standing car; 7: the governor at M + speed_tolerance;
 # 6: the plant's physical limits (cavenv.vehicle_limits);
 # 5: order-aware CBF-QP, a controller's fingerprint in the key; 4: the traffic metrics (throughput, delay, stops, TTC)
@@ -99,8 +102,24 @@ RESULTS_VERSION = 9  # 9: the FTC's supervisor on the limited plant, its checked
 
 
 def _learned() -> Controller:
-    """The shipped PPO policy (:meth:`controllers.learned.LearnedPolicy.shipped`)."""
+    """The shipped policy (:meth:`controllers.learned.LearnedPolicy.shipped`)."""
     return LearnedPolicy.shipped()
+
+
+def _learned_ppo() -> Controller:
+    """The PPO policy trained without route features (:data:`controllers.learned.PPO_POLICY`)."""
+    policy = LearnedPolicy.load(PPO_POLICY)
+    policy.name = "learned_ppo"
+    return policy
+
+
+def _learned_shielded() -> Controller:
+    """The shipped policy under the CBF-QP filter (its Delta r filtered as the nominal's)."""
+    from controllers.cbf_qp import CBFSafetyFilter
+
+    shield = CBFSafetyFilter(nominal=LearnedPolicy.shipped())
+    shield.name = "learned_shielded"
+    return shield
 
 
 def _file_sha256(path: Path) -> str:
@@ -132,12 +151,16 @@ CONTROLLERS: dict[str, Callable[[], Controller | None]] = {
     "oracle_ftc": OracleFTC,
     "cbf_qp": _cbf_qp,
     "learned": _learned,
+    "learned_ppo": _learned_ppo,
+    "learned_shielded": _learned_shielded,
     "oracle_brake": _oracle_brake,
 }
 
 # controller name -> what else its results depend on, part of the cell key (a retrained policy is new cells)
 CONTROLLER_FINGERPRINTS: dict[str, Callable[[], str]] = {
     "learned": lambda: _file_sha256(SHIPPED_POLICY),
+    "learned_ppo": lambda: _file_sha256(PPO_POLICY),
+    "learned_shielded": lambda: _file_sha256(SHIPPED_POLICY),
 }
 
 BACKENDS = ("local", "ray")

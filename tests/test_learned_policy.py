@@ -1,4 +1,5 @@
-"""The shipped PPO policy: loads without torch or pickle and runs as a controller (no 'rl' extra needed)."""
+"""The shipped policies (cloned from the CBF-QP; PPO): load without torch or pickle and run as controllers
+(no 'rl' extra needed)."""
 
 from __future__ import annotations
 
@@ -7,21 +8,25 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from conftest import single_vehicle
 
 from cavenv import rollout, summarize
 from cavenv.config import CAVConfig
-from controllers.learned import SHIPPED_POLICY, LearnedPolicy, hold_margin
+from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy, hold_margin
 
 
-def test_the_shipped_policy_is_plain_arrays_and_small():
-    assert SHIPPED_POLICY.exists(), f"{SHIPPED_POLICY} is missing"
-    assert SHIPPED_POLICY.stat().st_size < 300_000
-    with np.load(SHIPPED_POLICY, allow_pickle=False) as z:
+@pytest.mark.parametrize("path, trainer, route", [(SHIPPED_POLICY, "behaviour cloning of cbf_qp with DAgger", True),
+                                                  (PPO_POLICY, "stable-baselines3 PPO", False)])
+def test_the_shipped_policies_are_plain_arrays_and_small(path, trainer, route):
+    assert path.exists(), f"{path} is missing"
+    assert path.stat().st_size < 300_000
+    with np.load(path, allow_pickle=False) as z:
         assert all(z[name].dtype != object for name in z.files)
         meta = json.loads(str(z["meta"]))
-    assert meta["trainer"] == "stable-baselines3 PPO" and meta["samples"] > 0
-    assert set(meta["action_map"]) == {"speedup", "deadzone"}
+    assert meta["trainer"] == trainer and meta["samples"] > 0
+    assert {"speedup", "deadzone"} <= set(meta["action_map"]) <= {"speedup", "deadzone", "brake_decel"}
+    assert LearnedPolicy.load(path).route_features is route
 
 
 def test_the_shipped_policy_runs_without_torch():

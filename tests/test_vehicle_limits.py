@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import single_vehicle
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
@@ -138,6 +138,9 @@ def test_no_applied_acceleration_beyond_the_limits_and_no_speed_above_m():
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.tuples(st.floats(0.0, 25.0), st.floats(-500.0, 500.0)), min_size=1, max_size=6),
        st.floats(1.0, 6.0), st.floats(3.0, 10.0))
+# found by this test: the command is inside the limits at t_k = 0.15 s and the linear step leaves
+# them (-3.034 m/s^2 against b_max = 3) as the command drifts within the step
+@example(steps=[(0.0, -4.0)], a_max=1.0, b_max=3.0)
 def test_any_set_point_sequence_stays_within_the_limits(steps, a_max, b_max):
     cfg, tr = _alone(sorted(steps), vehicle={"max_accel": a_max, "max_brake": b_max}, horizon=25.0)
     a = np.diff(tr.X[:, 0, 2]) / cfg.dt

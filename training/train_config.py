@@ -46,9 +46,35 @@ class PPOConfig(_Validated):
 
 
 @dataclass(frozen=True)
-class TrainConfig(_Validated):
-    """One PPO run (module docstring)."""
+class CloningConfig(_Validated):
+    """Behaviour cloning of the CBF-QP with DAgger (:mod:`training.behaviour_cloning`)."""
 
+    teacher_episodes: int = _f(400, 1, 10**6, "", "episodes of round 0, driven by the teacher")
+    dagger_rounds: int = _f(2, 0, 100, "", "rounds driven by the previous round's student, labelled by the teacher")
+    dagger_episodes: int = _f(300, 1, 10**6, "", "episodes of each DAgger round")
+    epochs: int = _f(30, 1, 1000, "", "passes over the demonstrations per fit")
+    batch_size: int = _f(4096, 1, 10**7, "", "minibatch size")
+    learning_rate: float = _f(1e-3, 0.0, 1.0, "", "Adam step size", lo_open=True)
+    hidden: tuple = _f((64, 64), doc="hidden layer widths of the MLP (tanh)")
+    brake_weight: float = _f(5.0, 0.0, 1e6, "", "weight of braking labels (a < -deadzone) in the squared error",
+                             lo_open=True)
+    min_brake: float = _f(0.01, 0.0, 1.0, "", "braking fractions below this are labelled as the nominal set-point")
+    fault_scale: float = _f(5.0, 0.01, 100.0, "m/s^2", "scale of the fault estimates in the student's input")
+    workers: int = _f(2, 1, 256, "", "processes collecting demonstrations")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096
+                                      for h in self.hidden):
+            raise ValueError(f"cloning.hidden: expected a list of layer widths in 1 .. 4096, got {self.hidden!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Validated):
+    """One training run (module docstring): PPO, or behaviour cloning of the CBF-QP (``method``)."""
+
+    method: str = _f("ppo", doc="ppo: stable-baselines3 PPO (training.ppo_trainer); cloning: behaviour cloning "
+                     "of the CBF-QP with DAgger (training.behaviour_cloning)", choices=("ppo", "cloning"))
     seed: int = _f(0, 0, 2**31 - 1, "", "root seed of the scenarios, the faults and the network")
     speedup: float = _f(5.0, 0.0, 1000.0, "m", "d_+ of the action map: the most the policy may move a set-point "
                         "ahead of r* (controllers.learned; it brakes by a fraction of r*_p - p)")
@@ -71,6 +97,7 @@ class TrainConfig(_Validated):
     eval_seed: int = _f(1_000_000, 0, 2**31 - 1, "", "first held-out seed (rollout seeds eval_seed, +1, ...)")
     env: Mapping = field(default_factory=dict, metadata={"doc": "overrides of the env's CAVConfig"})
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    cloning: CloningConfig = field(default_factory=CloningConfig)
     fault_mix: FaultMix = field(default_factory=FaultMix)
 
     def __post_init__(self) -> None:
@@ -82,6 +109,8 @@ class TrainConfig(_Validated):
             raise ValueError(f"env: expected a mapping of CAVConfig overrides, got {type(self.env).__name__}")
         if not isinstance(self.ppo, PPOConfig):
             raise ValueError(f"ppo: expected a PPOConfig or a mapping, got {self.ppo!r}")
+        if not isinstance(self.cloning, CloningConfig):
+            raise ValueError(f"cloning: expected a CloningConfig or a mapping, got {self.cloning!r}")
         if not isinstance(self.fault_mix, FaultMix):
             raise ValueError(f"fault_mix: expected a FaultMix or a mapping, got {self.fault_mix!r}")
         try:
@@ -101,6 +130,8 @@ class TrainConfig(_Validated):
         data = dict(data)
         if "ppo" in data:
             data["ppo"] = _build(PPOConfig, data["ppo"], "ppo.")
+        if "cloning" in data:
+            data["cloning"] = _build(CloningConfig, data["cloning"], "cloning.")
         if "fault_mix" in data:
             mix = data["fault_mix"]
             if not isinstance(mix, Mapping) or set(mix) - {"weights", "onset_min", "onset_max"}:

@@ -1,15 +1,17 @@
-# `cavftc eval --config configs/eval/compare.yaml --out out/compare --workers 2`: the learned PPO policy
-# (controllers/policies/ppo_default.npz) against the nominal controller, the collaborative FTC and the
-# CBF-QP filter, on the plant it was trained on (configs/train/default.yaml's env: the paper's defaults,
-# 40 s, room to brake to a standstill), on seeds drawn from a root seed the training never used
-# (training draws its scenarios from SeedSequence((20261215, row, episode)) streams and evaluates on
-# rollout seeds 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and
-# (b) large faults: an accident (`stop`), a large bias, a near-total loss of effectiveness.
+# `cavftc eval --config configs/eval/compare.yaml --out out/compare --workers 2`: the learned policies
+# against the nominal controller, the collaborative FTC and the CBF-QP filter, on the plant they were trained on
+# (configs/train/*.yaml's env: the paper's defaults, 40 s, room to brake to a standstill), on seeds drawn from
+# a root seed no training used.  learned: controllers/policies/cloned_default.npz (configs/train/cloning.yaml,
+# behaviour cloning of the CBF-QP; its episodes come from SeedSequence((20261222, round, episode)));
+# learned_shielded: the same under the CBF-QP filter; learned_ppo: controllers/policies/ppo_default.npz
+# (configs/train/default.yaml, SeedSequence((20261215, row, episode)) streams, evaluations on rollout seeds
+# 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and (b) large faults: an
+# accident (`stop`), a large bias, a near-total loss of effectiveness.
 description: "learned policy vs nominal / FTC / CBF-QP, held-out seeds, 40 s"
 overrides:
   horizon: 40.0
   max_delta_r: 1000.0
-controllers: [nominal, ftc, cbf_qp, learned, oracle_brake]  # oracle_brake: the unavoidable collisions
+controllers: [nominal, ftc, cbf_qp, learned, learned_shielded, learned_ppo, oracle_brake]  # oracle_brake: the unavoidable collisions
 baseline: nominal
 seeds: 32
 root_seed: 20261217

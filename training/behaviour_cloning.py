@@ -1,0 +1,261 @@
+r"""Behaviour cloning of the CBF-QP into the learned set-point law h(X_j) of (18), with DAgger.
+
+The teacher is :class:`controllers.cbf_qp.CBFSafetyFilter` over the nominal controller, on the
+plant with physical limits; the student is the MLP of :mod:`controllers.learned`, whose
+observation is the vehicle's own (:mod:`cavenv.observations`) followed by the route features of
+:mod:`controllers.route_features` (``meta["route_features"] = true``).
+
+**Labels.**  The teacher's set-point increment :math:`\Delta r_p` [m] is mapped into the action
+space of the :class:`~controllers.learned.ActionMap` (d_0 = ``deadzone``, d_+ = ``speedup``, the
+lead :math:`\ell` and the hold margin m of that module), as the inverse of the map:
+
+.. math::
+
+    \beta = \min\Big(\frac{-\Delta r_p}{\max(r^*_p - p - \ell + m,\ \epsilon)},\ 1\Big),\qquad
+    a = \begin{cases} -\big(d_0 + \beta (1 - d_0)\big) & \Delta r_p < 0,\ \beta \ge \beta_{min} \\
+                      \min(\Delta r_p / d_+,\ 1) & \Delta r_p > \epsilon \\
+                      -d_0 / 2 & \text{otherwise (the nominal set-point)} \end{cases}
+
+with :math:`\beta_{min}` = ``min_brake``: the QP's numerically zero corrections (about 1e-6 m on
+half of all samples) are labelled as the middle of the dead zone, so that the regression's error
+around them stays inside it instead of braking the car at random.
+
+**DAgger** (Ross, Gordon and Bagnell, AISTATS 2011).  Round 0: the teacher drives, through the
+action map (its labels reproduce its decisions exactly up to the clip at d_+); rounds 1 .. R:
+the student of the previous round drives and the teacher labels the states the student visits.
+The student is fitted on the union of all rounds by a weighted squared error, weight
+``brake_weight`` on braking labels (:math:`a < -d_0`, a third of the samples) and 1 elsewhere,
+with Adam; its output is clipped to [-1, 1] as at evaluation.
+
+Episodes are drawn as PPO's are (:class:`training.fault_mix.FaultMix` on the env's scenarios):
+episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``.  The same seed and the
+same machine give the same policy file (1 torch thread, episodes gathered in seed order).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cavenv.atomic_io import atomic_write
+from cavenv.config import CAVConfig
+from cavenv.controller import ControllerInput
+from cavenv.geometry import C_LTOT, Intersection
+from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM, obs_dim
+from cavenv.rollout import rollout
+from cavenv.schedule import build_scenario
+from cavenv.simulator import SimParams
+from controllers.cbf_qp import CBFSafetyFilter
+from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
+from controllers.route_features import FEATURE_SCALE, N_FEATURES
+
+from .train_config import TrainConfig
+
+__all__ = ["Demonstrations", "label_actions", "policy_scale", "train_cloning"]
+
+F_HAT_OWN = 9  # index of the own fault estimate in an observation (cavenv.observations)
+F_HAT_NEIGHBOUR = 4  # and of a neighbour's, within its block
+EPS = 1e-6  # [m]
+
+
+def label_actions(dr_p: np.ndarray, ahead: np.ndarray, speed: np.ndarray, action_map: ActionMap, kp: float,
+                  kd: float, hold: float, min_brake: float) -> np.ndarray:
+    """The action a in [-1, 1] whose map gives the teacher's Delta r_p [m] (module docstring, "Labels"),
+    for ``ahead`` = r*_p - p [m] and ``speed`` p_dot [m/s]."""
+    lead = 0.0 if action_map.brake_decel is None else np.maximum((kd * speed - action_map.brake_decel) / kp, 0.0)
+    room = np.maximum(ahead - lead + hold, EPS)
+    d0 = action_map.deadzone
+    beta = np.clip(-dr_p / room, 0.0, 1.0)
+    brake = (dr_p < 0.0) & (beta >= min_brake)
+    hurry = dr_p > EPS
+    speedup = max(action_map.speedup, EPS)
+    return np.where(brake, -(d0 + beta * (1.0 - d0)), np.where(hurry, np.minimum(dr_p / speedup, 1.0), -0.5 * d0))
+
+
+def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
+    """The student's fixed input scales: :func:`controllers.learned.observation_scale` with the fault
+    estimates divided by ``fault_scale`` [m/s^2] (O(1) for a stopped car, which the diagnosis threshold
+    would make -500), then :data:`controllers.route_features.FEATURE_SCALE`."""
+    s = observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
+    s[F_HAT_OWN] = fault_scale
+    s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + NEIGHBOUR_DIM * cav.n_neighbors:NEIGHBOUR_DIM] = fault_scale
+    return np.concatenate([s, FEATURE_SCALE])
+
+
+class Demonstrations:
+    """A controller that drives with the teacher (through the action map) or with a student and records,
+    for every driving vehicle at every decision, the student's observation and the teacher's label."""
+
+    name = "demonstrations"
+
+    def __init__(self, cfg: TrainConfig, student: LearnedPolicy | None = None):
+        self.train_cfg = cfg
+        self.teacher = CBFSafetyFilter()
+        self.action_map = ActionMap(speedup=cfg.speedup, deadzone=cfg.deadzone, brake_decel=cfg.brake_decel)
+        self.student = student
+        self.obs: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+
+    def reset(self, config: CAVConfig, seed: int | None = None) -> None:
+        self.cfg = config
+        self.teacher.reset(config, seed)
+        d = obs_dim(config) + 1 + N_FEATURES
+        meta = {"action_map": {"speedup": self.action_map.speedup, "deadzone": self.action_map.deadzone,
+                               "brake_decel": self.action_map.brake_decel}, "route_features": True}
+        self._viewer = LearnedPolicy([(np.zeros((1, d)), np.zeros(1))], np.ones(d), meta)
+        self._viewer.reset(config, seed)
+        self._hold = hold_margin(config)
+        if self.student is not None:
+            self.student.reset(config, seed)
+
+    def act(self, obs: ControllerInput) -> np.ndarray:
+        o = self._viewer.observations(obs)
+        dr = self.teacher.act(obs)
+        on = obs.active
+        if not on.any():
+            return np.zeros_like(dr)
+        v = self.cfg.vehicle
+        a = label_actions(dr[on, 0], o[on, AHEAD], o[on, SPEED], self.action_map, v.kp, v.kd, self._hold,
+                          self.train_cfg.cloning.min_brake)
+        self.obs.append(o[on].astype(np.float32))
+        self.labels.append(a.astype(np.float32))
+        if self.student is not None:
+            return self.student.act(obs)
+        out = np.zeros_like(dr)
+        out[on, 0] = self.action_map(a, o[on, AHEAD], o[on, SPEED], v.kp, v.kd, self._hold)
+        return out
+
+
+def episode_seed(root: int, round_: int, episode: int) -> int:
+    return int(np.random.SeedSequence((root, round_, episode)).generate_state(1, np.uint32)[0])
+
+
+def _collect(args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
+    """Worker: the demonstrations of the episodes ``seeds`` (a process of its own)."""
+    cfg_dict, student_path, seeds = args
+    cfg = TrainConfig.from_dict(cfg_dict)
+    cav = cfg.cav_config
+    student = None if student_path is None else LearnedPolicy.load(student_path)
+    rec = Demonstrations(cfg, student)
+    params = SimParams.from_config(cav)
+    crashed = 0
+    for s in seeds:
+        rng = np.random.default_rng(s)
+        sc = cfg.fault_mix(build_scenario(cav, params.inter, rng), rng)
+        tr = rollout(cav, rec, scenario=sc)
+        crashed += int((tr.status[-1] == 3).any())
+    if not rec.obs:
+        d = obs_dim(cav) + 1 + N_FEATURES
+        return np.zeros((0, d), np.float32), np.zeros(0, np.float32), crashed
+    return np.concatenate(rec.obs), np.concatenate(rec.labels), crashed
+
+
+def collect(cfg: TrainConfig, round_: int, student_path: Path | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """The demonstrations of round ``round_`` (module docstring), over ``cloning.workers`` processes."""
+    import multiprocessing as mp
+
+    c = cfg.cloning
+    n = c.teacher_episodes if round_ == 0 else c.dagger_episodes
+    seeds = [episode_seed(cfg.seed, round_, e) for e in range(n)]
+    chunks = [seeds[k::c.workers] for k in range(c.workers)]
+    jobs = [(cfg.to_dict(), None if student_path is None else str(student_path), ch) for ch in chunks if ch]
+    if len(jobs) == 1:
+        parts = [_collect(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            parts = pool.map(_collect, jobs)
+    # gather in seed order: chunk k holds seeds k, k + w, ...; order does not change the fit's data set
+    return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+            sum(p[2] for p in parts))
+
+
+def fit(O: np.ndarray, A: np.ndarray, cfg: TrainConfig, scale: np.ndarray, meta: dict) -> LearnedPolicy:
+    """The student fitted on observations ``O`` and labels ``A`` (module docstring)."""
+    import torch
+    from torch import nn
+
+    c = cfg.cloning
+    torch.manual_seed(cfg.seed)
+    X = torch.tensor(O / scale, dtype=torch.float32)
+    Y = torch.tensor(A, dtype=torch.float32)[:, None]
+    w = torch.where(Y < -cfg.deadzone, c.brake_weight, 1.0)
+    layers, d = [], X.shape[1]
+    for h in c.hidden:
+        layers += [nn.Linear(d, h), nn.Tanh()]
+        d = h
+    net = nn.Sequential(*layers, nn.Linear(d, 1))
+    opt = torch.optim.Adam(net.parameters(), lr=c.learning_rate)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    n = len(X)
+    for _ in range(c.epochs):
+        perm = torch.randperm(n, generator=gen)
+        for i in range(0, n, c.batch_size):
+            j = perm[i:i + c.batch_size]
+            loss = (w[j] * (torch.clamp(net(X[j]), -1.0, 1.0) - Y[j]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in net
+               if isinstance(m, nn.Linear)]
+    return LearnedPolicy(weights, scale, meta)
+
+
+@dataclass(frozen=True)
+class CloningResult:
+    """What a run did: ``samples`` fitted on, ``seconds`` of wall time, the crashed episodes per
+    round (the teacher's in round 0, the students' after), and the policy file."""
+
+    samples: int
+    seconds: float
+    crashed: tuple[int, ...]
+    policy: Path
+
+
+def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> CloningResult:
+    """Rounds 0 .. ``cloning.dagger_rounds`` (module docstring); each round's demonstrations are written
+    to ``out/round_k.npz`` and reused by a rerun of the same config (``out/config.json``); the policy
+    of the last round is ``out/policy.npz``."""
+    import json
+
+    import torch
+
+    torch.set_num_threads(1)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(cfg.to_dict(), sort_keys=True, indent=1)
+    saved = out / "config.json"
+    if saved.exists() and saved.read_text() != text:
+        raise ValueError(f"{out}: holds a run of another config ({saved}); use another --out")
+    atomic_write(saved, lambda fh: fh.write(text.encode()))
+    t0 = time.perf_counter()
+    cav = cfg.cav_config
+    scale = policy_scale(cav, cfg.cloning.fault_scale)
+    meta = {"action_map": {"speedup": cfg.speedup, "deadzone": cfg.deadzone, "brake_decel": cfg.brake_decel},
+            "route_features": True, "trainer": "behaviour cloning of cbf_qp with DAgger",
+            "train_config": cfg.to_dict()}
+    data_O, data_A, crashed = [], [], []
+    policy_path = out / "policy.npz"
+    student: Path | None = None
+    for k in range(cfg.cloning.dagger_rounds + 1):
+        part = out / f"round_{k}.npz"
+        if part.exists():
+            with np.load(part) as z:
+                O, A, c = z["obs"], z["labels"], int(z["crashed"])
+        else:
+            O, A, c = collect(cfg, k, student)
+            atomic_write(part, lambda fh, O=O, A=A, c=c: np.savez(fh, obs=O, labels=A, crashed=c))
+        data_O.append(O)
+        data_A.append(A)
+        crashed.append(c)
+        samples = int(sum(len(a) for a in data_A))
+        policy = fit(np.concatenate(data_O), np.concatenate(data_A), cfg, scale,
+                     {**meta, "rounds": k, "samples": samples, "crashed_episodes": crashed})
+        policy.save(policy_path)
+        student = policy_path
+        if progress:
+            print(f"round {k}: {len(A):,} samples, {c} episodes with a collision, "
+                  f"{(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+    return CloningResult(samples, time.perf_counter() - t0, tuple(crashed), policy_path)
