@@ -1,7 +1,8 @@
 r"""A learned set-point law Delta r_j = h(X_j) of (18), run with numpy alone.
 
 The paper leaves the nonlinear law (18) to future work for large faults; here h is a
-multilayer perceptron trained by PPO (:mod:`training`) and evaluated without torch:
+multilayer perceptron trained by PPO or by behaviour cloning of the CBF-QP (:mod:`training`) and
+evaluated without torch:
 
 .. math::
 

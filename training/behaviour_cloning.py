@@ -28,8 +28,9 @@ The student is fitted on the union of all rounds by a weighted squared error, we
 with Adam; its output is clipped to [-1, 1] as at evaluation.
 
 Episodes are drawn as PPO's are (:class:`training.fault_mix.FaultMix` on the env's scenarios):
-episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``.  The same seed and the
-same machine give the same policy file (1 torch thread, episodes gathered in seed order).
+episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``.  The same config (seed
+and ``workers`` included: worker w collects episodes w, w + workers, ... and the demonstrations are
+joined in worker order) on the same machine gives the same policy file (1 torch thread).
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def collect(cfg: TrainConfig, round_: int, student_path: Path | None) -> tuple[n
     else:
         with mp.get_context("spawn").Pool(len(jobs)) as pool:
             parts = pool.map(_collect, jobs)
-    # gather in seed order: chunk k holds seeds k, k + w, ...; order does not change the fit's data set
+    # joined in worker order (chunk k holds episodes k, k + w, ...): the fit's minibatches depend on it
     return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
             sum(p[2] for p in parts))
 

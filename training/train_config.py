@@ -1,9 +1,11 @@
-"""The validated, immutable configuration of a PPO training run (YAML presets in ``configs/train/``).
+"""The validated, immutable configuration of a training run (YAML presets in ``configs/train/``):
+PPO or behaviour cloning of the CBF-QP (``method``).
 
 Groups: ``env`` (overrides of :class:`cavenv.config.CAVConfig`, validated by it), ``ppo``
-(stable-baselines3 PPO hyper-parameters), ``fault_mix`` (:class:`training.fault_mix.FaultMix`)
-and the run itself (seed, length, batch of scenarios, evaluation, checkpoints).  Unknown keys
-and values out of range raise ``ValueError`` naming the field.
+(stable-baselines3 PPO hyper-parameters), ``cloning`` (:mod:`training.behaviour_cloning`),
+``fault_mix`` (:class:`training.fault_mix.FaultMix`) and the run itself (seed, length, batch of
+scenarios, evaluation, checkpoints).  Unknown keys and values out of range raise ``ValueError``
+naming the field.
 """
 
 from __future__ import annotations
