@@ -2,7 +2,7 @@ r"""A bridge to highway-env: our closed loop, controllers and diagnosis on its k
 
 The paper designs its controller on the linear closed-loop model (2)-(5) and asks in Sec. VII.C how it
 fares on realistic, nonlinear vehicle dynamics (:math:`\aleph(x)` of (22)).  This module runs one
-episode of a :class:`~cavenv.config.CAVConfig` on highway-env's vehicles (the optional extra ``bench``,
+episode of a :class:`~cavenv.config.CAVConfig` on highway-env's vehicles (the optional extra ``highway``,
 ``highway-env``), with everything above the plant unchanged: the same scenario (demand, routes, the
 reserved speed profiles r* of :mod:`cavenv.schedule`), the same controllers (any
 :class:`~cavenv.controller.Controller`, called with the same :class:`~cavenv.controller.ControllerInput`
@@ -85,7 +85,7 @@ entries (:func:`cavenv.simulator.entry_clear`), measurement and diagnosis (the a
   healthy cars faulty there (paper's example); use the adaptive observer on this plant.
 * *Energy*: (23)-(24) from highway-env's speed (the vehicle's, not its along-route component).
 
-Not supported in this first version (``ValueError`` naming the field): a lossy or delayed V2V channel
+Not modelled by the bridge (``ValueError`` naming the field): a lossy or delayed V2V channel
 (only the ideal channel of (4)), process noise and sensor noise.  Per-vehicle Python objects cannot be
 avoided on highway-env's side; the bridge's own computations (inputs, faults, limits, footprints,
 diagnosis) run on (N,) arrays in a few compiled functions per step.
@@ -151,7 +151,7 @@ from .v2v_channel import N_MSG
 from .vehicle_limits import GOVERNED, GOVERNOR_TOL, LIMIT_GOVERNOR, saturate
 
 MISSING_EXTRA = ("highway-env is not installed: the highway-env bridge needs the optional extra "
-                 "(pip install -c constraints.txt -e '.[bench]')")
+                 "(pip install -c constraints.txt -e '.[highway]')")
 _ESTIMATOR_CODES = {"none": EST_NONE, "adaptive_observer": EST_OBSERVER, "kalman": EST_KALMAN}
 N_SEGMENTS = 3  # lanes of a route: approach, box, exit
 
@@ -165,6 +165,11 @@ def _highway_env():
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
         raise ImportError(MISSING_EXTRA) from exc
     return CircularLane, LineType, StraightLane, Road, RoadNetwork, ControlledVehicle
+
+
+def require_highway_env() -> None:
+    """Raise ``ImportError`` (saying how to install it) unless the optional extra is installed."""
+    _highway_env()
 
 
 @functools.cache
@@ -243,7 +248,7 @@ def highway_network(inter: Intersection, speed_limit: float = 20.0) -> tuple:
 
 
 def check_supported(cfg: CAVConfig) -> None:
-    """Raise ``ValueError`` naming the field for what this first version of the bridge does not model."""
+    """Raise ``ValueError`` naming the field for what the bridge does not model."""
     if not cfg.channel_ideal:
         raise ValueError("channel: the highway-env bridge models only the ideal V2V channel of (4) (drop_model "
                          "'none', delay 0, no jitter, beacon_period <= dt)")

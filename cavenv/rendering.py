@@ -125,6 +125,30 @@ def _geometry_key(inter: Intersection) -> tuple:
             float(c.exit_length), float(inter.extent))
 
 
+def frame_inputs(inter: Intersection, poses: Any, status: Any, faulty: Any, size: Any, view: Any) -> tuple:
+    """The checked arguments of a frame renderer (:func:`render_frame`): (poses (N, 3) float, status (N,),
+    faulty (N,) bool or None, size [px] int, view [m] float, default :func:`default_view`); ``ValueError``
+    naming the argument otherwise."""
+    size = int(size)
+    if size < 8:
+        raise ValueError(f"size: {size} px; expected at least 8")
+    view = default_view(inter) if view is None else float(view)
+    if not view > 0:
+        raise ValueError(f"view: {view} m; expected a positive half-width")
+    poses = np.asarray(poses, dtype=np.float64)
+    status = np.asarray(status)
+    if poses.ndim != 2 or poses.shape[1] != 3:
+        raise ValueError(f"poses: shape {poses.shape}; expected (N, 3) = (x, y, heading)")
+    n = poses.shape[0]
+    if status.shape != (n,):
+        raise ValueError(f"status: shape {status.shape}; expected ({n},) to match poses")
+    if faulty is not None:
+        faulty = np.asarray(faulty, dtype=bool)
+        if faulty.shape != (n,):
+            raise ValueError(f"faulty: shape {faulty.shape}; expected ({n},) to match poses")
+    return poses, status, faulty, size, view
+
+
 @lru_cache(maxsize=16)
 def _background(geom: tuple, size: int, view: float) -> Any:
     """The static layer (grass, roads, box, markings) as a PIL RGB image; cached, never mutate."""
@@ -238,24 +262,7 @@ def render_frame(inter: Intersection, poses: np.ndarray, status: np.ndarray, fau
         The RGB image, row 0 at the top (north).
     """
     _, ImageDraw, _ = _pil()
-    size = int(size)
-    if size < 8:
-        raise ValueError(f"size: {size} px; expected at least 8")
-    view = default_view(inter) if view is None else float(view)
-    if not view > 0:
-        raise ValueError(f"view: {view} m; expected a positive half-width")
-    poses = np.asarray(poses, dtype=np.float64)
-    status = np.asarray(status)
-    if poses.ndim != 2 or poses.shape[1] != 3:
-        raise ValueError(f"poses: shape {poses.shape}; expected (N, 3) = (x, y, heading)")
-    n = poses.shape[0]
-    if status.shape != (n,):
-        raise ValueError(f"status: shape {status.shape}; expected ({n},) to match poses")
-    if faulty is not None:
-        faulty = np.asarray(faulty, dtype=bool)
-        if faulty.shape != (n,):
-            raise ValueError(f"faulty: shape {faulty.shape}; expected ({n},) to match poses")
-
+    poses, status, faulty, size, view = frame_inputs(inter, poses, status, faulty, size, view)
     img = _background(_geometry_key(inter), size, view).copy()
     draw = ImageDraw.Draw(img)
     scale = size / (2.0 * view)  # [px/m]

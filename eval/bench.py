@@ -16,7 +16,11 @@ One call of :func:`run_bench` measures, each for a fixed wall time after a warm-
    pairwise distances of the 10 vehicles per step, and the ratio batched / numpy; and the cost
    of the plant's physical limits (:mod:`cavenv.vehicle_limits`): the same batched kernel with
    and without them, in alternation, as a ratio (target >= 0.9).
-5. highway-env ``intersection-multi-agent-v1`` env steps/s with random actions (``external``).
+5. highway-env ``intersection-multi-agent-v1`` env steps/s with random actions (``external``), and
+   the highway-env bridge (:mod:`cavenv.highway_bridge`): episodes of the paper's example
+   (``configs/reproduce.yaml``, nominal, its scenario) on highway-env's vehicles, physics steps/s and
+   vehicle-steps/s, the latter as a ratio to highway-env's own env's vehicle-steps/s (its physics
+   steps/s times its mean vehicles on the road) in the same run.
 6. SUMO through libsumo: 10 vehicles on a generated ring of 4 roads and 4 junctions at step
    length 0.01 s, raw ``simulationStep`` and with ``vehicle.setSpeed`` for every vehicle at
    every step (``external``).
@@ -88,6 +92,7 @@ LIMITS_ROUNDS = 3
 KEY_NUMPY = "numpy_limit_vehicle_steps_per_s"
 KEY_RATIO = "batched_over_numpy"
 KEY_HIGHWAY = "highway_env_steps_per_s"
+KEY_HIGHWAY_BRIDGE = "highway_bridge_physics_steps_per_s"
 KEY_SUMO_RAW = "sumo_raw_steps_per_s"
 KEY_SUMO_SET = "sumo_setspeed_steps_per_s"
 KEY_REPRODUCE = "reproduce_seconds"
@@ -109,7 +114,7 @@ SCALING_TARGET = 1.8
 INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_BATCHED_UNCERTAIN, KEY_NUMPY,
                  KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE, KEY_SCALING, KEY_PPO,
                  KEY_PPO_ENV_SHARE)
-EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_SUMO_RAW, KEY_SUMO_SET)
+EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_HIGHWAY_BRIDGE, KEY_SUMO_RAW, KEY_SUMO_SET)
 
 
 # ---------------------------------------------------------------------- helpers
@@ -615,6 +620,46 @@ def _bench_highway(seconds: float, warmup: float) -> dict:
                 mean_vehicles=vehicles / max(steps, 1), version=_version("highway-env"), load=load)
 
 
+def _bench_highway_bridge(seconds: float, warmup: float, reference: dict) -> dict:
+    """Episodes of the paper's example on highway-env's vehicles (nominal), compared with ``reference``
+    (highway-env's own env, :func:`_bench_highway`) in vehicle-steps/s."""
+    system, unit = "cavftc highway-env bridge, paper's example (nominal)", "physics steps/s"
+    try:
+        from cavenv.highway_bridge import run_highway
+        from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
+    except ImportError as exc:
+        return _failed(system, unit, "not installed", f"not installed ({exc})")
+    vehicle_steps = 0
+
+    def episode() -> int:
+        nonlocal vehicle_steps
+        traj = run_highway(REPRODUCE_CONFIG, None, REPRODUCE_SEED).trajectory
+        vehicle_steps += int(traj.active.sum())
+        return len(traj.t)
+
+    def start() -> None:
+        nonlocal vehicle_steps
+        vehicle_steps = 0
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            steps, elapsed, load = _measure(episode, seconds, warmup, start)
+    except Exception as exc:  # an external system: report, never crash the bench
+        return _failed(system, unit, "error", _error_text(exc))
+    value, vps = steps / elapsed, vehicle_steps / elapsed
+    ref = reference.get("value")
+    details = reference["details"]
+    ref_vps = None if ref is None else details["physics_steps_per_s"] * details["mean_vehicles"]
+    versus = ("highway-env's env not measured" if ref_vps is None else
+              f"{vps / ref_vps:.2f}x highway-env's own env's {_fmt(ref_vps)} vehicle-steps/s in this run")
+    note = (f"{_fmt(vps)} vehicle-steps/s ({vehicle_steps / max(steps, 1):.1f} vehicles on the road on average), "
+            f"{versus}; our loop, faults, limits, footprint check and diagnosis around highway-env's Road.step, "
+            "whole episodes (set-up included)")
+    return _row(system, value, unit, "— (reference)", note, physics_steps=steps, seconds=elapsed,
+                vehicle_steps_per_s=vps, over_highway_env=None if ref_vps is None else vps / ref_vps, load=load)
+
+
 # ---------------------------------------------------------------------- 6. SUMO
 def _sumo_tool(name: str) -> tuple[str | None, str | None]:
     """Path of a SUMO binary and the SUMO_HOME it belongs to."""
@@ -868,7 +913,7 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     machine = _machine()
     results: dict[str, dict] = {}
     sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
-                "reproduce", "scaling"] + (["highway-env", "sumo"] if external else [])
+                "reproduce", "scaling"] + (["highway-env", "highway-bridge", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
     for name in bar:
@@ -916,11 +961,15 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
                                                   SCALING_HORIZON_QUICK if quick else SCALING_HORIZON_FULL)
         elif name == "highway-env":
             results[KEY_HIGHWAY] = _bench_highway(seconds, warmup)
+        elif name == "highway-bridge":
+            results[KEY_HIGHWAY_BRIDGE] = _bench_highway_bridge(seconds, warmup, results[KEY_HIGHWAY])
         elif name == "sumo":
             results[KEY_SUMO_RAW], results[KEY_SUMO_SET] = _bench_sumo(seconds, warmup)
     bar.close()
     if not external:
         for key, system, unit in ((KEY_HIGHWAY, f"highway-env {HIGHWAY_ENV_ID}", "env steps/s"),
+                                  (KEY_HIGHWAY_BRIDGE, "cavftc highway-env bridge, paper's example (nominal)",
+                                   "physics steps/s"),
                                   (KEY_SUMO_RAW, "SUMO (libsumo), raw simulationStep", "steps/s"),
                                   (KEY_SUMO_SET, "SUMO (libsumo) + setSpeed each step", "steps/s")):
             results[key] = _failed(system, unit, "skipped", "skipped (--skip-external)")

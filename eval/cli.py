@@ -93,6 +93,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=_int_from(0), default=0, help="scenario seed (default 0)")
     run.add_argument("--out", type=_out_folder, default=Path("out/run"), help="output folder (default out/run)")
     run.add_argument("--gif", action="store_true", help="also save the episode as an animated GIF")
+    run.add_argument("--controller", default="nominal", metavar="NAME",
+                     help="a controller of cavftc eval's: nominal (default), ftc, ftc_paper, cbf_qp, learned, ...")
+    run.add_argument("--plant", choices=("kernel", "highway"), default="kernel",
+                     help="our plant (default) or highway-env's vehicles (extra 'highway'; GIF drawn by highway-env)")
 
     rep = sub.add_parser("reproduce", help="the paper's example with and without FTC: figures 5-8 and a summary")
     rep.add_argument("--out", type=_out_folder, default=Path("out/reproduce"),
@@ -154,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             from .run_example import run_example
 
-            run_example(config=args.config, seed=args.seed, out_dir=args.out, gif=args.gif)
+            try:
+                run_example(config=args.config, seed=args.seed, out_dir=args.out, gif=args.gif,
+                            controller=args.controller, plant=args.plant)
+            except ImportError as exc:  # --plant highway without the extra
+                raise ValueError(str(exc)) from None
         elif args.command == "reproduce":
             from .reproduce import REPRODUCE_SEED, run_reproduce
 

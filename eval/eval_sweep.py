@@ -18,12 +18,18 @@ key              meaning                                                        
 ``controllers``  names from :data:`eval.sweep_engine.CONTROLLERS` (``nominal``, ``ftc``,  required
                  ``ftc_paper``, ``local``, ``fixed_theta``, ``oracle_ftc``, ...)
 ``baseline``     controller the paired differences are taken against                    ``nominal``
-``seeds``        episodes per (scenario, controller): seeds i = 0 .. seeds - 1           required
-``root_seed``    seed i is ``default_rng([root_seed, i]).integers(2**31)``, the same     required
-                 for every scenario and controller (common random numbers)
+``seeds``        episodes per (scenario, controller): seeds i = 0 .. seeds - 1, or an    required
+                 explicit list of scenario seeds (e.g. ``[688]``, the paper's example)
+``root_seed``    seed i is ``default_rng([root_seed, i]).integers(2**31)``, the same     required with
+                 for every scenario and controller (common random numbers); not given    a count
+                 with an explicit list
 ``metrics``      table columns after the collision rate: per-episode metrics of         :data:`DEFAULT_METRICS`
                  :func:`eval.sweep_engine.cell_metrics` or of :data:`DERIVED`
 ``confidence``   level of every interval                                                0.95
+``plants``       the plants every scenario runs on (:data:`eval.sweep_engine.PLANTS`):    ``[kernel]``
+                 ``kernel`` (ours) and ``highway`` (highway-env's vehicles, extra
+                 ``highway``); on a plant other than the first a scenario is named
+                 ``<name>@<plant>`` (and a family ``<family>@<plant>``)
 ``curves``       trade-off plots, each ``{name, x, y, families, controllers}``: mean    ``[]``
                  metric y against mean metric x along each family (e.g. ``x:
                  throughput_veh_per_min, y: delay_s_per_veh`` over demand-rate
@@ -91,11 +97,11 @@ from cavenv.config import CAVConfig, _yaml_loader
 
 from . import sweep_engine
 from .statistics import bootstrap_mean_ci, paired_difference_ci, wilson_interval
-from .sweep_engine import BACKENDS, Cell, run_cells
+from .sweep_engine import BACKENDS, HIGHWAY_METRICS, PLANTS, Cell, run_cells
 
 EVAL_CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "eval"
 KEYS = ("description", "base", "overrides", "scenarios", "controllers", "baseline", "seeds", "root_seed", "metrics",
-        "confidence", "curves")
+        "confidence", "curves", "plants")
 SCENARIO_KEYS = ("name", "fault", "overrides", "vary", "controllers")
 VARY_KEYS = ("parameter", "values")
 CURVE_KEYS = ("name", "x", "y", "families", "controllers")
@@ -123,25 +129,28 @@ LABELS = {
     "limit_s": "at a limit [veh·s]", "governor_s": "at the governor [veh·s]",
     "throughput_veh_per_min": "throughput [veh/min]", "delay_s_per_veh": "delay [s/veh]",
     "stops_per_veh": "stops per vehicle", "stopped_s_per_veh": "stopped time [s/veh]", "ttc_min_s": "min TTC [s]",
+    "collisions_highway_env": "crashed by highway-env's flag", "collisions_footprint": "crashed by footprint",
+    "max_lateral_m": "max |q| [m]",
 }
 
 
 @cache
 def known_metrics() -> tuple[str, ...]:
-    """Names a table column may take: the numeric metrics of one (tiny) cell, and :data:`DERIVED`."""
+    """Names a table column may take: the numeric metrics of one (tiny) cell, those of a highway cell
+    only (:data:`eval.sweep_engine.HIGHWAY_METRICS`; missing, not counted, on the kernel) and :data:`DERIVED`."""
     from cavenv import rollout
 
     cfg = CAVConfig(horizon=0.2, demand={"n_min": 1, "n_max": 1}, faults=[{"vehicle": 0, "onset": 0.1}])
     metrics = sweep_engine.cell_metrics(rollout(cfg, None, seed=0))
     numeric = [k for k, v in metrics.items() if k not in sweep_engine.CELL_COLUMNS
                and (v is None or isinstance(v, (bool, int, float, np.number)))]
-    return tuple(numeric) + tuple(DERIVED)
+    return tuple(numeric) + HIGHWAY_METRICS + tuple(DERIVED)
 
 
 @dataclass(frozen=True)
 class Scenario:
     """One scenario: its ``config`` (the base with ``overrides``, JSON text, applied); for a
-    family member the ``family`` name, the varied ``parameter`` and its ``value``."""
+    family member the ``family`` name, the varied ``parameter`` and its ``value``; the ``plant`` it runs on."""
 
     name: str
     config: CAVConfig
@@ -150,6 +159,7 @@ class Scenario:
     parameter: str | None = None
     value: Any = None
     controllers: tuple[str, ...] = ()  # a subset of the eval's controllers run on it (empty: all)
+    plant: str = "kernel"
 
 
 @dataclass(frozen=True)
@@ -172,12 +182,14 @@ class EvalConfig:
     scenarios: tuple[Scenario, ...]
     controllers: tuple[str, ...]
     seeds: int
-    root_seed: int
+    root_seed: int | None
     baseline: str = "nominal"
     metrics: tuple[str, ...] = DEFAULT_METRICS
     confidence: float = 0.95
     description: str = ""
     curves: tuple[Curve, ...] = ()
+    plants: tuple[str, ...] = ("kernel",)
+    seed_list: tuple[int, ...] = ()  # explicit scenario seeds (root_seed None), or () for seeds from root_seed
     source: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -211,7 +223,8 @@ class EvalConfig:
         unknown = sorted(set(data) - set(KEYS))
         if unknown:
             raise ValueError(f"eval config: unknown key(s) {unknown}; allowed keys are {sorted(KEYS)}")
-        for key in ("scenarios", "controllers", "seeds", "root_seed"):
+        explicit = isinstance(data.get("seeds"), list)
+        for key in ("scenarios", "controllers", "seeds") + (() if explicit else ("root_seed",)):
             if key not in data:
                 raise ValueError(f"{key}: missing; it is required")
         description = data.get("description", "")
@@ -222,18 +235,33 @@ class EvalConfig:
         baseline = data.get("baseline", "nominal")
         if baseline not in controllers:
             raise ValueError(f"baseline: {baseline!r} is not one of the controllers {list(controllers)}")
-        seeds = _integer(data["seeds"], "seeds", 1)
-        root_seed = _integer(data["root_seed"], "root_seed", 0)
+        if explicit:
+            seed_list = data["seeds"]
+            if not seed_list:
+                raise ValueError("seeds: an empty list; expected a count >= 1 or a non-empty list of seeds")
+            for k, value in enumerate(seed_list):
+                _integer(value, f"seeds[{k}]", 0)
+                if value in seed_list[:k]:
+                    raise ValueError(f"seeds[{k}]: {value} is listed twice")
+            if "root_seed" in data:
+                raise ValueError("root_seed: not used with an explicit list of seeds; give one or the other")
+            seeds, root_seed, listed = len(seed_list), None, tuple(seed_list)
+        else:
+            seeds, listed = _integer(data["seeds"], "seeds", 1), ()
+            root_seed = _integer(data["root_seed"], "root_seed", 0)
         metrics = _names(data.get("metrics", list(DEFAULT_METRICS)), "metrics", known_metrics())
         confidence = data.get("confidence", 0.95)
         if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.5 <= confidence < 1.0:
             raise ValueError(f"confidence: {confidence!r}; expected a number in [0.5, 1)")
+        plants = _names(data.get("plants", ["kernel"]), "plants", PLANTS)
         specs = data["scenarios"]
         if not isinstance(specs, list) or not specs:
             raise ValueError("scenarios: expected a non-empty list of scenarios")
         scenarios: list[Scenario] = []
-        for i, spec in enumerate(specs):
-            scenarios.extend(_scenarios(spec, f"scenarios[{i}]", base, controllers, baseline))
+        for plant in plants:
+            for i, spec in enumerate(specs):
+                scenarios.extend(_scenarios(spec, f"scenarios[{i}]", base, controllers, baseline,
+                                            None if plant == plants[0] else plant))
         seen: set[str] = set()
         for sc in scenarios:
             if sc.name in seen:
@@ -247,11 +275,14 @@ class EvalConfig:
         source = json.loads(json.dumps(dict(data), default=str))
         return cls(base=base, scenarios=tuple(scenarios), controllers=controllers, seeds=seeds, root_seed=root_seed,
                    baseline=baseline, metrics=metrics, confidence=float(confidence), description=description,
-                   curves=curves, source=source)
+                   curves=curves, plants=plants, seed_list=listed, source=source)
 
     @property
     def episode_seeds(self) -> list[int]:
-        """The scenario seeds, seed i from ``default_rng([root_seed, i])`` (independent of ``seeds``)."""
+        """The scenario seeds: the explicit list, or seed i from ``default_rng([root_seed, i])`` (the first
+        seeds do not depend on ``seeds``)."""
+        if self.seed_list:
+            return list(self.seed_list)
         return [int(np.random.default_rng([self.root_seed, i]).integers(2 ** 31)) for i in range(self.seeds)]
 
     def controllers_of(self, sc: Scenario) -> tuple[str, ...]:
@@ -260,7 +291,7 @@ class EvalConfig:
 
     def cells(self) -> list[Cell]:
         """Every cell, scenario by scenario, then controller, then seed."""
-        return [Cell(sc.config, ctrl, seed, scenario=sc.name, overrides=json.loads(sc.overrides))
+        return [Cell(sc.config, ctrl, seed, scenario=sc.name, overrides=json.loads(sc.overrides), plant=sc.plant)
                 for sc in self.scenarios for ctrl in self.controllers_of(sc) for seed in self.episode_seeds]
 
 
@@ -383,8 +414,10 @@ def _set(changes: dict, parameter: str, value: Any, where: str) -> dict:
     return out
 
 
-def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, ...], baseline: str) -> list[Scenario]:
-    """The scenario(s) of one entry of ``scenarios`` (a family gives one per value)."""
+def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, ...], baseline: str,
+               plant: str | None = None) -> list[Scenario]:
+    """The scenario(s) of one entry of ``scenarios`` (a family gives one per value), on the first plant
+    (``plant`` None) or, named ``<name>@<plant>``, on ``plant``."""
     if not isinstance(spec, Mapping):
         raise ValueError(f"{where}: expected a mapping with keys {list(SCENARIO_KEYS)}, got {type(spec).__name__}")
     unknown = sorted(set(spec) - set(SCENARIO_KEYS))
@@ -393,6 +426,8 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
     name = spec.get("name")
     if not isinstance(name, str) or not NAME.match(name):
         raise ValueError(f"{where}.name: {name!r}; expected a name of letters, digits and _ . + -")
+    if plant is not None:
+        name = f"{name}@{plant}"
     changes = _changes(spec, where)
     subset = _names(spec["controllers"], f"{where}.controllers", controllers) if "controllers" in spec else ()
     if subset and baseline not in subset:
@@ -419,7 +454,8 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
         except ValueError as exc:
             at = f" ({par} = {value!r})" if par else ""
             raise ValueError(f"{where}{at}: {exc}") from None
-        out.append(Scenario(label, cfg, json.dumps(ch, sort_keys=True), family, par, value, subset))
+        out.append(Scenario(label, cfg, json.dumps(ch, sort_keys=True), family, par, value, subset,
+                            plant or "kernel"))
     return out
 
 
@@ -461,7 +497,7 @@ def summary_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
             k += n
             hits = sum(int(r["collisions"] > 0) for r in runs)
             lo, hi = wilson_interval(hits, n, ecfg.confidence)
-            row = {"scenario": sc.name, "family": sc.family or "", "parameter": sc.parameter or "",
+            row = {"scenario": sc.name, "plant": sc.plant, "family": sc.family or "", "parameter": sc.parameter or "",
                    "value": "" if sc.value is None else sc.value, "controller": ctrl, "episodes": n,
                    "episodes_with_collision": hits, "collision_rate": hits / n, "collision_rate_lo": lo,
                    "collision_rate_hi": hi, "unavoidable": unavoidable}
@@ -485,7 +521,7 @@ def paired_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
             if ctrl == ecfg.baseline:
                 continue
             runs = results[index[sc.name, ctrl]:][:n]
-            row = {"scenario": sc.name, "family": sc.family or "", "parameter": sc.parameter or "",
+            row = {"scenario": sc.name, "plant": sc.plant, "family": sc.family or "", "parameter": sc.parameter or "",
                    "value": "" if sc.value is None else sc.value, "controller": ctrl, "baseline": ecfg.baseline,
                    "pairs": n}
             for name in ("collision_rate", *ecfg.metrics):
@@ -679,6 +715,10 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
         ecfg = EvalConfig.from_yaml(ecfg)
     if backend not in BACKENDS:
         raise ValueError(f"backend: {backend!r} is not one of {list(BACKENDS)}")
+    if "highway" in ecfg.plants:  # fail before any cell runs
+        from cavenv.highway_bridge import require_highway_env
+
+        require_highway_env()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -687,15 +727,17 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
         "source": ecfg.source, "base": ecfg.base.to_dict(), "controllers": list(ecfg.controllers),
         "seeds": ecfg.episode_seeds, "root_seed": ecfg.root_seed, "metrics": list(ecfg.metrics),
         "scenarios": [{"name": sc.name, "family": sc.family, "parameter": sc.parameter, "value": sc.value,
-                       "overrides": json.loads(sc.overrides), "config_hash": sc.config.config_hash()}
+                       "plant": sc.plant, "overrides": json.loads(sc.overrides),
+                       "config_hash": sc.config.config_hash()}
                       for sc in ecfg.scenarios]})
     results = run_cells(cells, out, workers=workers, desc="cavftc eval", backend=backend, address=address)
     rows, paired = summary_rows(ecfg, results), paired_rows(ecfg, results)
     title = f"# {ecfg.description or 'cavftc eval'}\n\n"
     table = summary_markdown(ecfg, rows)
     pairs = paired_markdown(ecfg, paired)
+    origin = f"root seed {ecfg.root_seed}" if ecfg.root_seed is not None else f"seeds {list(ecfg.seed_list)}"
     note = (f"{len(ecfg.scenarios)} scenarios x up to {len(ecfg.controllers)} controllers x {ecfg.seeds} seeds "
-            f"(root seed {ecfg.root_seed}) = {len(cells)} episodes; {ecfg.confidence:.0%} intervals: Wilson for the "
+            f"({origin}) = {len(cells)} episodes; {ecfg.confidence:.0%} intervals: Wilson for the "
             "collision rate, bootstrap (BCa) for means over the episodes where the metric is finite.")
     write_text(out / "summary.md", f"{title}{note}\n\n{table}\n")
     write_text(out / "paired.md", f"{title}Paired differences against {ecfg.baseline} on common seeds.\n\n{pairs}\n")

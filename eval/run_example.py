@@ -1,4 +1,9 @@
-"""``cavftc run``: one episode of the paper's example, a summary table and pictures."""
+"""``cavftc run``: one episode of the paper's example (or any config), a summary table and pictures.
+
+Any controller of :data:`eval.sweep_engine.CONTROLLERS` (default ``nominal``), on our plant or on
+highway-env's vehicles (``plant="highway"``: :func:`cavenv.highway_bridge.run_highway`, drawn by
+highway-env's own graphics in the GIF, :mod:`cavenv.highway_rendering`).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,8 @@ from cavenv.atomic_io import write_json
 from cavenv.geometry import Intersection
 from cavenv.rollout import Trajectory
 from cavenv.status import WAITING
-from controllers.nominal import NominalController
+
+from .sweep_engine import CONTROLLERS, PLANTS
 
 PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
 
@@ -69,11 +75,15 @@ def plot_episode(traj: Trajectory, path: Path) -> None:
     plt.close(fig)
 
 
-def save_episode_gif(traj: Trajectory, path: Path, fps: int = 10) -> None:
-    """Render every 1/fps seconds of the trajectory into an animated GIF."""
+def save_episode_gif(traj: Trajectory, path: Path, fps: int = 10, plant: str = "kernel") -> None:
+    """Render every 1/fps seconds of the trajectory into an animated GIF, drawn by our renderer or (``plant``
+    ``"highway"``) by highway-env's graphics."""
     from tqdm import tqdm
 
     from cavenv.rendering import render_frame, save_gif
+
+    if plant == "highway":
+        from cavenv.highway_rendering import render_highway_frame as render_frame
 
     cfg = traj.config
     inter = Intersection(cfg.intersection)
@@ -91,18 +101,31 @@ def save_episode_gif(traj: Trajectory, path: Path, fps: int = 10) -> None:
 
 
 def run_example(config: Path | None = None, seed: int = 0, out_dir: Path = Path("out/run"),
-                gif: bool = False) -> dict:
-    """Run the example, print a summary table, write summary.json, trajectory.npz, episode.png."""
+                gif: bool = False, controller: str = "nominal", plant: str = "kernel") -> dict:
+    """Run one episode of ``config`` (default ``configs/paper.yaml``) with the controller named
+    ``controller`` on ``plant`` (``"kernel"`` or ``"highway"``); print a summary table, write
+    summary.json, trajectory.npz, episode.png (and episode.gif)."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller: {controller!r} is not one of {sorted(CONTROLLERS)}")
+    if plant not in PLANTS:
+        raise ValueError(f"plant: {plant!r} is not one of {list(PLANTS)}")
     cfg = make_config(config if config is not None else PAPER_CONFIG)
-    traj = rollout(cfg, NominalController(), seed=seed)
-    summary = summarize(traj)
+    if plant == "kernel":
+        traj = rollout(cfg, CONTROLLERS[controller](), seed=seed)
+        summary = summarize(traj)
+    else:
+        from cavenv.highway_bridge import require_highway_env, run_highway, summarize_highway
+
+        require_highway_env()
+        run = run_highway(cfg, CONTROLLERS[controller](), seed=seed)
+        traj, summary = run.trajectory, summarize_highway(run)
     out_dir = Path(out_dir)
     traj.save(out_dir / "trajectory.npz")
     write_json(out_dir / "summary.json", {"config": cfg.to_dict(), "config_hash": cfg.config_hash(),
                                           "summary": summary}, default=float)
     plot_episode(traj, out_dir / "episode.png")
     if gif:
-        save_episode_gif(traj, out_dir / "episode.gif")
+        save_episode_gif(traj, out_dir / "episode.gif", plant=plant)
     keys = ["controller", "vehicles", "exited", "collisions", "min_distance_m", "delta_violation_s",
             "mean_speed_ratio", "J", "duration_s"]
     print(markdown_table([summary], keys))

@@ -11,6 +11,12 @@ Its **key** is the SHA-256 of the canonical JSON of the full config dict
 A cell may carry a ``scenario`` label and the ``overrides`` that made its config (for the
 tables); they are not part of the key.
 
+A cell runs on our plant (``plant="kernel"``, the default: :func:`cavenv.rollout`) or on
+highway-env's vehicles (``plant="highway"``: :func:`cavenv.highway_bridge.run_highway`, the
+optional extra ``highway``; the same scenario, controller and diagnosis on highway-env's kinematic
+bicycles).  The plant is part of the key of a highway cell only, so the keys of kernel cells are
+those of before the plant existed.
+
 Storage.  :func:`run_cells` stores each finished cell as ``<out>/cells/<key>.json`` (written
 atomically by :func:`cavenv.atomic_io.write_json`, by this process as each result arrives: the
 cell, its config and its metrics), so a rerun skips every finished cell: a sweep killed
@@ -46,7 +52,10 @@ collision [s], vehicle counts), plus
 * ``diag_rmse`` [m/s^2]: RMS of f_hat - f of the first fault's vehicle over the steps it drives
   from the onset on (NaN without a fault, or when it never drives after the onset);
 * ``speeding_healthy_s`` [vehicle-s]: ``speeding_s`` counted over healthy vehicles only (a
-  positive fault drives its own car above M whatever the other cars do).
+  positive fault drives its own car above M whatever the other cars do);
+* on the highway plant also ``collisions_footprint`` and ``collisions_highway_env`` (vehicles our
+  footprint check and highway-env's ``crashed`` flag saw in a collision; ``collisions`` counts
+  either) and ``max_lateral_m`` [m] (largest |q| of a driving vehicle).
 
 Controllers (:data:`CONTROLLERS`): ``nominal`` (Delta r = 0), ``ftc`` (the constraint-aware
 :class:`~controllers.collaborative_ftc.CollaborativeFTC`), ``ftc_paper`` (its ``paper``
@@ -166,7 +175,11 @@ CONTROLLER_FINGERPRINTS: dict[str, Callable[[], str]] = {
 BACKENDS = ("local", "ray")
 EPISODES_FILE = "episodes.parquet"
 # the columns of episodes.parquet that describe the cell (then come the metrics, metric_ prefixed on a clash)
-CELL_COLUMNS = ("key", "scenario", "controller", "seed", "scenario_seed", "overrides")
+CELL_COLUMNS = ("key", "scenario", "controller", "seed", "scenario_seed", "overrides", "plant")
+# the plants a cell runs on: ours (cavenv.rollout) and highway-env's vehicles (cavenv.highway_bridge)
+PLANTS = ("kernel", "highway")
+# metrics only a highway cell has (cell_metrics plus these)
+HIGHWAY_METRICS = ("collisions_footprint", "collisions_highway_env", "max_lateral_m")
 
 _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
@@ -190,6 +203,8 @@ class Cell:
     its noise and channel draws, ``draw_key(np.random.default_rng([scenario_seed, seed]))``:
     the same traffic under different noise and channel realisations.
 
+    ``plant`` is one of :data:`PLANTS` (module docstring).
+
     ``scenario`` (a label) and ``overrides`` (a mapping, stored as its canonical JSON text: the
     changes that made ``config`` from a base) describe the cell in the episode table; they are
     not part of the key nor of equality.
@@ -201,6 +216,7 @@ class Cell:
     scenario_seed: int | None = None
     scenario: str = field(default="", compare=False)
     overrides: str = field(default="{}", compare=False)
+    plant: str = "kernel"
 
     def __post_init__(self) -> None:
         if not isinstance(self.config, CAVConfig):
@@ -209,6 +225,8 @@ class Cell:
             raise ValueError(f"controller: {self.controller!r} is not one of {sorted(CONTROLLERS)}")
         object.__setattr__(self, "seed", _check_seed("seed", self.seed))
         object.__setattr__(self, "scenario_seed", _check_seed("scenario_seed", self.scenario_seed, optional=True))
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant: {self.plant!r} is not one of {list(PLANTS)}")
         if not isinstance(self.scenario, str):
             raise ValueError(f"scenario: {self.scenario!r}; expected a label (str)")
         if isinstance(self.overrides, Mapping):
@@ -218,12 +236,15 @@ class Cell:
 
     @property
     def key(self) -> str:
-        """SHA-256 (64 hex digits) of the full config, the controller, the seeds and RESULTS_VERSION."""
+        """SHA-256 (64 hex digits) of the full config, the controller, the seeds, RESULTS_VERSION and
+        (a highway cell only) the plant."""
         fingerprint = CONTROLLER_FINGERPRINTS.get(self.controller)
-        blob = json.dumps({"config": self.config.to_dict(), "controller": self.controller, "seed": self.seed,
-                           "scenario_seed": self.scenario_seed, "results_version": RESULTS_VERSION,
-                           "controller_fingerprint": None if fingerprint is None else fingerprint()},
-                          sort_keys=True)
+        fields = {"config": self.config.to_dict(), "controller": self.controller, "seed": self.seed,
+                  "scenario_seed": self.scenario_seed, "results_version": RESULTS_VERSION,
+                  "controller_fingerprint": None if fingerprint is None else fingerprint()}
+        if self.plant != "kernel":
+            fields["plant"] = self.plant
+        blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -254,22 +275,30 @@ def cell_metrics(traj: Trajectory) -> dict:
 
 
 def simulate_cell(cell: Cell) -> dict:
-    """Run one cell and measure it (no caching)."""
+    """Run one cell on its plant and measure it (no caching)."""
     controller = CONTROLLERS[cell.controller]()
-    if cell.scenario_seed is None:
-        return cell_metrics(rollout(cell.config, controller, seed=cell.seed))
-    cfg = cell.config
-    sc = build_scenario(cfg, Intersection(cfg.intersection), np.random.default_rng(cell.scenario_seed))
-    key = draw_key(np.random.default_rng([cell.scenario_seed, cell.seed]))
-    sc = replace(sc, key=np.array(key, dtype=np.uint64))
-    return cell_metrics(rollout(cfg, controller, seed=cell.scenario_seed, scenario=sc))
+    cfg, seed, sc = cell.config, cell.seed, None
+    if cell.scenario_seed is not None:
+        seed = cell.scenario_seed
+        sc = build_scenario(cfg, Intersection(cfg.intersection), np.random.default_rng(cell.scenario_seed))
+        key = draw_key(np.random.default_rng([cell.scenario_seed, cell.seed]))
+        sc = replace(sc, key=np.array(key, dtype=np.uint64))
+    if cell.plant == "kernel":
+        return cell_metrics(rollout(cfg, controller, seed=seed, scenario=sc))
+    from cavenv.highway_bridge import run_highway, summarize_highway
+
+    run = run_highway(cfg, controller, seed=seed, scenario=sc)
+    out = cell_metrics(run.trajectory)
+    extra = summarize_highway(run)
+    out.update({k: extra[k] for k in HIGHWAY_METRICS})
+    return out
 
 
 def _store(cell: Cell, path: Path, metrics: dict) -> None:
     """Write the cell file of ``cell`` (atomically)."""
     write_json(path, {"key": cell.key, "results_version": RESULTS_VERSION, "controller": cell.controller,
-                      "seed": cell.seed, "scenario_seed": cell.scenario_seed, "config": cell.config.to_dict(),
-                      "metrics": metrics})
+                      "seed": cell.seed, "scenario_seed": cell.scenario_seed, "plant": cell.plant,
+                      "config": cell.config.to_dict(), "metrics": metrics})
 
 
 def _load(path: Path, key: str) -> dict | None:
@@ -453,7 +482,7 @@ def episode_rows(cells: Sequence[Cell], results: Sequence[dict]) -> list[dict]:
     rows = []
     for cell, metrics in zip(cells, results, strict=True):
         row = {"key": cell.key, "scenario": cell.scenario, "controller": cell.controller, "seed": cell.seed,
-               "scenario_seed": cell.scenario_seed, "overrides": cell.overrides}
+               "scenario_seed": cell.scenario_seed, "overrides": cell.overrides, "plant": cell.plant}
         for name, value in metrics.items():
             row[f"metric_{name}" if name in CELL_COLUMNS else name] = value
         rows.append(row)

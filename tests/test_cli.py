@@ -24,6 +24,30 @@ def test_run_writes_summary_trajectory_and_pictures(tmp_path, capsys):
     assert tr.X.shape[1:] == (10, 4)
 
 
+def test_run_takes_any_registered_controller_and_refuses_others(tmp_path, capsys):
+    assert main(["run", "--controller", "ftc", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["summary"]["controller"] == "ftc"
+    assert main(["run", "--controller", "ftx", "--out", str(tmp_path / "o")]) == 2
+    assert "controller: 'ftx' is not one of" in capsys.readouterr().err
+
+
+def test_the_highway_plant_without_its_extra_is_refused_before_running(tmp_path, capsys, monkeypatch):
+    from cavenv import highway_bridge
+    from eval.eval_sweep import EvalConfig, run_eval
+
+    def missing():
+        raise ImportError(highway_bridge.MISSING_EXTRA)
+
+    monkeypatch.setattr(highway_bridge, "_highway_env", missing)
+    assert main(["run", "--plant", "highway", "--out", str(tmp_path / "run")]) == 2
+    assert "highway-env is not installed" in capsys.readouterr().err and not (tmp_path / "run").exists()
+    ecfg = EvalConfig.from_dict({"plants": ["kernel", "highway"], "controllers": ["nominal"], "seeds": 1,
+                                 "root_seed": 0, "scenarios": [{"name": "s"}]})
+    with pytest.raises(ImportError, match="optional extra"):
+        run_eval(ecfg, tmp_path / "eval")
+    assert not (tmp_path / "eval").exists()
+
+
 def test_reproduce_writes_figures_and_a_summary_per_controller(tmp_path):
     assert main(["reproduce", "--out", str(tmp_path)]) == 0
     for name in ("fig5_fault_diagnosis.png", "fig6_speed.png", "fig7_setpoint_tuning.png", "fig8_distance.png",

@@ -5,6 +5,7 @@ config refuses bad input naming the field, the tables' statistics, and the CLI e
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -288,6 +289,30 @@ def test_scenarios_families_and_seeds():
     assert cells[5].scenario == "rate[demand.rate=0.05]"
 
 
+def test_every_scenario_runs_on_every_plant_and_the_plant_keys_only_highway_cells():
+    ecfg = EvalConfig.from_dict(_spec(plants=["kernel", "highway"]))
+    names = [sc.name for sc in ecfg.scenarios]
+    assert names == ["fault_free", "bias[fault.magnitude=-0.9]", "bias[fault.magnitude=-2.0]",
+                     "fault_free@highway", "bias@highway[fault.magnitude=-0.9]", "bias@highway[fault.magnitude=-2.0]"]
+    assert [sc.plant for sc in ecfg.scenarios] == ["kernel"] * 3 + ["highway"] * 3
+    assert {sc.family for sc in ecfg.scenarios} == {None, "bias", "bias@highway"}
+    for a, b in zip(ecfg.scenarios[:3], ecfg.scenarios[3:], strict=True):
+        assert a.config == b.config and a.overrides == b.overrides
+    cells = ecfg.cells()
+    assert [c.plant for c in cells] == ["kernel"] * (len(cells) // 2) + ["highway"] * (len(cells) // 2)
+    kernel, highway = cells[0], cells[len(cells) // 2]
+    assert (kernel.config, kernel.controller, kernel.seed) == (highway.config, highway.controller, highway.seed)
+    assert kernel.key != highway.key
+    # a kernel cell's key is the key of before plants existed (its cached cells stay valid)
+    before = json.dumps({"config": kernel.config.to_dict(), "controller": "nominal", "seed": kernel.seed,
+                         "scenario_seed": None, "results_version": sweep_engine.RESULTS_VERSION,
+                         "controller_fingerprint": None}, sort_keys=True)
+    assert kernel.controller == "nominal" and kernel.key == hashlib.sha256(before.encode()).hexdigest()
+    assert EvalConfig.from_dict(_spec()).cells()[0].key == kernel.key
+    with pytest.raises(ValueError, match=r"plant: 'sumo' is not one of \['kernel', 'highway'\]"):
+        Cell(kernel.config, "nominal", 0, plant="sumo")
+
+
 def test_a_later_base_file_changes_only_its_keys(tmp_path):
     (tmp_path / "more.yaml").write_text("vehicle:\n  kd: 1.5\nhorizon: 30.0\n")
     ecfg = EvalConfig.from_dict(_spec(base=[REPRODUCE, "more.yaml"], overrides=None), folder=tmp_path)
@@ -331,6 +356,13 @@ def test_a_later_base_file_changes_only_its_keys(tmp_path):
      r"scenarios\[0\] \(demand.rate = 5.0\): demand.rate: 5.0"),
     ({"scenarios": [{"name": "a", "fault": "none", "vary": {"parameter": "fault.onset", "values": [1.0, 2.0]}}]},
      r"scenarios\[0\].vary.parameter: 'fault.onset' needs exactly one fault"),
+    ({"seeds": [], "root_seed": None}, r"seeds: an empty list"),
+    ({"seeds": [3, -1]}, r"seeds\[1\]: -1; expected an integer >= 0"),
+    ({"seeds": [3, 3]}, r"seeds\[1\]: 3 is listed twice"),
+    ({"seeds": [3]}, r"root_seed: not used with an explicit list"),
+    ({"plants": ["kernel", "sumo"]}, r"plants\[1\]: 'sumo' is not one of \['kernel', 'highway'\]"),
+    ({"plants": "highway"}, r"plants: expected a non-empty list"),
+    ({"plants": ["highway", "highway"]}, r"plants\[1\]: 'highway' is listed twice"),
     ({"curves": {}}, r"curves: expected a list"),
     ({"curves": [{"name": "c", "x": "J", "y": "J", "families": ["bias"], "color": 1}]},
      r"curves\[0\]: unknown key\(s\) \['color'\]"),
@@ -379,6 +411,12 @@ def test_the_presets_load():
     kinds = {(sc.config.faults[0].kind, sc.config.faults[0].magnitude) if sc.config.faults else None
              for sc in quick.scenarios}
     assert {None, ("stop", -0.5), ("bias", -4.0), ("bias", -0.9)} <= kinds
+    example = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "highway_example.yaml")
+    assert example.episode_seeds == [688] and example.root_seed is None and example.seeds == 1
+    assert example.scenarios[0].config.faults[0].magnitude == -0.9  # configs/reproduce.yaml's fault
+    highway = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "highway.yaml")
+    assert highway.plants == ("kernel", "highway") and highway.root_seed == compare.root_seed
+    assert {"nominal", "ftc", "cbf_qp", "learned", "oracle_brake"} <= set(highway.controllers)
     full = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "full.yaml")
     assert full.seeds >= 100 and len(full.scenarios) > len(quick.scenarios)
     assert {"nominal", "local", "fixed_theta", "ftc_paper", "ftc", "oracle_ftc", "cbf_qp"} <= set(full.controllers)

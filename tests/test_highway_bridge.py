@@ -1,6 +1,6 @@
 """Tests of cavenv.highway_bridge: our closed loop, controllers and diagnosis on highway-env's vehicles.
 
-Skipped where the optional extra (``bench``: highway-env) is not installed.  Each episode takes 2-4 s
+Skipped where the optional extra (``highway``: highway-env) is not installed.  Each episode takes 2-4 s
 (plus the bridge's numba compilation, once); the runs are shared by module fixtures.
 """
 
@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("highway_env", reason="highway-env is not installed (optional extra 'bench': "
-                                          "pip install -c constraints.txt -e '.[bench]'); the bridge needs it")
+pytest.importorskip("highway_env", reason="highway-env is not installed (optional extra 'highway': "
+                                          "pip install -c constraints.txt -e '.[highway]'); the bridge needs it")
 
 from cavenv.config import CAVConfig, make_config  # noqa: E402
 from cavenv.geometry import C_KIND, C_LBOX, C_LIN, C_LTOT, Intersection  # noqa: E402
@@ -164,3 +164,90 @@ def test_controllers_run_unchanged():
 def test_refuses_what_it_does_not_model(override, field):
     with pytest.raises(ValueError, match=field):
         run_highway(CAVConfig.from_dict(override))
+
+
+# ---------------------------------------------------------------------- the eval backend, rendering, the bench
+TINY_EVAL = {"base": "configs/reproduce.yaml",
+             "overrides": {"horizon": 8.0, "faults": [], "demand": {"n_min": 3, "n_max": 3}},
+             "plants": ["kernel", "highway"], "controllers": ["nominal", "ftc"], "seeds": 2, "root_seed": 3,
+             "metrics": ["J", "collisions_highway_env", "max_lateral_m"],
+             "scenarios": [{"name": "stop", "fault": {"vehicle": 1, "onset": 2.0, "kind": "stop"}}]}
+
+
+def test_an_eval_runs_every_scenario_on_both_plants(tmp_path):
+    from controllers.collaborative_ftc import CollaborativeFTC
+    from eval.eval_sweep import EvalConfig, run_eval
+    from eval.sweep_engine import read_episodes
+
+    ecfg = EvalConfig.from_dict(TINY_EVAL, folder=".")
+    out = run_eval(ecfg, tmp_path, workers=1)
+    rows = {(r["scenario"], r["controller"]): r for r in out["rows"]}
+    assert set(rows) == {(s, c) for s in ("stop", "stop@highway") for c in ("nominal", "ftc")}
+    assert rows["stop", "ftc"]["plant"] == "kernel" and rows["stop@highway", "ftc"]["plant"] == "highway"
+    # the highway-only metrics are counted on the highway rows only
+    assert rows["stop", "ftc"]["max_lateral_m_n"] == 0 and rows["stop@highway", "ftc"]["max_lateral_m_n"] == 2
+    episodes = read_episodes(tmp_path / "episodes.parquet")
+    assert [e["plant"] for e in episodes] == ["kernel"] * 4 + ["highway"] * 4
+    # a highway cell is the bridge's episode, measured as the kernel's are
+    cell = next(c for c in out["cells"] if c.plant == "highway" and c.controller == "ftc")
+    direct = cell_metrics(run_highway(cell.config, CollaborativeFTC(), cell.seed).trajectory)
+    stored = episodes[out["cells"].index(cell)]
+    for name in ("J", "collisions", "min_distance_m", "energy_kJ", "false_alarms", "mean_speed_ratio"):
+        assert stored[name] == direct[name], name
+    assert "stop@highway" in (tmp_path / "summary.md").read_text()
+
+
+def test_cavftc_run_on_highway_writes_a_gif_drawn_by_highway_env(tmp_path):
+    import json
+
+    import yaml
+    from PIL import Image
+
+    from eval.cli import main
+
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text(yaml.safe_dump({**yaml.safe_load(open(REPRODUCE)), "horizon": 4.0}))
+    assert main(["run", "--config", str(cfg), "--seed", str(SEED), "--controller", "ftc", "--plant", "highway",
+                 "--gif", "--out", str(tmp_path / "o")]) == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())["summary"]
+    assert summary["controller"] == "ftc" and summary["plant"] == "highway-env"
+    with Image.open(tmp_path / "o" / "episode.gif") as gif:
+        assert gif.n_frames > 10 and gif.size == (640, 640)
+
+
+def test_highway_frames_are_north_up_with_our_colours():
+    from cavenv.highway_rendering import CRASH, FAULTY, HEALTHY, render_highway_frame
+    from cavenv.status import WAITING
+
+    inter = Intersection(CAVConfig().intersection)
+    poses = np.array([[-1.75, 60.0, -np.pi / 2], [1.75, -60.0, np.pi / 2], [60.0, -1.75, np.pi], [0.0, 0.0, 0.0]])
+    status = np.array([DRIVING, DRIVING, CRASHED, WAITING])
+    img = render_highway_frame(inter, poses, status, faulty=np.array([False, True, False, False]), t=1.0)
+    assert img.shape == (640, 640, 3) and img.dtype == np.uint8
+
+    def where(colour):
+        rows, cols = np.nonzero(np.all(img == colour, axis=-1))
+        return rows.mean(), cols.mean(), rows.size
+
+    (r_h, _, n_h), (r_f, _, n_f), (r_c, c_c, n_c) = where(HEALTHY), where(FAULTY), where(CRASH)
+    assert min(n_h, n_f, n_c) > 20
+    assert r_h < 320 < r_f  # north (y = +60 m) is up, south down
+    assert c_c > 320 and abs(r_c - 320) < 20  # east is right
+    # the vehicle waiting at (0, 0) is not drawn; driving, it is
+    driving = render_highway_frame(inter, poses, np.array([DRIVING] * 4), faulty=np.array([False, True, False, False]))
+    assert np.all(driving == HEALTHY, axis=-1).sum() > n_h + 20
+    with pytest.raises(ValueError, match="poses: shape"):
+        render_highway_frame(inter, poses[:, :2], status)
+    with pytest.raises(ValueError, match="status: shape"):
+        render_highway_frame(inter, poses, status[:2])
+    with pytest.raises(ValueError, match="size: 4 px"):
+        render_highway_frame(inter, poses, status, size=4)
+
+
+def test_the_bench_measures_the_bridge_beside_highway_env():
+    from eval import bench
+
+    reference = bench._bench_highway(0.1, 0.0)
+    row = bench._bench_highway_bridge(0.1, 0.0, reference)
+    assert row["status"] == "ok" and row["value"] > 0
+    assert row["details"]["over_highway_env"] > 0 and "highway-env's own env" in row["note"]
