@@ -77,7 +77,7 @@ def test_a_scenario_seed_fixes_the_traffic_and_the_seed_only_draws_noise_and_cha
         assert np.array_equal(getattr(a["scenario"], name), getattr(b["scenario"], name)), name
     assert [int(c["scenario"].key) for c in (a, b)] == [
         int(draw_key(np.random.default_rng([REPRODUCE_SEED, s]))) for s in (0, 1)]
-    assert "scenario" not in plain and plain["seed"] == REPRODUCE_SEED  # without it: rollout draws from seed
+    assert plain.get("scenario") is None and plain["seed"] == REPRODUCE_SEED  # without it: rollout draws from seed
 
 
 def test_a_tiny_sweep_tabulates_the_ftc_and_the_fault_free_runs_and_reruns_from_its_cells(
