@@ -23,7 +23,12 @@ flags and message ages) followed by the presence flag 1 and, for a policy traine
 the 14 route features of :mod:`controllers.route_features` (the most urgent braking-distance
 barrier of the vehicle in the CBF-QP's virtual lanes, on its own route and on crossing ones);
 :math:`s` are fixed scales stored with the policy (:func:`observation_scale` from the config, so
-nothing has to be learned about units).  At evaluation the policy is deterministic (for PPO: the
+nothing has to be learned about units); for a policy with ``meta["ahead_scale"] = "lead"`` (the
+cloned one since its training drives several loop gains) the set-point offset r*_p - p is divided
+instead by the steady lead (k_d/k_p) M of the config it runs on (:func:`steady_lead`): the loop's
+own lead differs by the gains (26.8 m with the paper's k_p = 1, k_d = 2; 53.6 m with the
+reproduction's k_p = 0.25, k_d = 1), and a policy that read it in the trained loop's scale took a
+cruising car of the slow loop for one far behind its plan.  At evaluation the policy is deterministic (for PPO: the
 mean of its Gaussian).
 
 **The action map** (:class:`ActionMap`) is a design choice of this library, not the paper's: the
@@ -126,16 +131,20 @@ def hold_margin(cfg: CAVConfig) -> float:
     return M * dt + (2.0 * v.comfort_accel + v.kc * M + (v.kd + 2.0 * v.kc) * v.comfort_accel * dt) / v.kp
 
 
+def steady_lead(cfg: CAVConfig) -> float:
+    """(k_d / k_p) M [m]: how far the set-point of the loop (2) leads a car cruising at M."""
+    return cfg.vehicle.kd * cfg.speed_limit / cfg.vehicle.kp
+
+
 def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
     """(obs_dim + 1,) the fixed scales s dividing an observation (and its presence flag):
     positions and distances by the longest route ``route_length`` [m], the set-point offset by
     the loop's steady lead at M, (k_d/k_p) M [m], speeds by M [m/s], time by the horizon
     [s], fault estimates by ``diagnosis.threshold`` [m/s^2], neighbour offsets by the V2V range
     and message ages by ``channel.max_age`` [s]; flags by 1."""
-    M, v = cfg.speed_limit, cfg.vehicle
-    lead = v.kd * M / v.kp
+    M = cfg.speed_limit
     f = cfg.diagnosis.threshold
-    own = [route_length, 1.0, M, 1.0, lead, 1.0, route_length, route_length, cfg.horizon, f, 1.0]
+    own = [route_length, 1.0, M, 1.0, steady_lead(cfg), 1.0, route_length, route_length, cfg.horizon, f, 1.0]
     rng = min(cfg.v2v_range, route_length)
     nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt), 1.0]
     assert len(own) == OWN_DIM and len(nb) == NEIGHBOUR_DIM
@@ -165,6 +174,10 @@ class LearnedPolicy:
             self.action_map = ActionMap(**am)
         except ValueError as exc:
             raise ValueError(f"LearnedPolicy: meta['action_map']: {exc}") from None
+        self.ahead_scale = self.meta.get("ahead_scale", "fixed")
+        if self.ahead_scale not in ("fixed", "lead"):
+            raise ValueError(f"LearnedPolicy: meta['ahead_scale'] must be 'fixed' or 'lead', got {self.ahead_scale!r}")
+        self._scale = self.scale
         self.route_features = self.meta.get("route_features", False)
         if not isinstance(self.route_features, bool):
             raise ValueError(f"LearnedPolicy: meta['route_features'] must be true or false, got "
@@ -176,8 +189,9 @@ class LearnedPolicy:
 
     # ------------------------------------------------------------------ the network
     def forward(self, obs: np.ndarray) -> np.ndarray:
-        """(n, 1) actions a in [-1, 1] for observations (n, obs_dim + 1) (unscaled)."""
-        z = np.asarray(obs, np.float64) / self.scale
+        """(n, 1) actions a in [-1, 1] for observations (n, obs_dim + 1) (unscaled; divided by the scales of
+        the config of the last :meth:`reset`)."""
+        z = np.asarray(obs, np.float64) / self._scale
         for W, b in self.weights[:-1]:
             z = np.tanh(z @ W.T + b)
         W, b = self.weights[-1]
@@ -228,6 +242,10 @@ class LearnedPolicy:
             self._features = RouteFeatures()
             self._features.reset(config, seed)
         self.cfg = config
+        self._scale = self.scale
+        if self.ahead_scale == "lead":  # r*_p - p relative to this loop's steady lead at M
+            self._scale = self.scale.copy()
+            self._scale[AHEAD] = steady_lead(config)
         self._table = Intersection(config.intersection).table
         n = config.max_vehicles
         self._obs = np.zeros((n, obs_dim(config)))

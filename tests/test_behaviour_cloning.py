@@ -54,7 +54,12 @@ def test_a_run_is_reproducible_resumable_and_its_policy_drives(tmp_path):
 @pytest.mark.parametrize("bad, match", [({"cloning": {"epochs": 0}}, "cloning.epochs"),
                                         ({"cloning": {"hidden": []}}, "cloning.hidden"),
                                         ({"cloning": {"teachers": 3}}, "teachers"),
-                                        ({"method": "imitation"}, "method")])
+                                        ({"method": "imitation"}, "method"),
+                                        ({"cloning": {"loop_gains": [[1.0]]}},
+                                         r"cloning.loop_gains\[0\]: expected a pair"),
+                                        ({"cloning": {"loop_gains": [[1.0, -2.0]]}},
+                                         r"cloning.loop_gains\[0\]: vehicle.kd"),
+                                        ({"cloning": {"loop_gains": "fast"}}, r"cloning.loop_gains: expected a list")])
 def test_bad_cloning_config_names_the_field(bad, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig.from_dict({**TINY, **bad})
@@ -64,3 +69,55 @@ def test_a_policy_with_a_bad_route_features_flag_is_refused():
     with pytest.raises(ValueError, match="route_features"):
         LearnedPolicy([(np.zeros((1, 3)), np.zeros(1))], np.ones(3),
                       {"action_map": {"speedup": 1.0, "deadzone": 0.0}, "route_features": "yes"})
+
+
+def test_a_policy_reads_the_set_point_offset_relative_to_its_loops_lead():
+    """With meta ahead_scale = lead, r*_p - p is divided by the steady lead (k_d/k_p) M of the config
+    the policy runs on: a cruising car of the slow loop (lead 53.6 m) reads as one of the paper's (26.8 m)."""
+    from cavenv.config import CAVConfig
+    from controllers.learned import AHEAD, steady_lead
+
+    fast, slow = CAVConfig(), CAVConfig(vehicle={"kp": 0.25, "kd": 1.0})
+    assert steady_lead(fast) == pytest.approx(2.0 * fast.speed_limit) and steady_lead(slow) == 2 * steady_lead(fast)
+    shipped = LearnedPolicy.shipped()
+    d = len(shipped.scale)
+    rng = np.random.default_rng(0)
+    W0 = 0.3 * rng.normal(size=(8, d))
+    meta = {**shipped.meta, "ahead_scale": "lead"}
+    policy = LearnedPolicy([(W0, np.zeros(8)), (0.3 * rng.normal(size=(1, 8)), np.zeros(1))], shipped.scale, meta)
+    o = rng.uniform(0.5, 2.0, (5, d)) * shipped.scale
+    o_slow = o.copy()
+    o_slow[:, AHEAD] *= 2.0
+    policy.reset(fast)
+    a_fast = policy.forward(o)
+    assert np.all(np.abs(a_fast) < 1.0)  # not clipped: the comparison below sees the inputs
+    policy.reset(slow)
+    np.testing.assert_allclose(policy.forward(o_slow), a_fast, rtol=0, atol=1e-12)
+    without = {k: v for k, v in shipped.meta.items() if k != "ahead_scale"}
+    fixed = LearnedPolicy(policy.weights, shipped.scale, without)  # a policy without the key: one scale
+    fixed.reset(slow)
+    assert not np.allclose(fixed.forward(o_slow), a_fast)
+    with pytest.raises(ValueError, match="ahead_scale"):
+        LearnedPolicy(policy.weights, shipped.scale, {**shipped.meta, "ahead_scale": "loop"})
+
+
+def test_demonstrations_of_other_loop_gains_are_recorded_in_the_training_loops_scale():
+    from cavenv.config import CAVConfig
+    from controllers.learned import AHEAD
+    from training.behaviour_cloning import Demonstrations
+
+    class Spy(Demonstrations):
+        raw: list
+
+        def act(self, obs):
+            self.raw.append(self._viewer.observations(obs)[obs.active, AHEAD])
+            return super().act(obs)
+
+    cfg = TrainConfig.from_dict(TINY)
+    for kp, kd, ratio in ((1.0, 2.0, 1.0), (0.25, 1.0, 0.5)):  # TINY's env: the paper's loop, lead 26.8 m
+        rec = Spy(cfg)
+        rec.raw = []
+        rollout(CAVConfig.from_dict({**cfg.cav_config.to_dict(), "vehicle": {"kp": kp, "kd": kd}}), rec, seed=3)
+        recorded = np.concatenate([o[:, AHEAD] for o in rec.obs])
+        assert recorded.size > 50
+        np.testing.assert_allclose(recorded, (np.concatenate(rec.raw) * ratio).astype(np.float32), rtol=1e-6)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,8 @@ from conftest import single_vehicle
 from cavenv import rollout, summarize
 from cavenv.config import CAVConfig
 from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy, hold_margin
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("path, trainer, route", [(SHIPPED_POLICY, "behaviour cloning of cbf_qp with DAgger", True),
@@ -53,6 +56,18 @@ def test_the_shipped_policy_drives_its_training_plant_like_a_controller():
     # it acts: its set-points differ from the nominal controller's somewhere
     nominal = rollout(cfg, None, seed=11)
     assert not np.array_equal(traj.X, nominal.X)
+
+
+def test_the_shipped_policy_drives_the_paper_example_on_its_slow_loop():
+    """configs/reproduce.yaml (k_p = 0.25, k_d = 1, the loop's lead 53.6 m against the paper defaults'
+    26.8 m), seed 688: every car across, none crashed (the policy trained on the paper's loop alone held
+    every car at a standstill from t = 0 and crashed 4); measured mean speed / M 0.83."""
+    from cavenv.config import make_config
+
+    cfg = make_config(ROOT / "configs" / "reproduce.yaml").replace(max_delta_r=1000.0)
+    s = summarize(rollout(cfg, LearnedPolicy.shipped(), seed=688))
+    assert s["collisions"] == 0 and s["exited"] == s["vehicles"] == 10
+    assert s["mean_speed_ratio"] > 0.75
 
 
 def _constant_policy(cfg, a):

@@ -28,7 +28,13 @@ The student is fitted on the union of all rounds by a weighted squared error, we
 with Adam; its output is clipped to [-1, 1] as at evaluation.
 
 Episodes are drawn as PPO's are (:class:`training.fault_mix.FaultMix` on the env's scenarios):
-episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``.  The same config (seed
+episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``; with
+``cloning.loop_gains`` each episode also draws its loop's (k_p, k_d) uniformly from that list
+(from ``default_rng([episode seed, 1])``; the traffic is the same whatever the gains), so
+that one policy serves the paper's loop and the reproduction's slow one.  The student reads
+r*_p - p relative to its loop's steady lead (k_d/k_p) M (``meta["ahead_scale"] = "lead"``,
+:func:`controllers.learned.steady_lead`): the recorded column is rescaled to the training env's
+lead, which the stored scale divides.  The same config (seed
 and ``workers`` included: worker w collects episodes w, w + workers, ... and the demonstrations are
 joined in worker order) on the same machine gives the same policy file (1 torch thread).
 """
@@ -50,7 +56,7 @@ from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
 from controllers.cbf_qp import CBFSafetyFilter
-from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
+from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale, steady_lead
 from controllers.route_features import FEATURE_SCALE, N_FEATURES
 
 from .train_config import TrainConfig
@@ -94,6 +100,7 @@ class Demonstrations:
 
     def __init__(self, cfg: TrainConfig, student: LearnedPolicy | None = None):
         self.train_cfg = cfg
+        self._train_lead = steady_lead(cfg.cav_config)
         self.teacher = CBFSafetyFilter()
         self.action_map = ActionMap(speedup=cfg.speedup, deadzone=cfg.deadzone, brake_decel=cfg.brake_decel)
         self.student = student
@@ -121,7 +128,9 @@ class Demonstrations:
         v = self.cfg.vehicle
         a = label_actions(dr[on, 0], o[on, AHEAD], o[on, SPEED], self.action_map, v.kp, v.kd, self._hold,
                           self.train_cfg.cloning.min_brake)
-        self.obs.append(o[on].astype(np.float32))
+        rec = o[on]
+        rec[:, AHEAD] *= self._train_lead / steady_lead(self.cfg)  # the student reads it relative to its loop's lead
+        self.obs.append(rec.astype(np.float32))
         self.labels.append(a.astype(np.float32))
         if self.student is not None:
             return self.student.act(obs)
@@ -143,10 +152,15 @@ def _collect(args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
     rec = Demonstrations(cfg, student)
     params = SimParams.from_config(cav)
     crashed = 0
+    gains = cfg.cloning.loop_gains
     for s in seeds:
         rng = np.random.default_rng(s)
-        sc = cfg.fault_mix(build_scenario(cav, params.inter, rng), rng)
-        tr = rollout(cav, rec, scenario=sc)
+        sc = cfg.fault_mix(build_scenario(cav, params.inter, rng), rng)  # the traffic does not depend on the gains
+        cav_e = cav
+        if gains:
+            kp, kd = gains[int(np.random.default_rng([s, 1]).integers(len(gains)))]
+            cav_e = cav.replace(vehicle={"kp": kp, "kd": kd})
+        tr = rollout(cav_e, rec, scenario=sc)
         crashed += int((tr.status[-1] == 3).any())
     if not rec.obs:
         d = obs_dim(cav) + 1 + N_FEATURES
@@ -235,7 +249,7 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
     cav = cfg.cav_config
     scale = policy_scale(cav, cfg.cloning.fault_scale)
     meta = {"action_map": {"speedup": cfg.speedup, "deadzone": cfg.deadzone, "brake_decel": cfg.brake_decel},
-            "route_features": True, "trainer": "behaviour cloning of cbf_qp with DAgger",
+            "route_features": True, "ahead_scale": "lead", "trainer": "behaviour cloning of cbf_qp with DAgger",
             "train_config": cfg.to_dict()}
     data_O, data_A, crashed = [], [], []
     policy_path = out / "policy.npz"

@@ -63,12 +63,28 @@ class CloningConfig(_Validated):
     min_brake: float = _f(0.01, 0.0, 1.0, "", "braking fractions below this are labelled as the nominal set-point")
     fault_scale: float = _f(5.0, 0.01, 100.0, "m/s^2", "scale of the fault estimates in the student's input")
     workers: int = _f(2, 1, 256, "", "processes collecting demonstrations")
+    loop_gains: tuple = _f((), doc="[k_p, k_d] pairs [1/s^2, 1/s]; each demonstration episode drives the loop "
+                           "of (2) with one of them, drawn uniformly (empty: the env's gains)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not self.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096
                                       for h in self.hidden):
             raise ValueError(f"cloning.hidden: expected a list of layer widths in 1 .. 4096, got {self.hidden!r}")
+        pairs = self.loop_gains
+        if isinstance(pairs, (str, Mapping)) or not isinstance(pairs, (list, tuple)):
+            raise ValueError(f"cloning.loop_gains: expected a list of [k_p, k_d] pairs, got {pairs!r}")
+        checked = []
+        for k, pair in enumerate(pairs):
+            if (not isinstance(pair, (list, tuple)) or len(pair) != 2
+                    or not all(isinstance(g, (int, float)) and not isinstance(g, bool) for g in pair)):
+                raise ValueError(f"cloning.loop_gains[{k}]: expected a pair [k_p, k_d] of numbers, got {pair!r}")
+            try:
+                CAVConfig(vehicle={"kp": float(pair[0]), "kd": float(pair[1])})
+            except ValueError as exc:
+                raise ValueError(f"cloning.loop_gains[{k}]: {exc}") from None
+            checked.append((float(pair[0]), float(pair[1])))
+        object.__setattr__(self, "loop_gains", tuple(checked))
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ cloning:
   min_brake: 0.01
   fault_scale: 5.0
   workers: 2
+  loop_gains: [[1.0, 2.0], [0.25, 1.0]]   # [k_p, k_d]: the paper's loop and the reproduction's slow one, half each
 fault_mix:
   weights: [0.2, 0.3, 0.15, 0.15, 0.2]   # none, small, large_bias, loss, stop
   onset_min: 1.0
