@@ -54,7 +54,11 @@ Observation space
     ``Box(low, high, (11 + 8 K,), float32)``, see :mod:`cavenv.observations` for the table
     (own measured state, nominal set-point offset, distances to box and exit, time, own fault
     estimate and detection flag, and the K nearest received vehicles in the ego frame with
-    their fault estimates, detection flags, message ages and a mask).
+    their fault estimates, detection flags, message ages and a mask); with
+    ``normalize_observations=True`` every entry is divided by a fixed scale of the config, so all
+    are O(1) (:func:`cavenv.observations.observation_scale`: positions by the longest route, speeds
+    by M, r*_p - p by the loop's steady lead, fault estimates by the brake limit, ...), and so are
+    the bounds.
 
 Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8)
@@ -80,7 +84,7 @@ Episode end
 
 Arguments
     ``parallel_env(config=None, render_mode=None, fixed_agents=False, normalize_actions=False,
-    max_cycles=None, **overrides)``: ``config`` a
+    normalize_observations=False, max_cycles=None, **overrides)``: ``config`` a
     :class:`~cavenv.config.CAVConfig`, a mapping or a YAML path; keyword overrides of
     fields (e.g. ``decision_dt=0.01``, or ``channel={"drop_rate": 0.2, "drop_model": "bernoulli"}``:
     a partial group merges into the defaults).  ``reset(seed, options)`` accepts
@@ -110,7 +114,8 @@ Version History
       :mod:`cavenv.vehicle_limits`); ``vehicle={"limits": False}`` gives the earlier dynamics bit
       for bit; infos gained ``limit_s``, ``governor_s`` and ``max_decel``.  Within v0 (2026-12):
       ``vector_env`` is a Gymnasium ``VectorEnv`` of vehicle slots (``vector_env(num_scenarios)``);
-      the (B, n_max, ...) arrays it returned before are ``batched_env(num_envs)``.
+      the (B, n_max, ...) arrays it returned before are ``batched_env(num_envs)``;
+      ``normalize_observations`` was added to every view (off by default: the observation is unchanged).
 """
 
 from __future__ import annotations
@@ -135,7 +140,7 @@ from .episode import (
     step_terminated,
 )
 from .geometry import C_LTOT
-from .observations import build_observations, obs_bounds, obs_dim
+from .observations import build_observations, obs_bounds, obs_dim, observation_scale
 from .schedule import Scenario, build_scenario
 from .simulator import (
     A_DELTA_TIME,
@@ -169,10 +174,11 @@ class CAVFTCEnv(ParallelEnv):
 
     def __init__(self, config: CAVConfig | dict | str | None = None, render_mode: str | None = None,
                  fixed_agents: bool = False, normalize_actions: bool = False, max_cycles: int | None = None,
-                 **overrides: Any):
+                 normalize_observations: bool = False, **overrides: Any):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']} or None")
-        for name, flag in (("fixed_agents", fixed_agents), ("normalize_actions", normalize_actions)):
+        for name, flag in (("fixed_agents", fixed_agents), ("normalize_actions", normalize_actions),
+                           ("normalize_observations", normalize_observations)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise ValueError(f"{name}: expected True or False, got {flag!r}")
         self.max_cycles = check_int("max_cycles", max_cycles, 1, optional=True)  # env steps
@@ -184,7 +190,12 @@ class CAVFTCEnv(ParallelEnv):
         n = self.config.max_vehicles
         self.possible_agents = [f"cav_{i}" for i in range(n)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        lo, hi = obs_bounds(self.config, float(self.params.inter.table[:, C_LTOT].max()))
+        longest = float(self.params.inter.table[:, C_LTOT].max())
+        lo, hi = obs_bounds(self.config, longest)
+        self._obs_scale = None
+        if normalize_observations:
+            self._obs_scale = observation_scale(self.config, longest).astype(np.float32)
+            lo, hi = lo / self._obs_scale, hi / self._obs_scale
         if self.fixed_agents:  # the presence flag
             lo, hi = np.append(lo, np.float32(0.0)), np.append(hi, np.float32(1.0))
         self._obs_space = {a: gymnasium.spaces.Box(lo, hi, (len(lo),), np.float32) for a in self.possible_agents}
@@ -433,6 +444,8 @@ class CAVFTCEnv(ParallelEnv):
                            st.f_hat[0], st.detected[0], st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                            rx_s, rx_y, cfg.channel.max_age, self._obs_buf, self._pose_buf)
         buf = self._obs_buf.astype(np.float32)
+        if self._obs_scale is not None:
+            buf /= self._obs_scale
         if self.fixed_agents:  # absent agents: zeros and the presence flag 0
             driving = st.status[0] == DRIVING
             buf = np.concatenate([np.where(driving[:, None], buf, np.float32(0.0)),
@@ -528,7 +541,7 @@ def vector_env(num_scenarios: int, seed: int | None = None, config: CAVConfig | 
     """The Gymnasium vector view: a :class:`gymnasium.vector.VectorEnv` whose sub-environments are
     the n_max vehicle slots of ``num_scenarios`` scenarios, stepped in one kernel call
     (:class:`cavenv.gymnasium_vector_env.SlotVectorEnv`; keywords ``scenario_pool``,
-    ``normalize_actions``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
+    ``normalize_actions``, ``normalize_observations``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
     from .gymnasium_vector_env import SlotVectorEnv
 
     return SlotVectorEnv(num_scenarios, config, seed=seed, **overrides)
@@ -538,7 +551,7 @@ def batched_env(num_envs: int, seed: int | None = None, config: CAVConfig | dict
                 **overrides: Any):
     """The batched view: ``num_envs`` scenarios in one kernel call, arrays (num_envs, n_max, ...)
     (:class:`cavenv.vector_env.CAVFTCVectorEnv`; keywords ``scenario_pool``,
-    ``normalize_actions``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
+    ``normalize_actions``, ``normalize_observations``, ``max_cycles``, ``scenario_hook`` and config overrides)."""
     from .vector_env import CAVFTCVectorEnv
 
     return CAVFTCVectorEnv(num_envs, config, seed=seed, **overrides)

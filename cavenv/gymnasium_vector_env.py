@@ -18,9 +18,10 @@ sub-environment ``b * n_max + i`` is vehicle ``cav_i`` of scenario b.
 
 Spaces
     ``single_observation_space``: Box of ``obs_dim + 1`` float32: the observation of
-    :mod:`cavenv.observations` (raw units, [m], [m/s], [m/s^2]) and a presence flag, 1 while the
-    slot's vehicle drives.  ``single_action_space``: Box of 2 float32, (Delta r_p, Delta r_q) [m]
-    within ``max_delta_r`` (or [-1, 1] scaled to it with ``normalize_actions=True``).
+    :mod:`cavenv.observations` (raw units, [m], [m/s], [m/s^2]; O(1) by fixed scales with
+    ``normalize_observations=True``) and a presence flag, 1 while the slot's vehicle drives.
+    ``single_action_space``: Box of 2 float32, (Delta r_p, Delta r_q) [m] within ``max_delta_r``
+    (or [-1, 1] scaled to it with ``normalize_actions=True``).
     ``observation_space`` / ``action_space`` are their batches of ``num_envs`` = B x n_max.
 
 Slots without a vehicle
@@ -80,11 +81,13 @@ class SlotVectorEnv(VectorEnv):
 
     def __init__(self, num_scenarios: int, config: CAVConfig | dict | str | None = None, seed: int | None = None,
                  scenario_pool: int | None = None, normalize_actions: bool = False, max_cycles: int | None = None,
-                 scenario_hook: Callable[[Scenario, np.random.Generator], Scenario] | None = None, **overrides: Any):
+                 scenario_hook: Callable[[Scenario, np.random.Generator], Scenario] | None = None,
+                 normalize_observations: bool = False, **overrides: Any):
         num_scenarios = check_int("num_scenarios", num_scenarios, 1)
         self.core = CAVFTCVectorEnv(num_scenarios, config, seed=seed, scenario_pool=scenario_pool,
                                     normalize_actions=normalize_actions, max_cycles=max_cycles,
-                                    scenario_hook=scenario_hook, **overrides)
+                                    scenario_hook=scenario_hook, normalize_observations=normalize_observations,
+                                    **overrides)
         core = self.core
         self.config = core.config
         self.num_scenarios, self.n_agents = core.num_envs, core.n_agents

@@ -24,6 +24,18 @@ index  name             unit    meaning
        mask             -       1 if slot k holds a vehicle, else 0 (then the slot is all 0)
 =====  ===============  ======  =======================================================
 
+**Normalised observations** (``normalize_observations=True`` on every view of :mod:`cavenv.cavftc_v0`):
+each entry divided by a fixed scale of the config (:func:`observation_scale`), so that all are O(1):
+positions and distances by the longest route L [m]; q, q_dot by 1; speeds by M [m/s]; r*_p - p by
+the loop's steady lead at M, (k_d/k_p) M [m] (:func:`steady_lead`: 26.8 m with the paper's loop,
+53.6 m with the reproduction's); t by the horizon [s]; fault estimates by the brake limit
+``vehicle.max_brake`` [m/s^2] (a fault as large as the brakes reads 1; the diagnosis saturates
+estimates at ``f_max``, so they stay within f_max / max_brake); neighbour offsets by
+min(``v2v_range``, L) [m]; message ages by ``channel.max_age`` [s]; flags by 1.  The observation
+space's bounds are divided by the same scales.  One entry is O(1) only while the car follows its
+plan: r*_p - p grows while a car is held behind it (a car standing behind a wreck reads about 0.5
+more per second: 13.5 after 25 s).
+
 Neighbours are the vehicles on the road (driving or crashed) whose newest message
 (:mod:`cavenv.v2v_channel`) is at most ``channel.max_age`` old and puts them within
 ``v2v_range``, nearest first; with the ideal channel that message is their measurement now.
@@ -46,6 +58,26 @@ NEIGHBOUR_DIM = 8
 def obs_dim(cfg: CAVConfig) -> int:
     """Length of one agent's observation vector."""
     return OWN_DIM + NEIGHBOUR_DIM * cfg.n_neighbors
+
+
+F_HAT = 9  # index of the own fault estimate, and of a neighbour's within its block
+F_HAT_NEIGHBOUR = 4
+
+
+def steady_lead(cfg: CAVConfig) -> float:
+    """(k_d / k_p) M [m]: how far the set-point of the loop (2) leads a car cruising at M."""
+    return cfg.vehicle.kd * cfg.speed_limit / cfg.vehicle.kp
+
+
+def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
+    """(obs_dim,) the fixed scales of the normalised observation (module docstring), for the longest
+    route ``route_length`` [m]."""
+    M, f = cfg.speed_limit, cfg.vehicle.max_brake
+    own = [route_length, 1.0, M, 1.0, steady_lead(cfg), 1.0, route_length, route_length, cfg.horizon, f, 1.0]
+    rng = min(cfg.v2v_range, route_length)
+    nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt), 1.0]
+    assert len(own) == OWN_DIM and len(nb) == NEIGHBOUR_DIM
+    return np.array(own + nb * cfg.n_neighbors)
 
 
 def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.ndarray]:

@@ -16,8 +16,9 @@ Slots and agents
 
 Observations, actions
     ``(B, n_max, obs_dim)`` float32, built in compiled code, the layout of
-    :mod:`cavenv.observations`; actions ``(B, n_max, 2)``: Delta r [m] clipped to
-    ``max_delta_r``, or with ``normalize_actions=True`` values in [-1, 1] scaled to it.
+    :mod:`cavenv.observations` (with ``normalize_observations=True`` divided by its fixed
+    scales, all O(1): :func:`cavenv.observations.observation_scale`); actions ``(B, n_max, 2)``:
+    Delta r [m] clipped to ``max_delta_r``, or with ``normalize_actions=True`` values in [-1, 1] scaled to it.
     NaN or infinite actions of alive slots raise ``ValueError``.
 
 Rewards, terminations, truncations
@@ -68,7 +69,7 @@ from .episode import (
     step_terminated,
 )
 from .geometry import C_LTOT
-from .observations import build_observations_batch, obs_bounds, obs_dim
+from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale
 from .schedule import Scenario, build_scenario
 from .simulator import A_MIN_DIST, DRIVING, BatchScenario, SimParams, SimState, advance
 
@@ -87,7 +88,8 @@ class CAVFTCVectorEnv:
 
     def __init__(self, num_envs: int, config: CAVConfig | dict | str | None = None, seed: int | None = None,
                  scenario_pool: int | None = None, normalize_actions: bool = False, max_cycles: int | None = None,
-                 scenario_hook: Callable[[Scenario, np.random.Generator], Scenario] | None = None, **overrides: Any):
+                 scenario_hook: Callable[[Scenario, np.random.Generator], Scenario] | None = None,
+                 normalize_observations: bool = False, **overrides: Any):
         self.num_envs = check_int("num_envs", num_envs, 1)
         self.scenario_pool = check_int("scenario_pool", scenario_pool, 1, optional=True)
         self.max_cycles = check_int("max_cycles", max_cycles, 1, optional=True)
@@ -96,7 +98,14 @@ class CAVFTCVectorEnv:
         self.params = SimParams.from_config(self.config)
         self.n_agents = self.config.max_vehicles
         self.obs_dim = obs_dim(self.config)
-        self.obs_low, self.obs_high = obs_bounds(self.config, float(self.params.inter.table[:, C_LTOT].max()))
+        longest = float(self.params.inter.table[:, C_LTOT].max())
+        self.obs_low, self.obs_high = obs_bounds(self.config, longest)
+        if not isinstance(normalize_observations, (bool, np.bool_)):
+            raise ValueError(f"normalize_observations: expected True or False, got {normalize_observations!r}")
+        self._obs_scale = None
+        if normalize_observations:  # cavenv.observations: every entry O(1)
+            self._obs_scale = observation_scale(self.config, longest).astype(np.float32)
+            self.obs_low, self.obs_high = self.obs_low / self._obs_scale, self.obs_high / self._obs_scale
         self.normalize_actions = bool(normalize_actions)
         self.action_bound = 1.0 if self.normalize_actions else float(self.config.max_delta_r)
         if scenario_hook is not None and not callable(scenario_hook):
@@ -212,6 +221,8 @@ class CAVFTCVectorEnv:
         build_observations_batch(st.Y, st.status, b.route, self.params.inter.table, b.phases, b.pred, st.f_hat,
                                  st.detected, st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
                                  st.rx_s, st.rx_y, cfg.channel.max_age, rows, self._obs, self._pose)
+        if self._obs_scale is not None:
+            self._obs[rows] /= self._obs_scale
         return self._obs
 
     def _actions(self, actions: Any, alive: np.ndarray) -> np.ndarray:

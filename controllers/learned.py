@@ -79,7 +79,8 @@ from cavenv.atomic_io import atomic_write
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
 from cavenv.geometry import Intersection
-from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM, build_observations, obs_dim
+from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, NEIGHBOUR_DIM, OWN_DIM, build_observations, obs_dim, steady_lead
+from cavenv.observations import observation_scale as env_observation_scale
 from cavenv.status import CRASHED, DRIVING, WAITING
 
 from .route_features import N_FEATURES, RouteFeatures
@@ -131,24 +132,16 @@ def hold_margin(cfg: CAVConfig) -> float:
     return M * dt + (2.0 * v.comfort_accel + v.kc * M + (v.kd + 2.0 * v.kc) * v.comfort_accel * dt) / v.kp
 
 
-def steady_lead(cfg: CAVConfig) -> float:
-    """(k_d / k_p) M [m]: how far the set-point of the loop (2) leads a car cruising at M."""
-    return cfg.vehicle.kd * cfg.speed_limit / cfg.vehicle.kp
-
-
 def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
-    """(obs_dim + 1,) the fixed scales s dividing an observation (and its presence flag):
-    positions and distances by the longest route ``route_length`` [m], the set-point offset by
-    the loop's steady lead at M, (k_d/k_p) M [m], speeds by M [m/s], time by the horizon
-    [s], fault estimates by ``diagnosis.threshold`` [m/s^2], neighbour offsets by the V2V range
-    and message ages by ``channel.max_age`` [s]; flags by 1."""
-    M = cfg.speed_limit
-    f = cfg.diagnosis.threshold
-    own = [route_length, 1.0, M, 1.0, steady_lead(cfg), 1.0, route_length, route_length, cfg.horizon, f, 1.0]
-    rng = min(cfg.v2v_range, route_length)
-    nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt), 1.0]
-    assert len(own) == OWN_DIM and len(nb) == NEIGHBOUR_DIM
-    return np.array(own + nb * cfg.n_neighbors + [1.0])
+    """(obs_dim + 1,) the fixed scales s dividing an observation (and its presence flag): those of the
+    env's normalised observation (:func:`cavenv.observations.observation_scale`: positions by the
+    longest route ``route_length`` [m], the set-point offset by the loop's steady lead at M, speeds by
+    M, time by the horizon, neighbour offsets by the V2V range, ages by ``channel.max_age``) except the
+    fault estimates, divided by ``diagnosis.threshold`` [m/s^2] as the PPO policy was trained; flags by 1."""
+    s = env_observation_scale(cfg, route_length)
+    s[F_HAT] = cfg.diagnosis.threshold
+    s[OWN_DIM + F_HAT_NEIGHBOUR::NEIGHBOUR_DIM] = cfg.diagnosis.threshold
+    return np.append(s, 1.0)
 
 
 class LearnedPolicy:

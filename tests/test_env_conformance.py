@@ -23,7 +23,8 @@ from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parall
 from cavenv import cavftc_v0
 
 FIXED = {"fixed_agents": True}
-VIEWS = {"default": {}, "fixed_agents": FIXED, "fixed_normalized": {**FIXED, "normalize_actions": True}}
+VIEWS = {"default": {}, "fixed_agents": FIXED, "fixed_normalized": {**FIXED, "normalize_actions": True},
+         "normalized_observations": {"normalize_observations": True}}
 POISSON_SHORT = {"demand": {"mode": "poisson", "rate": 0.3, "n_max": 14}, "horizon": 40.0,
                  "intersection": {"approach_length": 50.0, "exit_length": 10.0}}
 # PettingZoo's warnings of a parallel env whose dicts do not match its live agents

@@ -51,20 +51,18 @@ from cavenv.atomic_io import atomic_write
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
 from cavenv.geometry import C_LTOT, Intersection
-from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM, obs_dim
+from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, NEIGHBOUR_DIM, OWN_DIM, obs_dim, steady_lead
 from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
 from controllers.cbf_qp import CBFSafetyFilter
-from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale, steady_lead
+from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
 from controllers.route_features import FEATURE_SCALE, N_FEATURES
 
 from .train_config import TrainConfig
 
 __all__ = ["Demonstrations", "label_actions", "policy_scale", "train_cloning"]
 
-F_HAT_OWN = 9  # index of the own fault estimate in an observation (cavenv.observations)
-F_HAT_NEIGHBOUR = 4  # and of a neighbour's, within its block
 EPS = 1e-6  # [m]
 
 
@@ -87,7 +85,7 @@ def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
     estimates divided by ``fault_scale`` [m/s^2] (O(1) for a stopped car, which the diagnosis threshold
     would make -500), then :data:`controllers.route_features.FEATURE_SCALE`."""
     s = observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
-    s[F_HAT_OWN] = fault_scale
+    s[F_HAT] = fault_scale
     s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + NEIGHBOUR_DIM * cav.n_neighbors:NEIGHBOUR_DIM] = fault_scale
     return np.concatenate([s, FEATURE_SCALE])
 
