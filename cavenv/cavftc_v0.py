@@ -64,7 +64,11 @@ Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8)
     (:mod:`cavenv.episode`): ``-(w_J / M^2 * int [(M - p_dot)^2 + vartheta |Delta r|^2] dt
     + c_delta * (seconds closer than delta) + c_speed * (seconds above M + tol)
-    + c_collision * [collided] + w_E * E)``, weights in config ``reward``: the integral is J of
+    + c_collision * ([caused] + s_v * [hit]) + w_E * E)``, weights in config ``reward``: the
+    collision penalty is paid in full by the vehicle that caused the collision (the one of the pair
+    later in the reservation order: the follower into its leader, the car that enters a conflict
+    before the one reserved ahead has cleared it, a car into a wreck) and in the share s_v
+    (``reward.victim_share``, 0.5) by the one it hit; the integral is J of
     (12) with the controllers' vartheta (:mod:`cavenv.objective`), scaled by one factor
     ``w_J / M^2``; E [kJ] is the battery energy of (23)-(24) over the step, so
     ``reward.energy_weight`` > 0 gives the objective (26) (default 0: (12) alone).  A vehicle that
@@ -115,7 +119,9 @@ Version History
       for bit; infos gained ``limit_s``, ``governor_s`` and ``max_decel``.  Within v0 (2026-12):
       ``vector_env`` is a Gymnasium ``VectorEnv`` of vehicle slots (``vector_env(num_scenarios)``);
       the (B, n_max, ...) arrays it returned before are ``batched_env(num_envs)``;
-      ``normalize_observations`` was added to every view (off by default: the observation is unchanged).
+      ``normalize_observations`` was added to every view (off by default: the observation is unchanged);
+      the collision penalty is the cause's, the vehicle hit pays ``reward.victim_share`` of it (it
+      paid all of it; ``victim_share=1`` gives that reward back).
 """
 
 from __future__ import annotations

@@ -212,7 +212,9 @@ class RewardConfig(_Validated):
                                  "at this weight the speed term is the integral of ((M - p_dot)/M)^2")
     setpoint_weight: float = _f(0.01, 0.0, 1e6, "1/s^2", "vartheta of (12): weight of |dr|^2 against (M - p_dot)^2")
     delta_penalty: float = _f(10.0, 0.0, 1e6, "1/s", "penalty per second closer than delta to another vehicle")
-    collision_penalty: float = _f(100.0, 0.0, 1e6, "", "one-off penalty when the footprint hits another")
+    collision_penalty: float = _f(100.0, 0.0, 1e6, "", "one-off penalty of the vehicle that causes a collision "
+                                  "(cavenv.episode: the one later in the reservation order)")
+    victim_share: float = _f(0.5, 0.0, 1.0, "", "share of collision_penalty paid by the other vehicle of a collision")
     speeding_penalty: float = _f(1.0, 0.0, 1e6, "1/s", "penalty per second faster than M + speed_tolerance")
     energy_weight: float = _f(0.0, 0.0, 1e6, "1/kJ", "weight of the battery energy of (26) (0: reward of (12))")
 

@@ -11,13 +11,18 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
   .. math::
 
       R_i = -\Big(\frac{w_J}{M^2}\int \big[(M - \dot p_i)^2 + \vartheta |\Delta r_i|^2\big] dt
-      + c_\delta\, t_{\delta,i} + c_v\, t_{v,i} + c_c\, [\text{collided}_i] + w_E E_i\Big),
+      + c_\delta\, t_{\delta,i} + c_v\, t_{v,i}
+      + c_c\big([\text{caused}_i] + s_v\,[\text{collided}_i \wedge \neg\text{caused}_i]\big) + w_E E_i\Big),
 
   the integrand of J of (12) (:mod:`cavenv.objective`, the same :math:`\vartheta` the controllers
   use) scaled by :math:`w_J / M^2` (``reward.objective_weight``), plus the penalties of the
   constraints: :math:`t_\delta` [s] closer than delta to another vehicle (6), :math:`t_v` [s]
-  above M + tolerance (8), a one-off collision penalty, and the battery energy E [kJ] of
-  (23)-(24) weighted by ``reward.energy_weight`` (the objective (26));
+  above M + tolerance (8), a one-off collision penalty c_c (``reward.collision_penalty``) paid in
+  full by the vehicle that caused the collision and in the share s_v (``reward.victim_share``) by
+  the one it hit (the cause: the one of the pair later in the reservation order, i.e. the follower
+  that runs into its leader, the car that enters a conflict before the car reserved ahead of it
+  has cleared it, a car that runs into a wreck; :func:`cavenv.simulator.advance`, phase 3), and
+  the battery energy E [kJ] of (23)-(24) weighted by ``reward.energy_weight`` (the objective (26));
 * :func:`step_terminated`: a slot ends when its vehicle passes the end of its route or collides;
 * :func:`horizon_reached` and :func:`episode_over`: truncation at the horizon, and the end of
   a scenario once no vehicle is waiting or driving;
@@ -40,6 +45,7 @@ from .controller import ControllerInput
 from .objective import reward_scale
 from .schedule import Scenario
 from .simulator import (
+    A_CAUSED_NOW,
     A_CRASHED_NOW,
     A_DELTA_TIME,
     A_DR2,
@@ -73,7 +79,9 @@ def step_rewards(cfg: CAVConfig, acc: np.ndarray) -> np.ndarray:
     w = cfg.reward
     return -(reward_scale(w.objective_weight, cfg.speed_limit) * acc[..., A_OBJECTIVE]
              + w.delta_penalty * acc[..., A_DELTA_TIME] + w.speeding_penalty * acc[..., A_SPEEDING_TIME]
-             + w.collision_penalty * acc[..., A_CRASHED_NOW] + w.energy_weight * 1e-3 * acc[..., A_ENERGY])
+             + w.collision_penalty * (acc[..., A_CAUSED_NOW] + w.victim_share * (acc[..., A_CRASHED_NOW]
+                                                                                  - acc[..., A_CAUSED_NOW]))
+             + w.energy_weight * 1e-3 * acc[..., A_ENERGY])
 
 
 def step_terminated(acc: np.ndarray) -> np.ndarray:

@@ -155,9 +155,10 @@ from .vehicle_limits import (
 # A_OBJECTIVE is the integral of (12)'s integrand [m^2/s] (cavenv.objective), A_DR2 that of |Delta r|^2 [m^2 s].
 # A_LIMIT_TIME and A_GOVERNOR_TIME [s] the time at an acceleration or braking limit and at the speed
 # governor (cavenv.vehicle_limits), A_MAX_DECEL [m/s^2] the largest applied deceleration over a step.
+# A_CAUSED_NOW is 1 for the vehicle that caused a collision of the step (pairwise_safety), besides A_CRASHED_NOW.
 A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_MIN_DIST, A_CRASHED_NOW, A_EXITED_NOW, \
-    A_FAULT, A_RNOM, A_NEAREST, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME, A_MAX_DECEL = range(14)
-N_ACC = 14
+    A_FAULT, A_RNOM, A_NEAREST, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME, A_MAX_DECEL, A_CAUSED_NOW = range(15)
+N_ACC = 15
 
 
 class KernelScalars(NamedTuple):
@@ -609,12 +610,18 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
         Plane poses into ``pose`` [m, m, rad], the centre distance (6) to the nearest other into
         ``nearest`` [m]; a pair whose footprints overlap (:func:`cavenv.safety.rectangles_overlap`
         with half length and width [m]) crashes: status CRASHED (``acc[A_CRASHED_NOW]`` for a car
-        that was driving), speeds set to 0."""
+        that was driving), speeds set to 0.  Its **cause** (``acc[A_CAUSED_NOW]``) is the vehicle of
+        the pair that was driving and is later in the reservation order (the slots are numbered by
+        free-flow arrival at the box, the FCFS order, :func:`cavenv.schedule.build_scenario`; under
+        a signalized reference scheduler that is the arrival order, not the signal's): the follower that runs into
+        its leader, the car that enters a conflict before the one reserved ahead of it has cleared
+        it, any car that runs into a wreck; the other is the victim."""
         for i in range(N):
             if on_road(status[b, i]):
                 x, y, h = route_pose(table, route[b, i], X[b, i, 0], X[b, i, 1])
                 pose[i, 0], pose[i, 1], pose[i, 2] = x, y, h
         nearest[:] = np.inf
+        hit = False
         for i in range(N):
             if not on_road(status[b, i]):
                 continue
@@ -629,12 +636,19 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                     nearest[j] = d
                 if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1], pose[j, 2], hl,
                                       hw):
+                    hit = True
+                    cause = j if status[b, j] == DRIVING else i  # j > i: j is reserved after i
+                    if status[b, cause] == DRIVING:
+                        acc[b, cause, A_CAUSED_NOW] = 1.0
                     for v in (i, j):
                         if status[b, v] == DRIVING:
-                            status[b, v] = CRASHED
                             acc[b, v, A_CRASHED_NOW] = 1.0
                         X[b, v, 2] = 0.0
                         X[b, v, 3] = 0.0
+        if hit:  # after every pair: a car in several collisions of the step is judged as driving
+            for i in range(N):
+                if status[b, i] == DRIVING and acc[b, i, A_CRASHED_NOW] == 1.0:
+                    status[b, i] = CRASHED
 
     def integrals():
         r"""Phase 4: the integrals over the step of every vehicle that drove in it, into ``acc``:

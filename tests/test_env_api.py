@@ -261,8 +261,35 @@ def test_collision_terminates_with_the_penalty():
         _, rew, term, trunc, infos = env.step(zeros(env))
     assert term == {"cav_0": True, "cav_1": True}
     assert infos["cav_0"]["collided"] and infos["cav_1"]["collided"]
-    assert rew["cav_1"] < -cfg.reward.collision_penalty
-    assert rew["cav_1"] > -cfg.reward.collision_penalty - 1.0
+    # the follower ran into its stopped leader: it caused the collision and pays the penalty, the
+    # leader pays the victim's share
+    P = cfg.reward.collision_penalty
+    assert -P - 1.0 < rew["cav_1"] < -P
+    assert -cfg.reward.victim_share * P - 1.0 < rew["cav_0"] < -cfg.reward.victim_share * P
+
+
+def test_the_car_that_enters_a_conflict_against_its_reservation_causes_the_crash():
+    """cav_0 is reserved through the box first; cav_1, on the crossing route, is pushed in early
+    (Delta r_p = +100 m): it pays the collision penalty, cav_0 half of it (victim_share 0.5); with
+    victim_share 1 both pay it all (the reward before the cause was told apart)."""
+    for share in (0.5, 1.0):
+        cfg = CAVConfig.from_dict({"demand": {"n_min": 2, "n_max": 2}, "horizon": 30.0, "max_delta_r": 100.0,
+                                   "reward": {"victim_share": share}})
+        inter = Intersection(cfg.intersection)
+        sc = build_scenario(cfg, inter, None, vehicles=[(inter.route_index("S", "straight"), 0.0, 150.0),
+                                                        (inter.route_index("E", "straight"), 0.0, 140.0)])
+        env = cavftc_v0.parallel_env(cfg)
+        env.reset(options={"scenario": sc})
+        total = dict.fromkeys(env.agents, 0.0)
+        while env.agents:
+            act = {a: np.array([100.0 if a == "cav_1" else 0.0, 0.0], np.float32) for a in env.agents}
+            _, rew, _, _, infos = env.step(act)
+            for a in rew:
+                total[a] += rew[a]
+        assert infos["cav_0"]["collided"] and infos["cav_1"]["collided"]
+        P = cfg.reward.collision_penalty
+        assert -P - 5.0 < total["cav_1"] < -P
+        assert -share * P - 5.0 < total["cav_0"] < -share * P
 
 
 def test_env_matches_rollout_step_by_step():
