@@ -13,7 +13,7 @@ from controllers.learned import ActionMap, LearnedPolicy  # noqa: E402
 from training.behaviour_cloning import label_actions, train_cloning  # noqa: E402
 from training.train_config import TrainConfig  # noqa: E402
 
-TINY = {"method": "cloning", "seed": 1, "speedup": 5.0, "deadzone": 0.3,
+TINY = {"method": "cloning", "seed": 1, "speedup": 5.0, "deadzone": 0.3, "eval_episodes": 2,
         "env": {"horizon": 12.0, "max_delta_r": 1000.0, "demand": {"n_min": 2, "n_max": 4}},
         "cloning": {"teacher_episodes": 2, "dagger_rounds": 1, "dagger_episodes": 2, "epochs": 2, "workers": 1},
         "fault_mix": {"weights": [0, 0, 0, 0, 1]}}
@@ -44,6 +44,13 @@ def test_a_run_is_reproducible_resumable_and_its_policy_drives(tmp_path):
     assert again.policy.read_bytes() == first.policy.read_bytes()
     policy = LearnedPolicy.load(first.policy)
     assert policy.route_features and policy.meta["rounds"] == 1 and policy.meta["samples"] == first.samples
+    # the learning curve: one held-out evaluation per round, against nominal, FTC and CBF-QP
+    from training.learning_curve import read_evaluations, read_references
+
+    rows = read_evaluations(tmp_path / "a")
+    assert [r["samples"] for r in rows][-1] == first.samples and len(rows) == 2
+    assert set(read_references(tmp_path / "a")) == {"nominal", "ftc", "cbf_qp"}
+    assert (tmp_path / "a" / "learning_curve.png").stat().st_size > 0
     tr = rollout(cfg.cav_config, policy, seed=3)
     assert tr.t[-1] > 0.0
     other = TrainConfig.from_dict({**TINY, "seed": 2})

@@ -59,6 +59,7 @@ from controllers.cbf_qp import CBFSafetyFilter
 from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
 from controllers.route_features import FEATURE_SCALE, N_FEATURES
 
+from .learning_curve import evaluate, plot_learning_curve, write_evaluations, write_references
 from .train_config import TrainConfig
 
 __all__ = ["Demonstrations", "label_actions", "policy_scale", "train_cloning"]
@@ -230,7 +231,10 @@ class CloningResult:
 def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> CloningResult:
     """Rounds 0 .. ``cloning.dagger_rounds`` (module docstring); each round's demonstrations are written
     to ``out/round_k.npz`` and reused by a rerun of the same config (``out/config.json``); the policy
-    of the last round is ``out/policy.npz``."""
+    of the last round is ``out/policy.npz``.  After each round the policy is evaluated on the held-out
+    episodes of :mod:`training.learning_curve` (``eval_episodes`` from ``eval_seed``; the references
+    nominal, FTC and CBF-QP once, ``reference.json``): ``evaluations.csv`` and ``learning_curve.png``
+    (evaluation time is not counted in the result's ``seconds``)."""
     import json
 
     import torch
@@ -249,7 +253,12 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
     meta = {"action_map": {"speedup": cfg.speedup, "deadzone": cfg.deadzone, "brake_decel": cfg.brake_decel},
             "route_features": True, "ahead_scale": "lead", "trainer": "behaviour cloning of cbf_qp with DAgger",
             "train_config": cfg.to_dict()}
-    data_O, data_A, crashed = [], [], []
+    data_O, data_A, crashed, evals = [], [], [], []
+    eval_s = 0.0  # [s] spent on held-out evaluations: not training time
+    if not (out / "reference.json").exists():
+        e0 = time.perf_counter()
+        write_references(out, cfg)  # nominal, FTC and CBF-QP on the held-out episodes of the learning curve
+        eval_s += time.perf_counter() - e0
     policy_path = out / "policy.npz"
     student: Path | None = None
     for k in range(cfg.cloning.dagger_rounds + 1):
@@ -268,7 +277,13 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
                      {**meta, "rounds": k, "samples": samples, "crashed_episodes": crashed})
         policy.save(policy_path)
         student = policy_path
+        seconds = time.perf_counter() - t0 - eval_s
+        e0 = time.perf_counter()
+        evals.append({"samples": samples, "seconds": round(seconds, 1), **evaluate(policy, cfg)})
+        write_evaluations(out, evals)
+        plot_learning_curve(out, label="cloned policy, after each round", xlabel="labelled decisions [millions]")
+        eval_s += time.perf_counter() - e0
         if progress:
-            print(f"round {k}: {len(A):,} samples, {c} episodes with a collision, "
-                  f"{(time.perf_counter() - t0) / 60:.1f} min", flush=True)
-    return CloningResult(samples, time.perf_counter() - t0, tuple(crashed), policy_path)
+            print(f"round {k}: {len(A):,} samples, {c} episodes with a collision, {seconds / 60:.1f} min; "
+                  f"held-out: {evals[-1]['collisions']} collisions in {cfg.eval_episodes} episodes", flush=True)
+    return CloningResult(samples, time.perf_counter() - t0 - eval_s, tuple(crashed), policy_path)

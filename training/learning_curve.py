@@ -1,22 +1,90 @@
-"""The learning curve of a PPO run as a figure: held-out evaluations against samples trained on.
+"""Held-out evaluations of a training run and its learning curve, for PPO and for behaviour cloning.
 
-``plot_learning_curve(out)`` reads ``<out>/evaluations.csv`` (one row per held-out evaluation,
-:mod:`training.ppo_trainer`) and ``<out>/reference.json`` (the nominal controller, Delta r = 0,
-on the same held-out episodes) and writes ``<out>/learning_curve.png``: collisions, mean J of
-(12) and mean speed / M of the policy after each evaluation, with the nominal controller's as
-a dashed line.  The file is written atomically.
+:func:`evaluate` runs a controller on ``eval_episodes`` held-out episodes of the training env
+(rollout seeds ``eval_seed``, ``eval_seed + 1``, ..., a fault drawn by the run's fault mix from
+each seed; no training episode uses them).  A run writes one row per evaluation to
+``<out>/evaluations.csv`` (:func:`write_evaluations`: samples, wall time, collisions, mean time
+closer than delta, mean J of (12), the J-reward and mean speed / M) and, once, the reference
+controllers on the same episodes to ``<out>/reference.json`` (:func:`write_references`: the
+nominal controller, Delta r = 0, the collaborative FTC and the CBF-QP filter).
+``plot_learning_curve(out)`` draws ``<out>/learning_curve.png``: collisions, mean J and mean
+speed / M after each evaluation, each reference as a horizontal line.  Files are written
+atomically.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
-from cavenv.atomic_io import atomic_write
+import numpy as np
+
+from cavenv.atomic_io import atomic_write, write_json
+from cavenv.controller import Controller
+from cavenv.metrics import summarize
+from cavenv.rollout import rollout
+from cavenv.schedule import build_scenario
+from cavenv.simulator import SimParams
+
+from .train_config import TrainConfig
 
 PANELS = (("collisions", "collisions (held-out episodes)"), ("J", "mean J of (12)"),
           ("mean_speed_ratio", "mean speed / M"))
+EVAL_FIELDS = ("samples", "seconds", "collisions", "delta_violation_s", "J", "mean_J_reward", "mean_speed_ratio")
+REFERENCES = ("nominal", "ftc", "cbf_qp")
+_STYLE = {"nominal": ("k", "--"), "ftc": ("tab:green", ":"), "cbf_qp": ("tab:red", "-.")}
+
+
+def evaluate(controller: Controller | None, cfg: TrainConfig) -> dict:
+    """The held-out rollouts of ``controller`` (None: the nominal controller, Delta r = 0): the
+    collisions over all episodes, the mean time closer than delta [s], the mean J of (12), the mean
+    J-reward (J times ``reward.objective_weight`` / M^2) and the mean speed / M."""
+    cav = cfg.cav_config
+    inter = SimParams.from_config(cav).inter
+    rows = []
+    for k in range(cfg.eval_episodes):
+        seed = cfg.eval_seed + k
+        rng = np.random.default_rng(seed)
+        sc = cfg.fault_mix(build_scenario(cav, inter, rng), rng)
+        rows.append(summarize(rollout(cav, controller, seed, scenario=sc)))
+    J = float(np.mean([r["J"] for r in rows]))
+    return {"collisions": int(sum(r["collisions"] for r in rows)),
+            "delta_violation_s": float(np.mean([r["delta_violation_s"] for r in rows])),
+            "J": J, "mean_J_reward": -J * cav.reward.objective_weight / cav.speed_limit ** 2,
+            "mean_speed_ratio": float(np.mean([r["mean_speed_ratio"] for r in rows]))}
+
+
+def reference_controller(name: str) -> Controller | None:
+    """A reference of :data:`REFERENCES` by name (imported on first use)."""
+    if name == "nominal":
+        return None
+    if name == "ftc":
+        from controllers.collaborative_ftc import CollaborativeFTC
+
+        return CollaborativeFTC()
+    if name == "cbf_qp":
+        from controllers.cbf_qp import CBFSafetyFilter
+
+        return CBFSafetyFilter()
+    raise ValueError(f"reference: {name!r} is not one of {list(REFERENCES)}")
+
+
+def write_references(out: str | Path, cfg: TrainConfig, names: tuple[str, ...] = REFERENCES) -> dict:
+    """Evaluate the reference controllers ``names`` on the held-out episodes into ``<out>/reference.json``."""
+    refs = {name: evaluate(reference_controller(name), cfg) for name in names}
+    write_json(Path(out) / "reference.json", refs)
+    return refs
+
+
+def write_evaluations(out: str | Path, rows: list[dict]) -> None:
+    """``rows`` (dicts with :data:`EVAL_FIELDS`) as ``<out>/evaluations.csv``."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=EVAL_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(Path(out) / "evaluations.csv", lambda fh: fh.write(buf.getvalue().encode()))
 
 
 def read_evaluations(out: str | Path) -> list[dict]:
@@ -29,7 +97,18 @@ def read_evaluations(out: str | Path) -> list[dict]:
                 for row in csv.DictReader(fh)]
 
 
-def plot_learning_curve(out: str | Path) -> Path | None:
+def read_references(out: str | Path) -> dict:
+    """``<out>/reference.json`` as {name: evaluation} ({} if absent; a file of a single evaluation, as
+    runs before the FTC and CBF-QP references wrote it, is the nominal controller's)."""
+    f = Path(out) / "reference.json"
+    if not f.exists():
+        return {}
+    refs = json.loads(f.read_text())
+    return {"nominal": refs} if "J" in refs else refs
+
+
+def plot_learning_curve(out: str | Path, label: str = "PPO policy",
+                        xlabel: str = "samples trained on [millions]") -> Path | None:
     """Write ``<out>/learning_curve.png`` (module docstring); None when there is nothing to plot."""
     import matplotlib
 
@@ -40,18 +119,18 @@ def plot_learning_curve(out: str | Path) -> Path | None:
     rows = read_evaluations(out)
     if not rows:
         return None
-    ref_file = out / "reference.json"
-    ref = json.loads(ref_file.read_text()) if ref_file.exists() else None
+    refs = read_references(out)
     x = [r["samples"] / 1e6 for r in rows]
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.2), constrained_layout=True)
-    for ax, (key, label) in zip(axes, PANELS, strict=True):
-        ax.plot(x, [r[key] for r in rows], "o-", label="PPO policy")
-        if ref is not None:
-            ax.axhline(ref[key], ls="--", color="k", label="nominal (Delta r = 0)")
+    for ax, (key, title) in zip(axes, PANELS, strict=True):
+        ax.plot(x, [r[key] for r in rows], "o-", label=label)
+        for name, ref in refs.items():
+            color, ls = _STYLE.get(name, ("grey", "--"))
+            ax.axhline(ref[key], ls=ls, color=color, label=name if name != "nominal" else "nominal (Delta r = 0)")
         if key == "J":
             ax.set_yscale("log")  # a collapsed policy's J is orders of magnitude above a working one's
-        ax.set_xlabel("samples trained on [millions]")
-        ax.set_title(label, fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     path = out / "learning_curve.png"

@@ -15,7 +15,8 @@ faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes 
   highest mean J-reward, over ``eval_episodes`` held-out rollouts (seeds ``eval_seed`` ...) drawn
   with the same fault mix from seeds the training never uses;
 * ``evaluations.csv`` (samples, wall time, collisions, mean reward, mean J), ``reference.json``
-  (the nominal controller on the same held-out episodes), ``learning_curve.png``
+  (the nominal controller, the collaborative FTC and the CBF-QP on the same held-out episodes),
+  ``learning_curve.png``
   (:mod:`training.learning_curve`), ``progress.json``
   (samples, wall time, the time share spent in the environment, the padding share) and SB3's
   log (``sb3_log_from_<samples>/progress.csv``, TensorBoard files too when the ``tensorboard``
@@ -24,8 +25,6 @@ faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes 
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import shutil
@@ -35,15 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cavenv.atomic_io import atomic_write, write_json
-from cavenv.metrics import summarize
-from cavenv.rollout import rollout
-from cavenv.schedule import build_scenario
-from cavenv.simulator import SimParams
+from cavenv.atomic_io import write_json
 from cavenv.vector_env import CAVFTCVectorEnv
 from controllers.learned import ActionMap, LearnedPolicy
 
-from .learning_curve import plot_learning_curve, read_evaluations
+from .learning_curve import evaluate, plot_learning_curve, read_evaluations, write_evaluations, write_references
 from .sb3_vec_env import SlotVecEnv
 from .train_config import TrainConfig
 
@@ -76,23 +71,6 @@ def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
             "action_map": asdict(vec.action_map),
             "train_config": cfg.to_dict(), "obs_dim": int(vec.observation_space.shape[0])}
     return LearnedPolicy(weights, vec.scale.astype(np.float64), meta)
-
-
-def evaluate(policy: LearnedPolicy | None, cfg: TrainConfig) -> dict:
-    """Held-out rollouts of ``policy`` (None: the nominal controller, Delta r = 0): seeds
-    eval_seed ... with a fault drawn by the mix."""
-    cav = cfg.cav_config
-    inter = SimParams.from_config(cav).inter
-    rows = []
-    for k in range(cfg.eval_episodes):
-        seed = cfg.eval_seed + k
-        rng = np.random.default_rng(seed)
-        sc = cfg.fault_mix(build_scenario(cav, inter, rng), rng)
-        rows.append(summarize(rollout(cav, policy, seed, scenario=sc)))
-    return {"collisions": int(sum(r["collisions"] for r in rows)),
-            "delta_violation_s": float(np.mean([r["delta_violation_s"] for r in rows])),
-            "J": float(np.mean([r["J"] for r in rows])),
-            "mean_speed_ratio": float(np.mean([r["mean_speed_ratio"] for r in rows]))}
 
 
 def _make(cfg: TrainConfig) -> SlotVecEnv:
@@ -221,7 +199,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         if (ckpt / "model.zip").exists():
             raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         write_json(cfg_file, cfg.to_dict())
-        write_json(out / "reference.json", evaluate(None, cfg))  # the nominal controller, for the figure
+        write_references(out, cfg)  # nominal, FTC and CBF-QP on the held-out episodes, for the figure
         model, vec = build_model(cfg)
         evals = []
     best = {"key": None}
@@ -286,13 +264,9 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
 
     def _evaluate_and_keep(samples: int) -> None:
         policy = export_policy(model, cfg, samples)
-        ev = evaluate(policy, cfg)
-        rows_reward = -ev["J"] * cfg.cav_config.reward.objective_weight / cfg.cav_config.speed_limit ** 2
-        row = {"samples": samples, "seconds": round(wall(), 1), "collisions": ev["collisions"],
-               "delta_violation_s": ev["delta_violation_s"], "J": ev["J"], "mean_J_reward": rows_reward,
-               "mean_speed_ratio": ev["mean_speed_ratio"]}
+        row = {"samples": samples, "seconds": round(wall(), 1), **evaluate(policy, cfg)}
         evals.append(row)
-        _write_evals(out, evals)
+        write_evaluations(out, evals)
         plot_learning_curve(out)
         key = (-row["collisions"], row["mean_J_reward"])
         if best["key"] is None or key > best["key"]:
@@ -331,14 +305,3 @@ def _has_tensorboard() -> bool:
 def _read_progress(out: Path) -> dict:
     f = out / "progress.json"
     return json.loads(f.read_text()) if f.exists() else {}
-
-
-_EVAL_FIELDS = ("samples", "seconds", "collisions", "delta_violation_s", "J", "mean_J_reward", "mean_speed_ratio")
-
-
-def _write_evals(out: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=_EVAL_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write(out / "evaluations.csv", lambda fh: fh.write(buf.getvalue().encode()))

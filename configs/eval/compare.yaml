@@ -6,7 +6,8 @@
 # learned_shielded: the same under the CBF-QP filter; learned_ppo: controllers/policies/ppo_default.npz
 # (configs/train/default.yaml, SeedSequence((20261215, row, episode)) streams, evaluations on rollout seeds
 # 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and (b) large faults: an
-# accident (`stop`), a large bias, a near-total loss of effectiveness.
+# accident (`stop`), a large bias, a near-total loss of effectiveness; then (c) large faults on other vehicles
+# and onsets, under Poisson demand and over a lossy, delayed channel.
 description: "learned policy vs nominal / FTC / CBF-QP, held-out seeds, 40 s"
 overrides:
   horizon: 40.0
@@ -26,3 +27,20 @@ scenarios:
     fault: {vehicle: 2, onset: 5.0, kind: loss_of_effectiveness, magnitude: 0.9}
   - name: stop
     fault: {vehicle: 2, onset: 5.0, kind: stop}
+  # the learned-policy issue's extension: large faults on other vehicles and onsets, Poisson demand, a lossy channel
+  - name: stop_v6_12s
+    fault: {vehicle: 6, onset: 12.0, kind: stop}
+  - name: bias-5_v7_9s
+    fault: {vehicle: 7, onset: 9.0, kind: bias, magnitude: -5.0}
+  - name: bias-3_v4_14s
+    fault: {vehicle: 4, onset: 14.0, kind: bias, magnitude: -3.0}
+  - name: loss1.0_v5_8s
+    fault: {vehicle: 5, onset: 8.0, kind: loss_of_effectiveness, magnitude: 1.0}
+  - name: loss0.8_v3_11s
+    fault: {vehicle: 3, onset: 11.0, kind: loss_of_effectiveness, magnitude: 0.8}
+  - name: stop_poisson
+    fault: {vehicle: 3, onset: 25.0, kind: stop}
+    overrides: {demand: {mode: poisson, rate: 0.2, n_max: 16}}
+  - name: stop_lossy
+    fault: {vehicle: 2, onset: 5.0, kind: stop}
+    overrides: {channel: {drop_model: gilbert_elliott, drop_rate: 0.2, delay: 0.05}}
