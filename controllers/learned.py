@@ -25,7 +25,7 @@ barrier of the vehicle in the CBF-QP's virtual lanes, on its own route and on cr
 :math:`s` are fixed scales stored with the policy (:func:`observation_scale` from the config, so
 nothing has to be learned about units); for a policy with ``meta["ahead_scale"] = "lead"`` (the
 cloned one since its training drives several loop gains) the set-point offset r*_p - p is divided
-instead by the steady lead (k_d/k_p) M of the config it runs on (:func:`steady_lead`): the loop's
+instead by the steady lead (k_d/k_p) M of the config it runs on (:func:`cavenv.observations.steady_lead`): the loop's
 own lead differs by the gains (26.8 m with the paper's k_p = 1, k_d = 2; 53.6 m with the
 reproduction's k_p = 0.25, k_d = 1), and a policy that read it in the trained loop's scale took a
 cruising car of the slow loop for one far behind its plan.  At evaluation the policy is deterministic (for PPO: the

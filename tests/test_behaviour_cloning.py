@@ -66,7 +66,9 @@ def test_a_run_is_reproducible_resumable_and_its_policy_drives(tmp_path):
                                          r"cloning.loop_gains\[0\]: expected a pair"),
                                         ({"cloning": {"loop_gains": [[1.0, -2.0]]}},
                                          r"cloning.loop_gains\[0\]: vehicle.kd"),
-                                        ({"cloning": {"loop_gains": "fast"}}, r"cloning.loop_gains: expected a list")])
+                                        ({"cloning": {"loop_gains": "fast"}}, r"cloning.loop_gains: expected a list"),
+                                        ({"cloning": {"poisson_rate": [0.3, 0.1]}}, r"cloning.poisson_rate"),
+                                        ({"cloning": {"poisson_share": 1.5}}, r"cloning.poisson_share")])
 def test_bad_cloning_config_names_the_field(bad, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig.from_dict({**TINY, **bad})
@@ -128,3 +130,23 @@ def test_demonstrations_of_other_loop_gains_are_recorded_in_the_training_loops_s
         recorded = np.concatenate([o[:, AHEAD] for o in rec.obs])
         assert recorded.size > 50
         np.testing.assert_allclose(recorded, (np.concatenate(rec.raw) * ratio).astype(np.float32), rtol=1e-6)
+
+
+def test_a_share_of_the_demonstration_episodes_has_poisson_arrivals(monkeypatch):
+    from training import behaviour_cloning as bc
+
+    seen = []
+    real = bc.rollout
+
+    def spy(cav, rec, scenario):
+        seen.append(cav)
+        return real(cav, rec, scenario=scenario)
+
+    monkeypatch.setattr(bc, "rollout", spy)
+    cfg = TrainConfig.from_dict({**TINY, "cloning": {**TINY["cloning"], "poisson_share": 0.5,
+                                                     "loop_gains": [[0.25, 1.0]]}})
+    bc._collect((cfg.to_dict(), None, [bc.episode_seed(1, 0, e) for e in range(12)]))
+    poisson = [c for c in seen if c.demand.mode == "poisson"]
+    assert len(seen) == 12 and 0 < len(poisson) < 12
+    assert all(0.1 <= c.demand.rate <= 0.3 and c.demand.n_max == 16 for c in poisson)
+    assert all(c.vehicle.kp == 0.25 for c in seen)  # the loop gains are drawn for every episode

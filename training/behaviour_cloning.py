@@ -31,9 +31,11 @@ Episodes are drawn as PPO's are (:class:`training.fault_mix.FaultMix` on the env
 episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``; with
 ``cloning.loop_gains`` each episode also draws its loop's (k_p, k_d) uniformly from that list
 (from ``default_rng([episode seed, 1])``; the traffic is the same whatever the gains), so
-that one policy serves the paper's loop and the reproduction's slow one.  The student reads
+that one policy serves the paper's loop and the reproduction's slow one; with
+``cloning.poisson_share`` that share of the episodes (drawn from ``default_rng([episode seed, 2])``)
+has Poisson arrivals at a rate uniform in ``poisson_rate`` instead of the env's demand.  The student reads
 r*_p - p relative to its loop's steady lead (k_d/k_p) M (``meta["ahead_scale"] = "lead"``,
-:func:`controllers.learned.steady_lead`): the recorded column is rescaled to the training env's
+:func:`cavenv.observations.steady_lead`): the recorded column is rescaled to the training env's
 lead, which the stored scale divides.  The same config (seed
 and ``workers`` included: worker w collects episodes w, w + workers, ... and the demonstrations are
 joined in worker order) on the same machine gives the same policy file (1 torch thread).
@@ -151,14 +153,20 @@ def _collect(args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
     rec = Demonstrations(cfg, student)
     params = SimParams.from_config(cav)
     crashed = 0
-    gains = cfg.cloning.loop_gains
+    c = cfg.cloning
+    gains = c.loop_gains
     for s in seeds:
         rng = np.random.default_rng(s)
-        sc = cfg.fault_mix(build_scenario(cav, params.inter, rng), rng)  # the traffic does not depend on the gains
         cav_e = cav
+        if c.poisson_share > 0.0:
+            draw = np.random.default_rng([s, 2])
+            if draw.random() < c.poisson_share:
+                cav_e = cav.replace(demand={"mode": "poisson", "rate": float(draw.uniform(*c.poisson_rate)),
+                                            "n_max": c.poisson_n_max})
+        sc = cfg.fault_mix(build_scenario(cav_e, params.inter, rng), rng)  # the traffic does not depend on the gains
         if gains:
             kp, kd = gains[int(np.random.default_rng([s, 1]).integers(len(gains)))]
-            cav_e = cav.replace(vehicle={"kp": kp, "kd": kd})
+            cav_e = cav_e.replace(vehicle={"kp": kp, "kd": kd})
         tr = rollout(cav_e, rec, scenario=sc)
         crashed += int((tr.status[-1] == 3).any())
     if not rec.obs:

@@ -65,6 +65,10 @@ class CloningConfig(_Validated):
     workers: int = _f(2, 1, 256, "", "processes collecting demonstrations")
     loop_gains: tuple = _f((), doc="[k_p, k_d] pairs [1/s^2, 1/s]; each demonstration episode drives the loop "
                            "of (2) with one of them, drawn uniformly (empty: the env's gains)")
+    poisson_share: float = _f(0.0, 0.0, 1.0, "", "share of demonstration episodes with Poisson arrivals instead of "
+                              "the env's demand (rate uniform in poisson_rate, at most poisson_n_max vehicles)")
+    poisson_rate: tuple = _f((0.1, 0.3), doc="[low, high] arrival rate [veh/s] of those episodes")
+    poisson_n_max: int = _f(16, 1, 4096, "", "vehicle slots of those episodes")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -85,6 +89,13 @@ class CloningConfig(_Validated):
                 raise ValueError(f"cloning.loop_gains[{k}]: {exc}") from None
             checked.append((float(pair[0]), float(pair[1])))
         object.__setattr__(self, "loop_gains", tuple(checked))
+        rate = self.poisson_rate
+        if (not isinstance(rate, (list, tuple)) or len(rate) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in rate)
+                or not 0.0 < rate[0] <= rate[1] <= 10.0):
+            raise ValueError(f"cloning.poisson_rate: expected [low, high] with 0 < low <= high <= 10 veh/s, "
+                             f"got {rate!r}")
+        object.__setattr__(self, "poisson_rate", (float(rate[0]), float(rate[1])))
 
 
 @dataclass(frozen=True)
