@@ -261,7 +261,7 @@ class EvalConfig:
         for plant in plants:
             for i, spec in enumerate(specs):
                 scenarios.extend(_scenarios(spec, f"scenarios[{i}]", base, controllers, baseline,
-                                            None if plant == plants[0] else plant))
+                                            plant, named=plant != plants[0]))
         seen: set[str] = set()
         for sc in scenarios:
             if sc.name in seen:
@@ -415,9 +415,9 @@ def _set(changes: dict, parameter: str, value: Any, where: str) -> dict:
 
 
 def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, ...], baseline: str,
-               plant: str | None = None) -> list[Scenario]:
-    """The scenario(s) of one entry of ``scenarios`` (a family gives one per value), on the first plant
-    (``plant`` None) or, named ``<name>@<plant>``, on ``plant``."""
+               plant: str = "kernel", named: bool = False) -> list[Scenario]:
+    """The scenario(s) of one entry of ``scenarios`` (a family gives one per value) on ``plant``, named
+    ``<name>@<plant>`` when ``named`` (a plant other than the eval's first)."""
     if not isinstance(spec, Mapping):
         raise ValueError(f"{where}: expected a mapping with keys {list(SCENARIO_KEYS)}, got {type(spec).__name__}")
     unknown = sorted(set(spec) - set(SCENARIO_KEYS))
@@ -426,7 +426,7 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
     name = spec.get("name")
     if not isinstance(name, str) or not NAME.match(name):
         raise ValueError(f"{where}.name: {name!r}; expected a name of letters, digits and _ . + -")
-    if plant is not None:
+    if named:
         name = f"{name}@{plant}"
     changes = _changes(spec, where)
     subset = _names(spec["controllers"], f"{where}.controllers", controllers) if "controllers" in spec else ()
@@ -455,7 +455,7 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
             at = f" ({par} = {value!r})" if par else ""
             raise ValueError(f"{where}{at}: {exc}") from None
         out.append(Scenario(label, cfg, json.dumps(ch, sort_keys=True), family, par, value, subset,
-                            plant or "kernel"))
+                            plant))
     return out
 
 

@@ -309,6 +309,10 @@ def test_every_scenario_runs_on_every_plant_and_the_plant_keys_only_highway_cell
                          "controller_fingerprint": None}, sort_keys=True)
     assert kernel.controller == "nominal" and kernel.key == hashlib.sha256(before.encode()).hexdigest()
     assert EvalConfig.from_dict(_spec()).cells()[0].key == kernel.key
+    # a single plant names nothing, and is the plant its cells run on
+    alone = EvalConfig.from_dict(_spec(plants=["highway"]))
+    assert [sc.name for sc in alone.scenarios] == names[:3]
+    assert {sc.plant for sc in alone.scenarios} == {c.plant for c in alone.cells()} == {"highway"}
     with pytest.raises(ValueError, match=r"plant: 'sumo' is not one of \['kernel', 'highway'\]"):
         Cell(kernel.config, "nominal", 0, plant="sumo")
 
