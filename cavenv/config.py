@@ -98,8 +98,8 @@ class DemandConfig(_Validated):
 
     mode: str = _f("batch", choices=DEMAND_MODES,
                    doc="'batch': vehicles on the approaches at t = 0 (paper, Sec. VI); 'poisson': arrivals")
-    n_min: int = _f(10, 1, 256, "", "batch mode: fewest vehicles in an episode (Sec. VII.A: N is random)")
-    n_max: int = _f(10, 1, 256, "", "batch mode: most vehicles in an episode; poisson mode: cap on arrivals")
+    n_min: int = _f(10, 1, 4096, "", "batch mode: fewest vehicles in an episode (Sec. VII.A: N is random)")
+    n_max: int = _f(10, 1, 4096, "", "batch mode: most vehicles in an episode; poisson mode: cap on arrivals")
     rate: float = _f(0.05, 0.0, 2.0, "veh/s", "poisson mode: arrival rate per approach", lo_open=True)
     turn_probs: tuple = _f((0.6, 0.2, 0.2), doc="probabilities of (straight, left, right)")
     batch_gap: float = _f(25.0, 6.0, 500.0, "m", "batch mode: smallest gap between vehicles in one lane at t = 0")
@@ -286,6 +286,8 @@ class CAVConfig:
     v2v_range: float = _f(150.0, 0.0, 1e5, "m", "V2V communication range")
     schedule_dt: float = _f(0.05, 0.005, 1.0, "s", "time grid on which the scheduler checks conflicts")
     schedule_margin: float = _f(1.0, 0.0, 20.0, "m", "extra clearance around footprints in the scheduler")
+    warmup: float = _f(0.0, 0.0, 1e5, "s", "traffic metrics: warm-up before the analysis period [warmup, end of "
+                       "the recording]; delay averages the vehicles arriving in it, throughput counts its exits")
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)
     demand: DemandConfig = field(default_factory=DemandConfig)
@@ -312,6 +314,9 @@ class CAVConfig:
             raise ValueError(f"decision_dt: {self.decision_dt} s is not a multiple of dt = {self.dt} s")
         if self.horizon < self.decision_dt:
             raise ValueError(f"horizon: {self.horizon} s is shorter than decision_dt = {self.decision_dt} s")
+        if self.warmup >= self.horizon:
+            raise ValueError(f"warmup: {self.warmup:g} s leaves no analysis period in horizon = {self.horizon:g} s; "
+                             "expected warmup < horizon")
         steps = self.horizon / self.decision_dt
         if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
             raise ValueError(f"horizon: {self.horizon} s is not a multiple of decision_dt = {self.decision_dt} s")

@@ -643,7 +643,8 @@ def run_highway(config: CAVConfig | dict | str | None = None, controller: Contro
     traj = Trajectory(t=(np.arange(T) + 1) * cfg.dt, X=X, r=r, r_nominal=rn, f=f, f_hat=f_hat, xy=pose[..., :2],
                       heading=pose[..., 2], active=status == DRIVING, status=status, nearest=nearest, power=power,
                       limit=limit.astype(np.int8), detected_at=bridge.est[0, :, E_DETECTED].copy(),
-                      route=sc.route.copy(), present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()),
+                      route=sc.route.copy(), present=sc.present.copy(), arrival=sc.arrival.copy(),
+                      config_json=json.dumps(cfg.to_dict()),
                       seed=int(seed), controller=name)
     return HighwayRun(traj, bridge.footprint_crash_at.copy(), bridge.highway_crash_at.copy(),
                       time.perf_counter() - t_wall)

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import C_LTOT, Intersection
+from .config import CAVConfig
+from .geometry import C_LBOX, C_LIN, C_LTOT, C_R, Intersection
 from .objective import objective_rate
 from .rollout import Trajectory
+from .schedule import box_speed
 from .status import CRASHED, DRIVING, EXITED
 from .vehicle_limits import LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR
 
@@ -126,35 +128,49 @@ TTC_CHUNK_PAIR_STEPS = 200_000  # pair-steps per block of the vectorised TTC (te
 
 def traffic_metrics(traj: Trajectory, stop_speed: float = STOP_SPEED, go_speed: float = GO_SPEED,
                     ttc_distance: float | None = None) -> dict:
-    r"""Throughput, delay, stops and time to collision of one episode, as a flat JSON-ready dict.
+    r"""Throughput, control delay, queues, stops and time to collision of one episode, as a flat
+    JSON-ready dict.
 
     Vehicle counts (they add up to ``vehicles``, the present slots of :func:`summarize`):
     ``completed`` (left the map at the end of their route, status EXITED), ``crashed``,
     ``unfinished`` (still driving at the end of the recording) and ``never_entered`` (present but
     never placed on the road, e.g. an entry that stayed blocked).  ``entered`` = all but the last.
+    ``unscheduled``: vehicles demanded whose entry the schedule could not fit in the horizon (slots
+    not present, still waiting off the map at the horizon).
 
-    * ``throughput_veh_per_min`` [veh/min]: ``completed`` / ``throughput_window_s`` * 60, over the
-      whole recording, from t = 0 (the first entry: batch vehicles stand on the road at t = 0,
-      Poisson arrivals are shifted to start there) to its last row ``t[-1]`` (the horizon, or the
-      decision step the last vehicle left on when ``rollout(stop_when_done=True)`` ended early,
-      in which case this is the clearance rate of the demand).  NaN for an empty recording.
-    * ``delay_s_per_veh`` [s]: mean over the ``completed`` vehicles of the time lost against
-      driving at the speed limit M from where the vehicle was placed to the end of its route,
+    **Analysis period** [w, t_end]: w = the config's ``warmup`` [s], t_end = ``t[-1]``, the end of
+    the recording (the horizon, or the decision step the last vehicle left on when
+    ``rollout(stop_when_done=True)`` ended early).
 
-      .. math:: d_i = (t^{out}_i - t^{in}_i) - (L_i - p^{in}_i) / M,
+    * ``throughput_veh_per_min`` [veh/min]: vehicles that left the map at the end of their route
+      within the analysis period, over its length ``throughput_window_s`` = t_end - w, times 60.
+    * ``delay_s_per_veh`` [s]: mean **control delay** (HCM: the time lost against free flow through
+      the intersection, waiting to enter included) over the vehicles that *arrived* at the map edge
+      in the analysis period (:attr:`Trajectory.arrival` >= w; all of them when w = 0, also batch
+      vehicles standing on an approach at t = 0, which arrived before), crashed ones aside
+      (:func:`control_delays`):
 
-      with :math:`L_i` the length of its route [m] (:class:`~cavenv.geometry.Intersection`,
-      column ``C_LTOT``), :math:`(t^{in}_i, p^{in}_i)` when and where it was placed on the road
-      (p = 0 for every Poisson arrival; batch vehicles queued on an approach start further on, so
-      the free-flow time is that of the rest of the route, not :math:`L_i / M`), and
-      :math:`t^{out}_i` when p crossed :math:`L_i`, interpolated linearly inside the physics step
-      it exited in (so a vehicle at exactly M has d = 0 up to rounding).  ``delay_max_s`` is the
-      largest.  Crashed and unfinished vehicles have no delay (NaN when none completed); so that
-      leaving them out biases nothing silently, ``unfinished_delay_so_far_s`` is the mean time the
-      unfinished vehicles had lost by the end of the recording,
-      :math:`(t_{end} - t^{in}_i) - (p_i(t_{end}) - p^{in}_i)/M`, a lower bound of their delay.
-      Not included: time spent waiting to enter (the schedule's insertion backlog, or an entry
-      held because it was not clear), which the :class:`Trajectory` does not record.
+      .. math:: d_i = (t^{out}_i - a_i) - T^{ff}_i(L_i),
+
+      with :math:`a_i` the arrival, :math:`t^{out}_i` the exit (:func:`exit_times`) and
+      :math:`T^{ff}_i(p)` the free-flow time to route position p at the route's own speed limits,
+      M on the approach and the exit and the planned box speed of its turn,
+      :math:`v_{box} = \min(M, \sqrt{a_{lat} R})`, in the box (:func:`free_flow_time`).  So a lone
+      car that slows for its turn loses only the time of slowing and speeding up again, as in
+      SUMO, where this is ``departDelay + timeLoss`` of its tripinfo (ideal speed = each lane's
+      speed limit; the junction's internal lanes carry the turn speed).  A vehicle that has not
+      finished by t_end counts with its delay so far, :math:`(t_{end} - a_i) - T^{ff}_i(p_i(t_{end}))`
+      (0 progress for one still waiting to enter; for an unscheduled one the horizon replaces
+      t_end, which it could not have entered before); ``delay_unfinished`` says how many of the
+      ``delay_vehicles`` averaged did so (a lower bound of their delay).  ``delay_max_s`` is the
+      largest.  NaN when no vehicle arrived in the period.
+    * ``insertion_wait_s_per_veh`` [s]: mean over the same vehicles of the time from arrival to
+      entering the map (SUMO's ``departDelay``), :math:`t^{in}_i - a_i - p^{in}_i / M`; so far, for
+      one that had not entered.
+    * ``backlog_veh``: time-mean over the analysis period of the vehicles arrived but waiting off
+      the map; ``queue_veh``: that plus the vehicles stopped (speed <= ``stop_speed``) on an
+      approach, the queue a loop detector upstream would see (SUMO: halting vehicles on the
+      incoming edges plus those pending insertion).
     * ``stops_per_veh`` and ``stopped_s_per_veh``: mean over the ``entered`` vehicles of the number
       of stops (:func:`count_stops`: the speed :math:`\dot p` falls to ``stop_speed`` [m/s] or
       below while driving, and the stop lasts until it rises above ``go_speed`` [m/s]) and of the
@@ -184,21 +200,20 @@ def traffic_metrics(traj: Trajectory, stop_speed: float = STOP_SPEED, go_speed: 
     :raises ValueError: for thresholds or a ``ttc_distance`` out of range.
     """
     cfg = traj.config
-    dt, M = cfg.dt, cfg.speed_limit
+    dt = cfg.dt
     T, N = traj.active.shape
-    route_length = Intersection(cfg.intersection).table[traj.route, C_LTOT]
+    inter = Intersection(cfg.intersection)
     final = traj.status[-1] if T else np.zeros(N, dtype=np.int8)
     act = traj.active
     entered = traj.present & act.any(axis=0) if T else np.zeros(N, dtype=bool)
     completed = entered & (final == EXITED)
     crashed = entered & (final == CRASHED)
     unfinished = entered & (final == DRIVING)
-    t_in, p_in = entry_points(traj.t, traj.X[..., 0], traj.X[..., 2], act, traj.r_nominal[..., 0], dt)
-    exit_row = np.where(completed, np.argmax(traj.status == EXITED, axis=0), -1) if T else np.full(N, -1)
-    t_out = exit_times(traj.t, traj.X[..., 0], exit_row, route_length, p_in, dt)
-    delay = route_delays(t_in, p_in, t_out, route_length, M)[completed]
     t_end = float(traj.t[-1]) if T else 0.0
-    lost = (t_end - t_in - (traj.X[-1, :, 0] - p_in) / M)[unfinished] if T else np.zeros(0)
+    d = control_delays(traj, inter)
+    backlog, queue = queue_lengths(traj, inter, d, stop_speed)
+    period = period_summary(traj.arrival, d["delay"], d["insertion_wait"], d["finished"], d["exit"], crashed,
+                            cfg.warmup, t_end, backlog, queue)
     stops = count_stops(traj.X[..., 2], act, stop_speed, go_speed)[entered]
     stopped_s = (np.sum(act & (traj.X[..., 2] <= stop_speed), axis=0) * dt)[entered]
     reach = cfg.delta if ttc_distance is None else ttc_distance
@@ -210,15 +225,118 @@ def traffic_metrics(traj: Trajectory, stop_speed: float = STOP_SPEED, go_speed: 
         "crashed": int(crashed.sum()),
         "unfinished": int(unfinished.sum()),
         "never_entered": int(np.sum(traj.present & ~entered)),
-        "throughput_window_s": t_end,
-        "throughput_veh_per_min": float(completed.sum() / t_end * 60.0) if t_end > 0 else float("nan"),
-        "delay_s_per_veh": float(delay.mean()) if delay.size else float("nan"),
-        "delay_max_s": float(delay.max()) if delay.size else float("nan"),
-        "unfinished_delay_so_far_s": float(lost.mean()) if lost.size else float("nan"),
+        "unscheduled": int(np.sum(np.isfinite(traj.arrival) & ~traj.present)),
+        **period,
         "stops_per_veh": float(stops.mean()) if stops.size else float("nan"),
         "stopped_s_per_veh": float(stopped_s.mean()) if stopped_s.size else float("nan"),
         "ttc_min_s": float(ttc.min()) if ttc.size else float("inf"),
     }
+
+
+def period_summary(arrival: np.ndarray, delay: np.ndarray, insertion_wait: np.ndarray, finished: np.ndarray,
+                   exit_time: np.ndarray, crashed: np.ndarray, warmup: float, t_end: float, backlog: float,
+                   queue: float) -> dict:
+    """The analysis-period columns of :func:`traffic_metrics` from per-vehicle (N,) arrays: ``arrival``
+    [s] (NaN: no demand), control ``delay`` [s] and ``insertion_wait`` [s] (so far, for one not
+    ``finished``), ``exit_time`` [s] (NaN: did not leave the end of its route), ``crashed``; the
+    period [``warmup``, ``t_end``] [s] and the time-mean ``backlog`` and ``queue`` [veh] over it.
+    One definition for every simulator measured (ours, SUMO's tripinfo)."""
+    window = t_end - warmup
+    use = np.isfinite(arrival) & ~crashed & (window > 0.0)  # an empty recording has no analysis period
+    if warmup > 0.0:  # with none, batch vehicles standing on the road at t = 0 (arrived before) count too
+        use &= arrival >= warmup
+    dly, wait, done = delay[use], insertion_wait[use], finished[use]
+    with np.errstate(invalid="ignore"):
+        exits = finished & (exit_time >= warmup) & (exit_time <= t_end)
+    nan = float("nan")
+    return {
+        "throughput_window_s": window,
+        "throughput_veh_per_min": float(exits.sum() / window * 60.0) if window > 0 else nan,
+        "delay_s_per_veh": float(dly.mean()) if dly.size else nan,
+        "delay_max_s": float(dly.max()) if dly.size else nan,
+        "delay_vehicles": int(dly.size),
+        "delay_unfinished": int(np.sum(~done)),
+        "insertion_wait_s_per_veh": float(wait.mean()) if wait.size else nan,
+        "backlog_veh": backlog,
+        "queue_veh": queue,
+    }
+
+
+def free_flow_time(cfg: CAVConfig, inter: Intersection, route: np.ndarray, p: np.ndarray) -> np.ndarray:
+    r"""Free-flow time [s] from the start of route ``route`` to position ``p`` [m] along it, at the
+    route's own speed limits: M on the approach (length :math:`l_{in}`) and the exit, the planned box
+    speed :math:`v_{box}` of its turn (:func:`cavenv.schedule.box_speed`) over the box (length
+    :math:`l_{box}`), with instant speed changes (as SUMO's ideal speed for ``timeLoss``):
+
+    .. math:: T^{ff}(p) = \frac{\min(p, l_{in})}{M} + \frac{\mathrm{clip}(p - l_{in}, 0, l_{box})}{v_{box}}
+              + \frac{\max(p - l_{in} - l_{box}, 0)}{M}.
+
+    Arrays broadcast; ``route`` indexes the route table."""
+    M = cfg.speed_limit
+    row = inter.table[np.asarray(route, dtype=np.int64)]
+    l_in, l_box = row[..., C_LIN], row[..., C_LBOX]
+    vbox = np.array([box_speed(cfg, r) for r in inter.table[:, C_R]])[np.asarray(route, dtype=np.int64)]
+    p = np.asarray(p, dtype=float)
+    return (np.minimum(p, l_in) / M + np.clip(p - l_in, 0.0, l_box) / vbox
+            + np.maximum(p - l_in - l_box, 0.0) / M)
+
+
+def control_delays(traj: Trajectory, inter: Intersection | None = None) -> dict[str, np.ndarray]:
+    r"""Per demanded vehicle (N,) arrays for :func:`traffic_metrics`: ``delay`` [s], the control
+    delay (or the delay so far of one that had not finished), ``insertion_wait`` [s], ``finished``
+    (bool), ``entry`` [s] when it entered the map (NaN: never) and ``exit`` [s] when it left the
+    end of its route (NaN: not).  NaN delay and wait for slots without demand.
+
+    Vehicles that did not finish are measured at t_end = ``t[-1]``: a driving or crashed one at its
+    position then, one waiting to enter with no progress; an unscheduled one (not ``present``) at the
+    horizon, before which it could not enter.
+    """
+    cfg = traj.config
+    inter = Intersection(cfg.intersection) if inter is None else inter
+    dt, M = cfg.dt, cfg.speed_limit
+    T, N = traj.active.shape
+    act = traj.active
+    arrival = traj.arrival
+    demanded = np.isfinite(arrival)
+    route = np.where(traj.present, traj.route, 0)
+    route_length = inter.table[route, C_LTOT]
+    final = traj.status[-1] if T else np.zeros(N, dtype=np.int8)
+    entered = traj.present & act.any(axis=0) if T else np.zeros(N, dtype=bool)
+    completed = entered & (final == EXITED)
+    t_end = float(traj.t[-1]) if T else 0.0
+    t_in, p_in = entry_points(traj.t, traj.X[..., 0], traj.X[..., 2], act, traj.r_nominal[..., 0], dt)
+    exit_row = np.where(completed, np.argmax(traj.status == EXITED, axis=0), -1) if T else np.full(N, -1)
+    t_out = exit_times(traj.t, traj.X[..., 0], exit_row, route_length, p_in, dt)
+    p_end = np.where(entered, traj.X[-1, :, 0], 0.0) if T else np.zeros(N)
+    until = np.where(traj.present, t_end, cfg.horizon)
+    with np.errstate(invalid="ignore"):
+        delay = np.where(completed, t_out - arrival - free_flow_time(cfg, inter, route, route_length),
+                         until - arrival - free_flow_time(cfg, inter, route, np.minimum(p_end, route_length)))
+        wait = np.where(entered, t_in - arrival - np.nan_to_num(p_in) / M, until - arrival)
+    return {"delay": np.where(demanded, delay, np.nan), "insertion_wait": np.where(demanded, wait, np.nan),
+            "finished": completed, "entry": np.where(entered, t_in, np.nan), "exit": t_out}
+
+
+def queue_lengths(traj: Trajectory, inter: Intersection, delays: dict[str, np.ndarray],
+                  stop_speed: float = STOP_SPEED) -> tuple[float, float]:
+    """Time-means over the analysis period [warmup, t_end] of (vehicles waiting off the map,
+    that plus the vehicles stopped on an approach): ``backlog_veh`` and ``queue_veh`` of
+    :func:`traffic_metrics`; NaN for an empty period.  ``delays`` is :func:`control_delays`'s."""
+    cfg = traj.config
+    T = traj.t.shape[0]
+    w = cfg.warmup
+    t_end = float(traj.t[-1]) if T else 0.0
+    if t_end <= w:
+        return float("nan"), float("nan")
+    arrival = traj.arrival
+    demanded = np.isfinite(arrival)
+    left = np.where(np.isfinite(delays["entry"]), delays["entry"], t_end)  # waiting until it entered
+    overlap = np.clip(np.minimum(left, t_end) - np.maximum(np.where(demanded, arrival, t_end), w), 0.0, None)
+    backlog = float(overlap[demanded].sum() / (t_end - w))
+    rows = traj.t > w
+    l_in = inter.table[np.where(traj.present, traj.route, 0), C_LIN]
+    stopped = traj.active[rows] & (traj.X[rows, :, 0] < l_in) & (traj.X[rows, :, 2] <= stop_speed)
+    return backlog, backlog + float(stopped.sum(axis=1).mean()) if stopped.shape[0] else backlog
 
 
 def entry_points(t: np.ndarray, p: np.ndarray, v: np.ndarray, active: np.ndarray, r_nominal_p: np.ndarray,
@@ -265,14 +383,6 @@ def exit_times(t: np.ndarray, p: np.ndarray, exit_row: np.ndarray, route_length:
     step = p_e - p_prev
     frac = np.divide(route_length - p_prev, step, out=np.ones(N), where=step > 0)
     return np.where(done, t[e] - dt + dt * np.clip(frac, 0.0, 1.0), np.nan)
-
-
-def route_delays(t_in: np.ndarray, p_in: np.ndarray, t_out: np.ndarray, route_length: np.ndarray,
-                 speed_limit: float) -> np.ndarray:
-    r"""Delay [s] of each vehicle: travel time minus the free-flow time of the rest of its route,
-    :math:`(t^{out} - t^{in}) - (L - p^{in}) / M`, with M = ``speed_limit`` [m/s] (NaN where
-    t_out is NaN)."""
-    return (t_out - t_in) - (route_length - p_in) / speed_limit
 
 
 def count_stops(speed: np.ndarray, active: np.ndarray, stop_speed: float = STOP_SPEED,

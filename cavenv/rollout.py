@@ -52,7 +52,9 @@ class Trajectory:
     nearest other vehicle on the road [m] (inf when alone); ``detected_at`` (N,) [s] when each
     vehicle declared a fault (inf: never); ``limit`` which physical limit bound the step
     (:mod:`cavenv.vehicle_limits`: 0 none, 1 the acceleration limit, 2 the braking limit, 3 the
-    speed governor, 8 held standing on its brakes).
+    speed governor, 8 held standing on its brakes).  ``arrival`` (N,) [s] when each demanded
+    vehicle reached the map edge (:class:`~cavenv.schedule.Scenario`; NaN: no demand in the slot),
+    also for the slots the schedule could not let enter (``present`` False).
     """
 
     t: np.ndarray
@@ -71,6 +73,7 @@ class Trajectory:
     detected_at: np.ndarray
     route: np.ndarray
     present: np.ndarray
+    arrival: np.ndarray
     config_json: str
     seed: int
     controller: str
@@ -125,7 +128,7 @@ _SAVED_LAYOUT = {"t": ("f", ("T",)), "X": ("f", ("T", "N", 4)), "r": ("f", ("T",
                  "xy": ("f", ("T", "N", 2)), "heading": ("f", ("T", "N")), "active": ("b", ("T", "N")),
                  "status": ("iu", ("T", "N")), "nearest": ("f", ("T", "N")), "power": ("f", ("T", "N")),
                  "limit": ("iu", ("T", "N")), "detected_at": ("f", ("N",)), "route": ("iu", ("N",)),
-                 "present": ("b", ("N",)),
+                 "present": ("b", ("N",)), "arrival": ("f", ("N",)),
                  "config_json": ("U", ()), "seed": ("iu", ()), "controller": ("U", ())}
 
 
@@ -265,6 +268,7 @@ def rollout(config: CAVConfig | dict | str | None = None, controller: Controller
                       status=status, nearest=nearest, power=power, limit=limit,
                       detected_at=state.detected_at[0].copy(),
                       route=sc.route.copy(),
-                      present=sc.present.copy(), config_json=json.dumps(cfg.to_dict()), seed=int(seed),
+                      present=sc.present.copy(), arrival=sc.arrival.copy(),
+                      config_json=json.dumps(cfg.to_dict()), seed=int(seed),
                       controller=name)
 

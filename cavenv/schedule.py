@@ -36,10 +36,12 @@ through the box no faster than v_box; the same seven phases ``(t_k, s_k, v_k, a_
   of any phase serving a conflicting movement (amber + all-red are the clearance).
 - ``all_way_stop``: stops at the stop line only, holding at least ``stop_time``, leaving as early as
   possible (arriving braking at ``comfort_accel`` and holding, or braking gently to arrive late and
-  holding ``stop_time``).  Box-occupancy rule: a vehicle is never in the box (within
-  BOX_TIME_MARGIN) with a reserved vehicle of a conflicting movement, and first stopped, first to go:
-  no vehicle leaves the stop line before one that stopped there earlier (non-conflicting movements
-  may cross together).
+  holding ``stop_time``).  First stopped, first to go: no vehicle leaves the stop line before one
+  that stopped there earlier.  Conflicts are resolved where the paths actually cross, as SUMO's
+  ``allway_stop`` junction resolves them at its conflict points: vehicles of conflicting movements
+  may be in the box together while the reservation's footprint check keeps them apart (an earlier
+  version kept conflicting movements out of the box together, which halved the capacity:
+  17-18 veh/min against SUMO's 31-33 on the same arrivals).
   Vehicles queue on the approach by slowing early (no second stop behind a vehicle at the line).
 
 **Unmet demand.**  :func:`check_demand` refuses, before any scheduling, demand that cannot be
@@ -283,16 +285,16 @@ def time_to_reach(ph: np.ndarray, target: float) -> float:
 
 @njit(cache=True)
 def _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g_len, amber, route_phase,
-                    conflicting, conflicts, res, n_res, margin):
+                    conflicting, res, n_res, margin):
     """Does the candidate ``ph`` (entering the box at t_in, leaving at t_out [s]) keep the rule?
 
     RULE_FIXED_TIME: entry in a green of its phase p, or in the amber after it if at the amber's
     onset it cannot stop before the box edge ``s_edge`` (v^2 / (2 acc) > s_edge - s); out of the
     box ``margin`` before the next green of any phase serving a conflicting route.
-    RULE_ALL_WAY_STOP (``res`` rows of the reserved vehicles: route, t_in, t_out, t_a, t_go): no
-    box occupancy within ``margin`` of a reserved vehicle of a conflicting route, and first stopped,
-    first to go: never stopped after and gone before a reserved vehicle, nor stopped before and
-    gone after one (standstill from t_a = ph[2, 0] to t_go = ph[3, 0]).
+    RULE_ALL_WAY_STOP (``res`` rows of the reserved vehicles' standstills, t_a and t_go): first
+    stopped, first to go: never stopped after and gone before a reserved vehicle, nor stopped before
+    and gone after one (standstill from t_a = ph[2, 0] to t_go = ph[3, 0]).  Conflicting movements
+    are kept apart where their paths cross, by the footprint check of the reservation, not here.
     """
     if rule == RULE_FIXED_TIME:
         p = route_phase[route]
@@ -315,9 +317,7 @@ def _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g
         return True
     t_a, t_go = ph[2, 0], ph[3, 0]
     for j in range(n_res):
-        if conflicts[route, int(res[j, 0])] and t_in < res[j, 2] + margin and res[j, 1] < t_out + margin:
-            return False
-        if (res[j, 3] < t_a and res[j, 4] > t_go) or (t_a < res[j, 3] and t_go > res[j, 4]):
+        if (res[j, 0] < t_a and res[j, 1] > t_go) or (t_a < res[j, 0] and t_go > res[j, 1]):
             return False
     return True
 
@@ -341,7 +341,7 @@ def _grid_conflict(ph, g_first, hint, grid_dt, n_grid, l_tot, route, table, comm
 @njit(cache=True)
 def _first_feasible_signal(out, rule, t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, vcs, bs,
                            n_hold, s_line, s_edge, s_leave, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin,
-                           cycle, g_start, g_len, amber, route_phase, conflicting, stop_time, conflicts, res, n_res,
+                           cycle, g_start, g_len, amber, route_phase, conflicting, stop_time, res, n_res,
                            margin):
     """Fill ``out`` with the first candidate that keeps ``rule`` and meets no reserved vehicle; False if none.
 
@@ -410,7 +410,7 @@ def _first_feasible_signal(out, rule, t0, s0, vmax, vbox, acc, l_in, l_box, l_to
             continue
         t_in, t_out = time_to_reach(ph, s_edge), time_to_reach(ph, s_leave)
         if not _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g_len, amber, route_phase,
-                               conflicting, conflicts, res, n_res, margin):
+                               conflicting, res, n_res, margin):
             continue
         bad = _grid_conflict(ph, g_first, hint, grid_dt, n_grid, l_tot, route, table, comm, comm_on, live, n_live,
                              hl, hw, dmin2)
@@ -430,6 +430,13 @@ class Scenario:
 
     ``present[i]`` is False for vehicle slots unused this episode.  ``start_step[i]`` is the
     physics step at which vehicle i enters at ``phases[i, 0, 1]`` with speed M.
+
+    Slot i < (number of vehicles demanded) holds the i-th demanded vehicle in FCFS order, also
+    when it could not be scheduled to enter within the horizon (``present`` False): ``arrival``
+    is when it reaches the start of its route (the map edge) at free flow, t_start - s_start / M
+    (batch vehicles standing on their approach at t = 0 arrived in the past, at -s_start / M),
+    and ``demand_route`` its route.  Its insertion wait is its entry time minus ``arrival``
+    (``inserted_late`` for a vehicle that entered at the start of its route).
     """
 
     present: np.ndarray     # (n,) bool
@@ -441,6 +448,8 @@ class Scenario:
     fault: np.ndarray       # (n, 4) float64: kind code (-1 none), onset [s], magnitude, duration [s]
     delay: np.ndarray       # (n,) float64 [s]: planned delay at the box against free flow
     inserted_late: np.ndarray  # (n,) float64 [s]: insertion wait when no dip fitted
+    arrival: np.ndarray     # (n,) float64 [s]: demanded arrival at the map edge (NaN: no demand in the slot)
+    demand_route: np.ndarray  # (n,) int64: the demanded vehicle's route, also when it is never scheduled (-1: none)
     key: np.ndarray         # () uint64: key of the episode's noise and channel draws (counter_rng)
 
     @property
@@ -450,7 +459,7 @@ class Scenario:
 
 class _SignalSearch:
     """A signalized scheduler's state while :func:`build_scenario` reserves: the rule, the signal
-    plan or the box occupancies of the reserved vehicles, and the search of
+    plan or the standstills of the reserved vehicles, and the search of
     :func:`_first_feasible_signal` with the build's grid and footprints."""
 
     def __init__(self, cfg: CAVConfig, inter: Intersection, routes: list[int]):
@@ -475,7 +484,7 @@ class _SignalSearch:
             self.plan = None
             self.timing = (1.0, np.zeros(1), np.zeros(1), 0.0, np.zeros(n_routes, dtype=np.int64),
                            np.zeros((n_routes, 1), dtype=np.bool_))
-        self.res = np.zeros((max(len(routes), 1), 5))  # per reserved vehicle: route, t_in, t_out, t_a, t_go
+        self.res = np.zeros((max(len(routes), 1), 2))  # per reserved vehicle: standstill t_a, t_go [s]
         self.n_res = 0
         self.hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
         self.hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
@@ -496,12 +505,11 @@ class _SignalSearch:
             ph, self.rule, t0, s0, cfg.speed_limit, vbox, cfg.vehicle.comfort_accel, row[C_LIN], row[C_LBOX],
             row[C_LTOT], r, self.inter.table, dips, bs, self.n_hold, s_line, s_edge, s_leave, cfg.schedule_dt,
             n_grid, comm, comm_on, n_comm, self.hl, self.hw, self.dmin, cycle, g_start, g_len, amber, route_phase,
-            conflicting, cfg.scheduler.stop_time, self.conflicts, self.res, self.n_res, BOX_TIME_MARGIN)
+            conflicting, cfg.scheduler.stop_time, self.res, self.n_res, BOX_TIME_MARGIN)
 
-    def reserve(self, ph: np.ndarray, r: int) -> None:
-        """Record the box occupancy and the standstill of the profile ``ph`` just reserved on route r."""
-        _, s_edge, s_leave = self._spans(r)
-        self.res[self.n_res] = r, time_to_reach(ph, s_edge), time_to_reach(ph, s_leave), ph[2, 0], ph[3, 0]
+    def reserve(self, ph: np.ndarray) -> None:
+        """Record the standstill of the profile ``ph`` just reserved (first stopped, first to go)."""
+        self.res[self.n_res] = ph[2, 0], ph[3, 0]
         self.n_res += 1
 
 
@@ -551,7 +559,7 @@ def _batch_front(cfg: CAVConfig) -> float:
     return max(0.0, cfg.intersection.approach_length - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)
 
 
-def _box_speed(cfg: CAVConfig, turn_radius: float) -> float:
+def box_speed(cfg: CAVConfig, turn_radius: float) -> float:
     """Planned speed [m/s] through the crossing box on a route of turn radius [m] (0: straight)."""
     M = cfg.speed_limit
     return M if turn_radius == 0.0 else min(M, math.sqrt(cfg.vehicle.lateral_accel * turn_radius))
@@ -581,7 +589,7 @@ def check_demand(cfg: CAVConfig, inter: Intersection, routes: list[int] | None =
         routes = [r.index for r in inter.routes if d.turn_probs[TURNS.index(r.turn)] > 0.0]
     for r in sorted(set(routes)):
         row, route = inter.table[r], inter.routes[r]
-        vbox = _box_speed(cfg, row[C_R])
+        vbox = box_speed(cfg, row[C_R])
         need = (M * M - vbox * vbox) / (2.0 * acc)
         if need > row[C_LIN] + 1e-9:
             raise ValueError(
@@ -668,6 +676,8 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     pred = np.full(n_max, -1, dtype=np.int64)
     delay = np.zeros(n_max)
     late = np.zeros(n_max)
+    arrival = np.full(n_max, np.nan)
+    demand_route = np.full(n_max, -1, dtype=np.int64)
     last_in_lane: dict[int, int] = {}
     lane_entry: dict[int, float] = {}  # entry lane -> time [s] its last reserved vehicle passes s = 0
     backed_up: set[int] = set()  # entry lanes whose backlog cannot enter before the horizon
@@ -677,12 +687,13 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     progress = tqdm(vehicles, desc="scheduling", unit="veh", leave=False, delay=PROGRESS_DELAY,
                     disable=len(vehicles) <= PROGRESS_MIN_VEHICLES)
     for i, (r, t0, s0) in enumerate(progress):
+        arrival[i], demand_route[i] = t0 - s0 / M, r
         lane = inter.routes[r].entry_lane_id
         if lane in backed_up:
             continue  # behind a vehicle that cannot enter before the horizon
         row = table[r]
         l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
-        vbox = _box_speed(cfg, row[C_R])
+        vbox = box_speed(cfg, row[C_R])
         n_stand = int(round(MAX_STANDSTILL / STANDSTILL_STEP)) + 1
         dips = np.arange(vbox, 0.0, -DIP_SPEED_STEP)
         vcs = np.concatenate([dips, np.zeros(n_stand)])
@@ -710,7 +721,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
             backed_up.add(lane)
             continue
         if signal is not None:
-            signal.reserve(ph, r)
+            signal.reserve(ph)
         g0, g1 = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, track)
         if n_rows + g1 - g0 > comm.shape[0]:
             comm = np.concatenate([comm, np.empty((max(comm.shape[0], g1 - g0), 3))])
@@ -743,6 +754,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
         fault[fc.vehicle] = (FAULT_KINDS.index(fc.kind), fc.onset, fc.magnitude, fc.duration)
     arrays = dict(present=present, route=route, entry_lane=entry_lane, phases=phases,
                   start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late,
+                  arrival=arrival, demand_route=demand_route,
                   key=np.array(draw_key(rng) if rng is not None else 0, dtype=np.uint64))
     for a in arrays.values():
         a.setflags(write=False)

@@ -42,6 +42,9 @@ intersection).  The effective green C - L is split over the phases in proportion
 is left out of the cycle unless a split is given.  Phase i shows green for g_i, then amber, then
 all-red; the cycle starts with phase 0's green at t = 0.
 
+Webster's delay formula (:func:`webster_delay`) gives the plan's expected steady-state delay below
+capacity, a reference for the light's simulated delay.
+
 References: F. V. Webster, *Traffic signal settings*, Road Research Technical Paper 39 (1958);
 the Highway Capacity Manual's critical flow ratio y = v / s.
 """
@@ -62,7 +65,7 @@ WEBSTER_MIN_CYCLE = 30.0   # [s] shortest cycle Webster's formula is clipped to
 WEBSTER_MAX_CYCLE = 120.0  # [s] longest cycle Webster's formula is clipped to (also when Y >= 1)
 MIN_GREEN = 1.0            # [s] per phase: the lower clip keeps at least this much effective green
 CONFLICT_SAMPLE_STEP = 0.25  # [m] between the samples of a route's box span in the conflict test
-BOX_TIME_MARGIN = 0.1      # [s] kept between the box occupancies of conflicting vehicles
+BOX_TIME_MARGIN = 0.1      # [s] a fixed-time light clears the box this long before a conflicting green
 PHASE_PLAN_MOVES = {       # phase plan -> per phase, the (approaches, turns) it serves
     "approach": tuple(((a,), ("straight", "left", "right")) for a in APPROACHES),
     "protected": ((("N", "S"), ("straight", "right")), (("N", "S"), ("left",)),
@@ -156,17 +159,21 @@ def approach_flow(cfg: CAVConfig) -> float:
 
 def critical_flow_ratios(cfg: CAVConfig, inter: Intersection, phases: tuple) -> np.ndarray:
     """Critical flow ratio y_i = max over entry lanes of (lane flow in phase i) / s, per phase."""
-    q, s = approach_flow(cfg), cfg.scheduler.saturation_flow
+    s = cfg.scheduler.saturation_flow
+    return np.array([max(lane_flows(cfg, inter, routes).values(), default=0.0) / s for routes in phases])
+
+
+def lane_flows(cfg: CAVConfig, inter: Intersection, routes: tuple) -> dict[int, float]:
+    """Flow [veh/s] per entry lane of the demand on ``routes`` (route r carries q P(turn_r) over the
+    routes of that turn on its approach, q = :func:`approach_flow`)."""
+    q = approach_flow(cfg)
     probs = dict(zip(("straight", "left", "right"), cfg.demand.turn_probs, strict=True))
-    y = np.zeros(len(phases))
-    for i, routes in enumerate(phases):
-        lane_flow: dict[int, float] = {}
-        for r in routes:
-            route = inter.routes[r]
-            share = probs[route.turn] / len(inter.routes_for(route.approach, route.turn))
-            lane_flow[route.entry_lane_id] = lane_flow.get(route.entry_lane_id, 0.0) + q * share
-        y[i] = max(lane_flow.values(), default=0.0) / s
-    return y
+    flow: dict[int, float] = {}
+    for r in routes:
+        route = inter.routes[r]
+        share = probs[route.turn] / len(inter.routes_for(route.approach, route.turn))
+        flow[route.entry_lane_id] = flow.get(route.entry_lane_id, 0.0) + q * share
+    return flow
 
 
 def webster_cycle(lost_time: float, flow_ratio_sum: float) -> float:
@@ -178,6 +185,49 @@ def webster_cycle(lost_time: float, flow_ratio_sum: float) -> float:
     if flow_ratio_sum >= 1.0:
         return math.inf
     return (1.5 * lost_time + 5.0) / (1.0 - flow_ratio_sum)
+
+
+def webster_delay(cfg: CAVConfig, inter: Intersection, plan: SignalPlan | None = None) -> float:
+    r"""Webster's (1958) mean delay [s/veh] of the fixed-time plan for the demand of ``cfg``: per
+    movement group (an entry lane's routes in one phase, flow q [veh/s] of :func:`lane_flows`,
+    green ratio :math:`\lambda = g_i / C`, degree of saturation
+    :math:`x = q / (\lambda s)`),
+
+    .. math:: d = \frac{C (1 - \lambda)^2}{2 (1 - \lambda x)} + \frac{x^2}{2 q (1 - x)}
+              - 0.65 \Big(\frac{C}{q^2}\Big)^{1/3} x^{2 + 5 \lambda},
+
+    weighted by flow; the effective green is taken as the displayed green (the start-up loss equal
+    to the amber used, as in the cycle).  NaN when a group is saturated (x >= 1: the formula holds
+    only below capacity) or there is no demand.  A reference for the light's steady-state delay
+    against the saturation flow it was planned for, ``scheduler.saturation_flow``.
+    """
+    plan = signal_plan(cfg, inter) if plan is None else plan
+    s = cfg.scheduler.saturation_flow
+    total = weight = 0.0
+    for i, routes in enumerate(plan.phases):
+        lam = plan.green[i] / plan.cycle
+        for q in lane_flows(cfg, inter, routes).values():
+            if q <= 0.0:
+                continue
+            x = q / (lam * s)
+            if x >= 1.0:
+                return math.nan
+            d = (plan.cycle * (1.0 - lam) ** 2 / (2.0 * (1.0 - lam * x)) + x * x / (2.0 * q * (1.0 - x))
+                 - 0.65 * (plan.cycle / (q * q)) ** (1.0 / 3.0) * x ** (2.0 + 5.0 * lam))
+            total, weight = total + q * d, weight + q
+    return total / weight if weight > 0.0 else math.nan
+
+
+def plan_capacity(cfg: CAVConfig, inter: Intersection, plan: SignalPlan | None = None) -> float:
+    """Capacity [veh/s] of the fixed-time plan, the HCM's c = s g / C summed over the entry lanes: the
+    saturation flow s times the share of the cycle that is green for the lane (its phases' greens
+    over C; an upper bound when a lane's routes are served in different phases)."""
+    plan = signal_plan(cfg, inter) if plan is None else plan
+    green: dict[int, float] = {}
+    for i, routes in enumerate(plan.phases):
+        for lane in {inter.routes[r].entry_lane_id for r in routes}:
+            green[lane] = green.get(lane, 0.0) + plan.green[i]
+    return sum(cfg.scheduler.saturation_flow * g / plan.cycle for g in green.values())
 
 
 @dataclass(frozen=True)
@@ -254,5 +304,6 @@ def signal_plan(cfg: CAVConfig, inter: Intersection, conflicts: np.ndarray | Non
                       conflicting=conflicting)
 
 
-__all__ = ["BOX_TIME_MARGIN", "SignalPlan", "approach_flow", "box_span", "critical_flow_ratios", "plan_phases",
-           "route_conflicts", "signal_plan", "stop_line", "webster_cycle"]
+__all__ = ["BOX_TIME_MARGIN", "SignalPlan", "approach_flow", "box_span", "critical_flow_ratios", "lane_flows",
+           "plan_capacity", "plan_phases", "route_conflicts", "signal_plan", "stop_line", "webster_cycle",
+           "webster_delay"]

@@ -27,13 +27,19 @@ key              meaning                                                        
                  :func:`eval.sweep_engine.cell_metrics` or of :data:`DERIVED`
 ``confidence``   level of every interval                                                0.95
 ``plants``       the plants every scenario runs on (:data:`eval.sweep_engine.PLANTS`):    ``[kernel]``
-                 ``kernel`` (ours) and ``highway`` (highway-env's vehicles, extra
-                 ``highway``); on a plant other than the first a scenario is named
-                 ``<name>@<plant>`` (and a family ``<family>@<plant>``)
+                 ``kernel`` (ours), ``highway`` (highway-env's vehicles, extra
+                 ``highway``) and ``sumo`` (Eclipse SUMO's drivers on the same
+                 arrivals, extra ``sumo``: fault-free Poisson scenarios only, run by
+                 the ``nominal`` row alone, which must be the baseline); on a plant
+                 other than the first a scenario is named ``<name>@<plant>`` (and a
+                 family ``<family>@<plant>``)
 ``curves``       trade-off plots, each ``{name, x, y, families, controllers}``: mean    ``[]``
                  metric y against mean metric x along each family (e.g. ``x:
                  throughput_veh_per_min, y: delay_s_per_veh`` over demand-rate
-                 families, one per scheduler); ``controllers`` default all
+                 families, one per scheduler); ``controllers`` default all; with
+                 ``webster: <family>`` (a fixed-time light's family, on such axes)
+                 also Webster's delay formula against the arrival flow of each
+                 member's demand (:func:`cavenv.signal_plan.webster_delay`)
 ===============  =====================================================================  ============
 
 A scenario: ``name`` (letters, digits, ``_ . + -``; unique), ``fault`` (one fault entry as in a
@@ -94,9 +100,12 @@ import numpy as np
 
 from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig, _yaml_loader
+from cavenv.geometry import Intersection
+from cavenv.signal_plan import approach_flow, webster_delay
 
 from . import sweep_engine
 from .statistics import bootstrap_mean_ci, paired_difference_ci, wilson_interval
+from .sumo_reference import require_sumo
 from .sweep_engine import BACKENDS, HIGHWAY_METRICS, PLANTS, Cell, run_cells
 
 EVAL_CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "eval"
@@ -104,14 +113,14 @@ KEYS = ("description", "base", "overrides", "scenarios", "controllers", "baselin
         "confidence", "curves", "plants")
 SCENARIO_KEYS = ("name", "fault", "overrides", "vary", "controllers")
 VARY_KEYS = ("parameter", "values")
-CURVE_KEYS = ("name", "x", "y", "families", "controllers")
+CURVE_KEYS = ("name", "x", "y", "families", "controllers", "webster")
 NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
 ORACLE = "oracle_brake"  # the controller whose collisions a scenario's rows show as unavoidable
 DEFAULT_METRICS = ("delta_violation_s", "min_distance_m", "mean_speed_ratio", "J", "energy_per_vehicle_kJ")
 
 
 def _energy_per_vehicle(m: dict) -> float:
-    return m["energy_kJ"] / m["vehicles"] if m.get("vehicles") else math.nan
+    return m["energy_kJ"] / m["vehicles"] if m.get("vehicles") and "energy_kJ" in m else math.nan
 
 
 # metric name -> per-episode value computed from the cell's metrics; energy_per_vehicle_kJ [kJ]: the episode's battery
@@ -127,7 +136,9 @@ LABELS = {
     "false_alarms": "false alarms", "detection_delay_s": "detection delay [s]", "diag_rmse": "RMS f̂ error [m/s²]",
     "collisions": "crashed vehicles", "max_decel_mps2": "max deceleration [m/s²]",
     "limit_s": "at a limit [veh·s]", "governor_s": "at the governor [veh·s]",
-    "throughput_veh_per_min": "throughput [veh/min]", "delay_s_per_veh": "delay [s/veh]",
+    "throughput_veh_per_min": "throughput [veh/min]", "delay_s_per_veh": "control delay [s/veh]",
+    "insertion_wait_s_per_veh": "insertion wait [s/veh]", "queue_veh": "queue [veh]",
+    "backlog_veh": "waiting off the map [veh]",
     "stops_per_veh": "stops per vehicle", "stopped_s_per_veh": "stopped time [s/veh]", "ttc_min_s": "min TTC [s]",
     "collisions_highway_env": "crashed by highway-env's flag", "collisions_footprint": "crashed by footprint",
     "max_lateral_m": "max |q| [m]",
@@ -172,6 +183,7 @@ class Curve:
     y: str
     families: tuple[str, ...]
     controllers: tuple[str, ...]
+    webster: str | None = None
 
 
 @dataclass(frozen=True)
@@ -271,7 +283,7 @@ class EvalConfig:
         clash = families & {sc.name for sc in scenarios if not sc.family}
         if clash:
             raise ValueError(f"scenarios: {sorted(clash)} name both a family and a scenario")
-        curves = _curves(data.get("curves", []), families, controllers)
+        curves = _curves(data.get("curves", []), families, controllers, scenarios)
         source = json.loads(json.dumps(dict(data), default=str))
         return cls(base=base, scenarios=tuple(scenarios), controllers=controllers, seeds=seeds, root_seed=root_seed,
                    baseline=baseline, metrics=metrics, confidence=float(confidence), description=description,
@@ -313,7 +325,8 @@ def _names(value: Any, name: str, allowed: Sequence[str]) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _curves(specs: Any, families: set[str], controllers: tuple[str, ...]) -> tuple[Curve, ...]:
+def _curves(specs: Any, families: set[str], controllers: tuple[str, ...],
+            scenarios: Sequence[Scenario] = ()) -> tuple[Curve, ...]:
     """The validated ``curves`` entries."""
     if not isinstance(specs, list):
         raise ValueError(f"curves: expected a list of curves, got {type(specs).__name__}")
@@ -336,7 +349,16 @@ def _curves(specs: Any, families: set[str], controllers: tuple[str, ...]) -> tup
                 raise ValueError(f"{where}.{axis}: {spec[axis]!r} is not one of {list(known_metrics())}")
         fams = _names(spec["families"], f"{where}.families", sorted(families))
         ctrls = _names(spec.get("controllers", list(controllers)), f"{where}.controllers", controllers)
-        out.append(Curve(name, spec["x"], spec["y"], fams, ctrls))
+        webster = spec.get("webster")
+        if webster is not None:
+            if (spec["x"], spec["y"]) != ("throughput_veh_per_min", "delay_s_per_veh"):
+                raise ValueError(f"{where}.webster: Webster's delay is drawn on x: throughput_veh_per_min, "
+                                 f"y: delay_s_per_veh, not {spec['x']}, {spec['y']}")
+            webster = _names([webster], f"{where}.webster", sorted(families))[0]
+            if any(sc.config.scheduler.kind != "fixed_time" for sc in scenarios if sc.family == webster):
+                raise ValueError(f"{where}.webster: family {webster!r} is not a fixed-time light's "
+                                 "(scheduler.kind: fixed_time)")
+        out.append(Curve(name, spec["x"], spec["y"], fams, ctrls, webster))
     return tuple(out)
 
 
@@ -430,6 +452,11 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
         name = f"{name}@{plant}"
     changes = _changes(spec, where)
     subset = _names(spec["controllers"], f"{where}.controllers", controllers) if "controllers" in spec else ()
+    if plant == "sumo":  # SUMO's own drivers: no set-point controller acts
+        if baseline != "nominal":
+            raise ValueError(f"baseline: {baseline!r}; an eval on the sumo plant needs the baseline 'nominal' "
+                             "(a SUMO scenario runs that row only)")
+        subset = ("nominal",)
     if subset and baseline not in subset:
         raise ValueError(f"{where}.controllers: {list(subset)} leaves out the baseline {baseline!r}; the paired "
                          "differences need it")
@@ -449,11 +476,15 @@ def _scenarios(spec: Any, where: str, base: CAVConfig, controllers: tuple[str, .
         points = [(f"{name}[{parameter}={v}]", _set(changes, parameter, v, where), parameter, v) for v in values]
     out = []
     for label, ch, par, value in points:
+        at = f" ({par} = {value!r})" if par else ""
         try:
             cfg = base.replace(**ch)
         except ValueError as exc:
-            at = f" ({par} = {value!r})" if par else ""
             raise ValueError(f"{where}{at}: {exc}") from None
+        if plant == "sumo" and (cfg.faults or cfg.demand.mode != "poisson"):
+            raise ValueError(f"{where}{at}: the sumo plant runs fault-free Poisson demand only (SUMO models "
+                             f"neither the faults nor batch vehicles standing on the approaches); this scenario has "
+                             f"{len(cfg.faults)} fault(s) and demand.mode {cfg.demand.mode!r}")
         out.append(Scenario(label, cfg, json.dumps(ch, sort_keys=True), family, par, value, subset,
                             plant))
     return out
@@ -686,6 +717,13 @@ def plot_curve(ecfg: EvalConfig, rows: list[dict], curve: Curve, path: Path) -> 
                         label=family if len(curve.controllers) == 1 else f"{family}, {ctrl}")
             for sc, x, y in zip(members, xs, ys, strict=True):
                 ax.annotate(f"{sc.value}", (x[0], y[0]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    if curve.webster is not None:
+        members = [sc for sc in ecfg.scenarios if sc.family == curve.webster]
+        inter = Intersection(members[0].config.intersection)
+        flow = [4.0 * approach_flow(sc.config) * 60.0 for sc in members]
+        delay = [webster_delay(sc.config, inter) for sc in members]
+        ax.plot(flow, delay, "k--", label=f"Webster's formula ({curve.webster}'s plans, "
+                f"s = {members[0].config.scheduler.saturation_flow:g} veh/s)")
     ax.set_xlabel(LABELS.get(curve.x, curve.x))
     ax.set_ylabel(LABELS.get(curve.y, curve.y))
     ax.grid(alpha=0.3)
@@ -719,6 +757,8 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
         from cavenv.highway_bridge import require_highway_env
 
         require_highway_env()
+    if "sumo" in ecfg.plants:
+        require_sumo()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

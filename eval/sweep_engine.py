@@ -11,11 +11,16 @@ Its **key** is the SHA-256 of the canonical JSON of the full config dict
 A cell may carry a ``scenario`` label and the ``overrides`` that made its config (for the
 tables); they are not part of the key.
 
-A cell runs on our plant (``plant="kernel"``, the default: :func:`cavenv.rollout`) or on
+A cell runs on our plant (``plant="kernel"``, the default: :func:`cavenv.rollout`), on
 highway-env's vehicles (``plant="highway"``: :func:`cavenv.highway_bridge.run_highway`, the
 optional extra ``highway``; the same scenario, controller and diagnosis on highway-env's kinematic
-bicycles).  The plant is part of the key of a highway cell only, so the keys of kernel cells are
-those of before the plant existed.
+bicycles), or in Eclipse SUMO (``plant="sumo"``: :func:`eval.sumo_reference.run_sumo`, the extra
+``sumo``; the scenario's arrivals and routes driven by SUMO's own drivers through the SUMO junction
+standing for the cell's ``scheduler.kind``, :data:`eval.sumo_reference.JUNCTION_OF_SCHEDULER`: no
+set-point controller acts, so a SUMO cell's controller is ``nominal``, and it measures the traffic
+columns and SUMO's collisions only).  The plant is part of the key of a highway or SUMO cell only
+(a SUMO cell's also holds the vehicle type's tau), so the keys of kernel cells are those of before
+the plant existed.
 
 Storage.  :func:`run_cells` stores each finished cell as ``<out>/cells/<key>.json`` (written
 atomically by :func:`cavenv.atomic_io.write_json`, by this process as each result arrives: the
@@ -55,7 +60,10 @@ collision [s], vehicle counts), plus
   positive fault drives its own car above M whatever the other cars do);
 * on the highway plant also ``collisions_footprint`` and ``collisions_highway_env`` (vehicles our
   footprint check and highway-env's ``crashed`` flag saw in a collision; ``collisions`` counts
-  either) and ``max_lateral_m`` [m] (largest |q| of a driving vehicle).
+  either) and ``max_lateral_m`` [m] (largest |q| of a driving vehicle);
+* on the SUMO plant only the traffic columns of :func:`eval.sumo_reference.sumo_traffic_metrics`
+  (the same definitions on SUMO's tripinfo), ``collisions`` (vehicles SUMO saw collide) and the
+  vehicle counts; every other metric is missing (NaN in the tables).
 
 Controllers (:data:`CONTROLLERS`): ``nominal`` (Delta r = 0), ``ftc`` (the constraint-aware
 :class:`~controllers.collaborative_ftc.CollaborativeFTC`), ``ftc_paper`` (its ``paper``
@@ -100,9 +108,12 @@ from cavenv.schedule import build_scenario
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy
+from eval.sumo_reference import DEFAULT_TAU, JUNCTION_OF_SCHEDULER, run_sumo, sumo_traffic_metrics
 
 # part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 10  # 10: a physics step that leaves the actuator limits within the step is taken at the bound;
+RESULTS_VERSION = 11  # 11: control delay (HCM: insertion wait included, free flow at each route's own speed
+# limits, an analysis period after the config's warmup), the all-way stop resolving conflicts where paths cross;
+# 10: a physics step that leaves the actuator limits within the step is taken at the bound;
 # 9: the FTC's supervisor on the limited plant, its checked stand-down, the CBF-QP's exact
 # fallback; 8: the brake hold of a standing car; 7: the governor at M + speed_tolerance;
 # 6: the plant's physical limits (cavenv.vehicle_limits);
@@ -176,8 +187,11 @@ BACKENDS = ("local", "ray")
 EPISODES_FILE = "episodes.parquet"
 # the columns of episodes.parquet that describe the cell (then come the metrics, metric_ prefixed on a clash)
 CELL_COLUMNS = ("key", "scenario", "controller", "seed", "scenario_seed", "overrides", "plant")
-# the plants a cell runs on: ours (cavenv.rollout) and highway-env's vehicles (cavenv.highway_bridge)
-PLANTS = ("kernel", "highway")
+# the plants a cell runs on: ours (cavenv.rollout), highway-env's vehicles (cavenv.highway_bridge), SUMO
+PLANTS = ("kernel", "highway", "sumo")
+# largest recording of one kernel cell [B] (a steady-state traffic cell of ~1,700 vehicle slots over 1,440 s at
+# dt = 0.1 s takes 3 GB; with one cell per worker)
+CELL_MAX_RECORD_BYTES = 4 * 1024 ** 3
 # metrics only a highway cell has (cell_metrics plus these)
 HIGHWAY_METRICS = ("collisions_footprint", "collisions_highway_env", "max_lateral_m")
 
@@ -244,6 +258,8 @@ class Cell:
                   "controller_fingerprint": None if fingerprint is None else fingerprint()}
         if self.plant != "kernel":
             fields["plant"] = self.plant
+        if self.plant == "sumo":
+            fields["sumo_tau"] = DEFAULT_TAU
         blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -284,7 +300,11 @@ def simulate_cell(cell: Cell) -> dict:
         key = draw_key(np.random.default_rng([cell.scenario_seed, cell.seed]))
         sc = replace(sc, key=np.array(key, dtype=np.uint64))
     if cell.plant == "kernel":
-        return cell_metrics(rollout(cfg, controller, seed=seed, scenario=sc))
+        return cell_metrics(rollout(cfg, controller, seed=seed, scenario=sc, max_record_bytes=CELL_MAX_RECORD_BYTES))
+    if cell.plant == "sumo":
+        if sc is None:
+            sc = build_scenario(cfg, Intersection(cfg.intersection), np.random.default_rng(seed))
+        return sumo_traffic_metrics(run_sumo(cfg, sc, JUNCTION_OF_SCHEDULER[cfg.scheduler.kind]), cfg)
     from cavenv.highway_bridge import run_highway, summarize_highway
 
     run = run_highway(cfg, controller, seed=seed, scenario=sc)

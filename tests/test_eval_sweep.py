@@ -313,8 +313,21 @@ def test_every_scenario_runs_on_every_plant_and_the_plant_keys_only_highway_cell
     alone = EvalConfig.from_dict(_spec(plants=["highway"]))
     assert [sc.name for sc in alone.scenarios] == names[:3]
     assert {sc.plant for sc in alone.scenarios} == {c.plant for c in alone.cells()} == {"highway"}
-    with pytest.raises(ValueError, match=r"plant: 'sumo' is not one of \['kernel', 'highway'\]"):
-        Cell(kernel.config, "nominal", 0, plant="sumo")
+    with pytest.raises(ValueError, match=r"plant: 'vissim' is not one of \['kernel', 'highway', 'sumo'\]"):
+        Cell(kernel.config, "nominal", 0, plant="vissim")
+
+
+def test_a_sumo_plant_runs_the_nominal_row_of_fault_free_poisson_scenarios_with_its_own_key():
+    spec = _spec(overrides={"horizon": 10.0, "demand": {"mode": "poisson", "rate": 0.05, "n_max": 20}},
+                 scenarios=[{"name": "light", "fault": "none", "overrides": {"scheduler": {"kind": "fixed_time"}}}],
+                 plants=["kernel", "sumo"])
+    ecfg = EvalConfig.from_dict(spec)
+    assert [sc.name for sc in ecfg.scenarios] == ["light", "light@sumo"]
+    assert ecfg.controllers_of(ecfg.scenarios[0]) == ("nominal", "local")
+    assert ecfg.controllers_of(ecfg.scenarios[1]) == ("nominal",)  # SUMO's drivers: no set-point controller
+    cells = ecfg.cells()
+    kernel, sumo = cells[0], [c for c in cells if c.plant == "sumo"][0]
+    assert (kernel.config, kernel.seed) == (sumo.config, sumo.seed) and kernel.key != sumo.key
 
 
 def test_a_later_base_file_changes_only_its_keys(tmp_path):
@@ -364,7 +377,14 @@ def test_a_later_base_file_changes_only_its_keys(tmp_path):
     ({"seeds": [3, -1]}, r"seeds\[1\]: -1; expected an integer >= 0"),
     ({"seeds": [3, 3]}, r"seeds\[1\]: 3 is listed twice"),
     ({"seeds": [3]}, r"root_seed: not used with an explicit list"),
-    ({"plants": ["kernel", "sumo"]}, r"plants\[1\]: 'sumo' is not one of \['kernel', 'highway'\]"),
+    ({"plants": ["kernel", "vissim"]}, r"plants\[1\]: 'vissim' is not one of \['kernel', 'highway', 'sumo'\]"),
+    ({"plants": ["kernel", "sumo"]}, r"scenarios\[0\]: the sumo plant runs fault-free Poisson demand only .* 0 "
+                                     r"fault\(s\) and demand.mode 'batch'"),
+    ({"plants": ["sumo"], "baseline": "local"}, r"baseline: 'local'; an eval on the sumo plant needs the baseline"),
+    ({"curves": [{"name": "c", "x": "J", "y": "J", "families": ["bias"], "webster": "bias"}]},
+     r"curves\[0\].webster: Webster's delay is drawn on x: throughput_veh_per_min"),
+    ({"curves": [{"name": "c", "x": "throughput_veh_per_min", "y": "delay_s_per_veh", "families": ["bias"],
+                  "webster": "bias"}]}, r"curves\[0\].webster: family 'bias' is not a fixed-time light's"),
     ({"plants": "highway"}, r"plants: expected a non-empty list"),
     ({"plants": ["highway", "highway"]}, r"plants\[1\]: 'highway' is listed twice"),
     ({"curves": {}}, r"curves: expected a list"),
@@ -405,10 +425,13 @@ def test_the_presets_load():
     schedulers = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "schedulers.yaml")
     assert {sc.config.scheduler.kind for sc in schedulers.scenarios} == {"fcfs", "fixed_time", "all_way_stop"}
     assert schedulers.curves[0].x == "throughput_veh_per_min" and schedulers.curves[0].y == "delay_s_per_veh"
+    assert schedulers.plants == ("kernel", "sumo") and schedulers.curves[0].webster == "fixed_time"
+    for sc in schedulers.scenarios:  # steady state: a warm-up of two of the light's longest cycles, ten analysed
+        cfg = sc.config
+        assert cfg.warmup >= 2 * 120.0 and cfg.horizon - cfg.warmup >= 10 * 120.0 and not cfg.faults
+        assert cfg.demand.n_max >= 4 * cfg.demand.rate * cfg.horizon * 1.1  # no arrival cut off by the cap
     quick = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "quick.yaml")
     assert {"nominal", "ftc"} <= set(quick.controllers) and quick.seeds <= 10 and len(quick.cells()) <= 280
-    assert {sc.config.scheduler.kind for sc in quick.scenarios} == {"fcfs", "fixed_time", "all_way_stop"}
-    assert quick.curves[0].families == ("fcfs", "fixed_time", "all_way_stop")
     compare = EvalConfig.from_yaml(ROOT / "configs" / "eval" / "compare.yaml")
     assert {"nominal", "ftc", "learned"} <= set(compare.controllers)
     assert compare.root_seed != 20261215  # not the training run's root seed

@@ -160,7 +160,7 @@ def test_load_checks_shapes_and_kinds(traj, tmp_path):
     # every (T, N) field one vehicle short, consistently: N no longer matches the saved config
     short = {name: getattr(traj, name)[..., :N - 1] if getattr(traj, name).ndim == 1 else getattr(traj, name)[:, :N - 1]
              for name in ("X", "r", "r_nominal", "f", "f_hat", "xy", "heading", "active", "status", "nearest",
-                          "power", "limit", "detected_at", "route", "present")}
+                          "power", "limit", "detected_at", "route", "present", "arrival")}
     p = _saved(traj, tmp_path / "short.npz", **short)
     with pytest.raises(ValueError, match=f"short.npz: .*{N - 1} vehicle slots.*demand.n_max = {N}"):
         Trajectory.load(p)
@@ -351,8 +351,8 @@ def _hand_made():
                            xy=np.zeros((T, N, 2)), heading=zeros, active=status == DRIVING, status=status,
                            nearest=nearest, power=np.full((T, N), 1000.0) * (status == DRIVING),
                            detected_at=np.full(N, np.inf), route=np.zeros(N, dtype=np.int64),
-                           present=np.array([True, True, False]), config_json=json.dumps(cfg.to_dict()),
-                           seed=7, controller="hand")
+                           present=np.array([True, True, False]), arrival=np.array([0.0, 0.0, np.nan]),
+                           config_json=json.dumps(cfg.to_dict()), seed=7, controller="hand")
 
 
 def test_summarize_known_answers():

@@ -26,11 +26,13 @@ from cavenv.schedule import N_PHASES, build_scenario, make_stop_phases, profile_
 from cavenv.signal_plan import (
     approach_flow,
     critical_flow_ratios,
+    plan_capacity,
     plan_phases,
     route_conflicts,
     signal_plan,
     stop_line,
     webster_cycle,
+    webster_delay,
 )
 from cavenv.status import CRASHED
 
@@ -308,11 +310,30 @@ def test_fixed_time_light_keeps_conflicting_movements_apart(demand, seed, plan):
             assert v * v / (2 * acc) > edge - p - 0.05, f"vehicle {i} entered on amber but could stop"
 
 
+def _check_footprints_apart_in_box(cfg, inter, traj):
+    """Vehicles may share the box (conflicts are resolved where paths cross), but no two footprints
+    in it ever touch, and nobody crashes."""
+    box = _in_box(traj, cfg, inter)
+    assert box.any(axis=0)[traj.present].sum() >= 3  # the episode is not empty
+    hl, hw = 0.5 * cfg.vehicle.length, 0.5 * cfg.vehicle.width
+    shared = 0
+    for k in np.flatnonzero(box.sum(axis=1) >= 2):
+        inside = np.flatnonzero(box[k])
+        for ia, a in enumerate(inside):
+            for b in inside[ia + 1:]:
+                pa = (traj.xy[k, a, 0], traj.xy[k, a, 1], traj.heading[k, a])
+                pb = (traj.xy[k, b, 0], traj.xy[k, b, 1], traj.heading[k, b])
+                assert not rectangles_overlap(*pa, *pb, hl, hw), f"t = {traj.t[k]:.2f} s: {a} and {b} touch"
+                shared += 1
+    assert not (traj.status == CRASHED).any()
+    return box, shared
+
+
 @pytest.mark.parametrize("demand", ["batch", "poisson"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_all_way_stop_stops_everyone_and_keeps_conflicting_movements_apart(demand, seed):
+def test_all_way_stop_stops_everyone_and_keeps_footprints_apart_where_paths_cross(demand, seed):
     cfg, inter, traj = _run("all_way_stop", demand, seed)
-    box = _check_no_conflict_in_box(cfg, inter, traj)
+    box, _ = _check_footprints_apart_in_box(cfg, inter, traj)
     dt, stop_time = cfg.dt, cfg.scheduler.stop_time
     stops = {}
     for i in np.flatnonzero(box.any(axis=0)):
@@ -330,6 +351,40 @@ def test_all_way_stop_stops_everyone_and_keeps_conflicting_movements_apart(deman
         for b, (sb, gb) in stops.items():
             if sa < sb - 2 * dt:
                 assert ga <= gb + 2 * dt, f"vehicle {a} stopped before {b} but went after it"
+
+
+def test_all_way_stop_lets_conflicting_movements_share_the_box_where_their_paths_are_clear():
+    """At a busy all-way stop vehicles of conflicting movements (their footprints would touch
+    somewhere along their box spans) are in the box together, at different crossing points, and
+    their footprints never touch: the conflict is resolved where the paths cross (an earlier rule
+    kept them out of the box together)."""
+    cfg = CAVConfig.from_dict({"horizon": 120.0, "demand": {"mode": "poisson", "rate": 0.14, "n_max": 80},
+                               "scheduler": {"kind": "all_way_stop"}})
+    inter = Intersection(cfg.intersection)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traj = rollout(cfg, None, 5)
+    box, shared = _check_footprints_apart_in_box(cfg, inter, traj)
+    conflict = _true_conflicts(cfg, inter)
+    together = 0
+    for k in np.flatnonzero(box.sum(axis=1) >= 2):
+        inside = np.flatnonzero(box[k])
+        together += sum(conflict[traj.route[a], traj.route[b]] for a in inside for b in inside if a < b)
+    assert shared > 0 and together > 0
+
+
+def test_webster_delay_and_capacity_known_answers():
+    """C = 120 s, four approach phases of g = (120 - 4 (3 + 2)) / 4 = 25 s, s = 0.5 veh/s, q = 0.05 veh/s:
+    lambda = 25/120, x = 0.48; uniform term 120 (1 - lambda)^2 / (2 (1 - lambda x)) = 41.782 s, random
+    term x^2 / (2 q (1 - x)) = 4.431 s, correction 0.65 (C / q^2)^(1/3) x^(2 + 5 lambda) = 2.534 s:
+    d = 43.679 s.  Capacity: 4 lanes x 0.5 veh/s x 25/120 = 0.4167 veh/s (25 veh/min)."""
+    cfg = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.05, "n_max": 100},
+                               "scheduler": {"kind": "fixed_time", "cycle": 120.0}})
+    inter = Intersection(cfg.intersection)
+    assert webster_delay(cfg, inter) == pytest.approx(41.782407 + 4.430769 - 2.533782, rel=1e-6)
+    assert plan_capacity(cfg, inter) == pytest.approx(4 * 0.5 * 25 / 120)
+    saturated = cfg.replace(demand={"rate": 0.11})  # x = 0.11 / (25/120 * 0.5) > 1
+    assert math.isnan(webster_delay(saturated, inter))
 
 
 # ---------------------------------------------------------------------- delay against FCFS

@@ -14,16 +14,17 @@ from hypothesis import strategies as st
 
 from cavenv import Trajectory, rollout, summarize
 from cavenv.config import CAVConfig
-from cavenv.geometry import C_LTOT, Intersection
+from cavenv.geometry import C_LBOX, C_LIN, C_LOUT, C_LTOT, C_R, Intersection
 from cavenv.metrics import (
     count_stops,
     entry_points,
+    free_flow_time,
     min_time_to_collision,
     pair_time_to_collision,
     traffic_metrics,
     world_velocity,
 )
-from cavenv.schedule import build_scenario
+from cavenv.schedule import box_speed, build_scenario
 from cavenv.status import CRASHED, DRIVING, EXITED, WAITING
 
 SETTINGS = settings(max_examples=60, deadline=None, database=None)
@@ -36,10 +37,13 @@ L = float(INTER.table[STRAIGHT, C_LTOT])  # 83 m
 
 
 def synthetic(p: np.ndarray, v: np.ndarray, status: np.ndarray, initial: np.ndarray | None = None,
-              route: np.ndarray | None = None, present: np.ndarray | None = None, cfg: CAVConfig = CFG) -> Trajectory:
+              route: np.ndarray | None = None, present: np.ndarray | None = None, cfg: CAVConfig = CFG,
+              arrival: np.ndarray | None = None) -> Trajectory:
     """A Trajectory of (T, N) route positions p [m], speeds v [m/s] and statuses, laid out as
     rollout records it: r*_p is nonzero in a row a vehicle drove in (status DRIVING the row
-    before, or in row 0 for the ``initial`` vehicles, on the road from t = 0)."""
+    before, or in row 0 for the ``initial`` vehicles, on the road from t = 0).  ``arrival`` [s]
+    at the map edge; None: each vehicle arrived as it entered (no insertion wait; an ``initial``
+    one p_0 / M before t = 0), one that never drove at t = 0."""
     T, N = p.shape
     route = np.full(N, STRAIGHT) if route is None else route
     initial = np.ones(N, bool) if initial is None else initial
@@ -53,12 +57,20 @@ def synthetic(p: np.ndarray, v: np.ndarray, status: np.ndarray, initial: np.ndar
     r_nom = np.zeros((T, N, 2))
     r_nom[..., 0] = np.where(drove, p + 1.0, 0.0)
     zeros = np.zeros((T, N))
+    if arrival is None:
+        on = status != WAITING
+        first = np.argmax(on, axis=0) if T else np.zeros(N, dtype=int)
+        cols = np.arange(N)
+        p0 = p[first, cols] - np.where(initial, v[first, cols] * cfg.dt, 0.0) if T else np.zeros(N)
+        t0 = np.where(initial, 0.0, (first + 1) * cfg.dt)
+        arrival = np.where(on.any(axis=0) if T else False, t0 - p0 / cfg.speed_limit, 0.0)
     return Trajectory(t=(np.arange(T) + 1) * cfg.dt, X=X, r=r_nom.copy(), r_nominal=r_nom, f=zeros, f_hat=zeros,
                       limit=np.zeros((T, N), dtype=np.int8),
                       xy=pose[..., :2], heading=pose[..., 2], active=status == DRIVING, status=status.astype(np.int8),
                       nearest=np.full((T, N), np.inf), power=zeros, detected_at=np.full(N, np.inf),
                       route=np.asarray(route), present=np.ones(N, bool) if present is None else present,
-                      config_json=json.dumps(cfg.to_dict()), seed=0, controller="synthetic")
+                      arrival=np.asarray(arrival, dtype=float), config_json=json.dumps(cfg.to_dict()), seed=0,
+                      controller="synthetic")
 
 
 def drive(v: np.ndarray, p0: float = 0.0, start_row: int = 0, initial: bool = True, length: float = L):
@@ -117,6 +129,95 @@ def test_half_speed_vehicles_are_delayed_by_the_free_flow_time():
         assert s[-1] == EXITED
         m = traffic_metrics(synthetic(p[:, None], v[:, None], s[:, None], initial=np.array([initial])))
         assert m["delay_s_per_veh"] == pytest.approx(L / M, rel=1e-9)  # 2 L / M - L / M
+
+
+def test_waiting_to_enter_is_control_delay_and_backlog():
+    """Arrives at 1 s, enters at 3 s (end of step 300), then free flow: 2 s of delay, all of it
+    insertion wait, and one vehicle off the map for 2 of the 10 s recorded."""
+    T = 1000
+    v = np.full(T, M)
+    p, s = drive(v, start_row=299, initial=False)
+    m = traffic_metrics(synthetic(p[:, None], v[:, None], s[:, None], initial=np.array([False]),
+                                  arrival=np.array([1.0])))
+    assert m["delay_s_per_veh"] == pytest.approx(2.0, abs=1e-9)
+    assert m["insertion_wait_s_per_veh"] == pytest.approx(2.0, abs=1e-9)
+    assert m["backlog_veh"] == pytest.approx(2.0 / (T * DT)) and m["queue_veh"] == pytest.approx(m["backlog_veh"])
+    assert (m["delay_vehicles"], m["delay_unfinished"]) == (1, 0)
+
+
+LEFT = INTER.route_index("S", "left")
+
+
+def test_free_flow_runs_each_part_of_a_route_at_its_own_speed_limit():
+    row = INTER.table[LEFT]
+    l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
+    vbox = box_speed(CFG, row[C_R])
+    assert vbox < M  # a left turn is planned below M
+    assert free_flow_time(CFG, INTER, LEFT, 10.0) == pytest.approx(10.0 / M)
+    assert free_flow_time(CFG, INTER, LEFT, l_in + 0.5 * l_box) == pytest.approx(l_in / M + 0.5 * l_box / vbox)
+    assert free_flow_time(CFG, INTER, LEFT, l_tot) == pytest.approx((l_in + row[C_LOUT]) / M + l_box / vbox)
+    assert free_flow_time(CFG, INTER, STRAIGHT, L) == pytest.approx(L / M)  # a straight route at M throughout
+    np.testing.assert_allclose(free_flow_time(CFG, INTER, np.array([LEFT, STRAIGHT]), np.array([5.0, 5.0])),
+                               [5.0 / M, 5.0 / M])
+
+
+def test_a_turn_at_its_box_speed_is_not_delayed_and_one_slower_is():
+    row = INTER.table[LEFT]
+    l_in, l_box, l_tot = row[C_LIN], row[C_LBOX], row[C_LTOT]
+    vbox = box_speed(CFG, row[C_R])
+    T = 2000
+    # speed by position: M, the box speed in the box, M again (instant changes); integrated on the grid
+    p, v, s = np.zeros(T), np.zeros(T), np.full(T, DRIVING)
+    pos = 0.0
+    for k in range(T):
+        speed = vbox if l_in <= pos < l_in + l_box else M
+        pos += speed * DT
+        p[k], v[k] = pos, speed
+        if pos >= l_tot:
+            s[k:], p[k:] = EXITED, pos
+            break
+    m = traffic_metrics(synthetic(p[:, None], v[:, None], s[:, None], route=np.array([LEFT])))
+    assert abs(m["delay_s_per_veh"]) < 2 * DT  # the grid's rounding at the two speed changes only
+    slow = np.full(T, vbox)
+    p, s = drive(slow, length=l_tot)
+    m = traffic_metrics(synthetic(p[:, None], slow[:, None], s[:, None], route=np.array([LEFT])))
+    assert m["delay_s_per_veh"] == pytest.approx((l_in + row[C_LOUT]) * (1 / vbox - 1 / M), abs=2 * DT)
+
+
+def test_warmup_leaves_earlier_arrivals_and_exits_out():
+    cfg = CAVConfig.from_dict({**CFG.to_dict(), "warmup": 4.0})
+    T = 1500
+    v = np.full(T, M)
+    early_p, early_s = drive(v)  # arrives at 0 s, exits at 6.2 s
+    slow = np.full(T, M / 2)
+    late_p, late_s = drive(slow, start_row=499, initial=False)  # arrives and enters at 5 s, exits at 17.4 s?
+    p, s = np.stack([early_p, late_p], 1), np.stack([early_s, late_s], 1)
+    route = np.array([STRAIGHT, INTER.route_index("N", "straight")])
+    m = traffic_metrics(synthetic(p, np.stack([v, slow], 1), s, initial=np.array([True, False]), route=route,
+                                  cfg=cfg))
+    assert late_s[-1] == DRIVING  # still on the road at 15 s: 10 s driven at M/2, 5 s lost so far
+    assert (m["delay_vehicles"], m["delay_unfinished"]) == (1, 1)
+    assert m["delay_s_per_veh"] == pytest.approx(5.0, abs=1e-9)
+    assert m["throughput_window_s"] == pytest.approx(T * DT - 4.0)
+    assert m["throughput_veh_per_min"] == pytest.approx(60.0 / (T * DT - 4.0))  # the early car left at 6.2 s
+
+
+def test_a_vehicle_the_schedule_could_not_fit_waits_until_the_horizon():
+    T = 700  # the recording ends at 7 s, before the 20 s horizon (the other car left at 6.2 s)
+    v = np.full(T, M)
+    p, s = drive(v)
+    wait_p, wait_s = np.zeros(T), np.full(T, WAITING)
+    m = traffic_metrics(synthetic(np.stack([p, wait_p], 1), np.stack([v, np.zeros(T)], 1), np.stack([s, wait_s], 1),
+                                  present=np.array([True, False]), arrival=np.array([0.0, 3.0])))
+    assert (m["vehicles"], m["unscheduled"], m["delay_unfinished"]) == (1, 1, 1)
+    assert m["delay_s_per_veh"] == pytest.approx((0.0 + (CFG.horizon - 3.0)) / 2, abs=1e-9)
+
+
+def test_a_car_standing_on_its_approach_is_in_the_queue_not_the_backlog():
+    T = 300
+    p, v = np.full((T, 1), 20.0), np.zeros((T, 1))
+    m = traffic_metrics(synthetic(p, v, np.full((T, 1), DRIVING)))
+    assert m["backlog_veh"] == 0.0 and m["queue_veh"] == pytest.approx(1.0)
 
 
 def stop_twice_profile() -> np.ndarray:
@@ -279,7 +380,7 @@ def test_follower_closing_on_its_leader_and_a_wreck():
     assert traffic_metrics(wreck)["ttc_min_s"] == pytest.approx(np.min((gap - 2.0) / foll_v))
 
 
-def test_vehicle_counts_throughput_and_the_unfinished_lower_bound():
+def test_vehicle_counts_throughput_and_the_delay_so_far_of_unfinished_vehicles():
     T = 800
     done_p, done_s = drive(np.full(T, M))  # completes (83 m at M: 6.2 s)
     slow_v = np.full(T, M / 2)
@@ -297,8 +398,13 @@ def test_vehicle_counts_throughput_and_the_unfinished_lower_bound():
     assert (m["vehicles"], m["entered"], m["completed"], m["crashed"], m["unfinished"], m["never_entered"]) == \
         (4, 3, 1, 1, 1, 1)
     assert m["throughput_veh_per_min"] == pytest.approx(1 / (T * DT) * 60)
-    assert m["delay_s_per_veh"] == pytest.approx(0.0, abs=1e-9)
-    assert m["unfinished_delay_so_far_s"] == pytest.approx(T * DT / 2, rel=1e-9)  # half of its time lost
+    # averaged: the finished car (0), the slow one so far (half of its 8 s lost), the one waiting to
+    # enter since t = 0 (all 8 s); the wreck is left out
+    assert (m["delay_vehicles"], m["delay_unfinished"]) == (3, 2)
+    assert m["delay_s_per_veh"] == pytest.approx((0.0 + T * DT / 2 + T * DT) / 3, rel=1e-9)
+    assert m["delay_max_s"] == pytest.approx(T * DT)
+    assert m["insertion_wait_s_per_veh"] == pytest.approx(T * DT / 3, abs=1e-9)
+    assert m["backlog_veh"] == pytest.approx(1.0) and m["queue_veh"] == pytest.approx(1.0)
     assert m["stops_per_veh"] == 0.0  # the wreck stands still but no longer drives
     s_sum = summarize(traj)
     assert (s_sum["exited"], s_sum["collisions"], s_sum["vehicles"]) == (m["completed"], m["crashed"], m["vehicles"])

@@ -2,9 +2,8 @@
 # slow loop k_p = 0.25 1/s^2, k_d = 1 1/s) over 50 s, fault-free, a bias family from the paper's small
 # fault to a large one, and an accident (`stop`); no FTC, local accommodation, the collaborative FTC
 # and the CBF-QP safety filter on 8 common seeds, beside the oracle_brake bound of the collisions physics makes
-# unavoidable (200 episodes); and the throughput-delay curve of the
-# FCFS reservation against a fixed-time light and an all-way stop over Poisson demand rates (fault-free,
-# 120 s, the nominal controller alone: 72 episodes).
+# unavoidable (200 episodes).  Throughput and delay per scheduler need steady state (a warm-up and
+# twenty minutes of traffic, configs/eval/schedulers.yaml), which a quick run cannot give.
 description: "quick eval: reproduction plant, 50 s, 8 seeds"
 base: ../reproduce.yaml
 overrides:
@@ -24,24 +23,3 @@ scenarios:
     vary: {parameter: fault.magnitude, values: [-0.9, -2.0, -4.0]}
   - name: stop
     fault: {vehicle: 8, onset: 5.0, kind: stop}
-  - name: fcfs
-    fault: none
-    controllers: [nominal]
-    overrides: {horizon: 120.0, demand: {mode: poisson, rate: 0.1, n_max: 60}, scheduler: {kind: fcfs}}
-    vary: {parameter: demand.rate, values: [0.05, 0.1, 0.15]}
-  - name: fixed_time
-    fault: none
-    controllers: [nominal]
-    overrides: {horizon: 120.0, demand: {mode: poisson, rate: 0.1, n_max: 60}, scheduler: {kind: fixed_time}}
-    vary: {parameter: demand.rate, values: [0.05, 0.1, 0.15]}
-  - name: all_way_stop
-    fault: none
-    controllers: [nominal]
-    overrides: {horizon: 120.0, demand: {mode: poisson, rate: 0.1, n_max: 60}, scheduler: {kind: all_way_stop}}
-    vary: {parameter: demand.rate, values: [0.05, 0.1, 0.15]}
-curves:
-  - name: throughput_delay
-    x: throughput_veh_per_min
-    y: delay_s_per_veh
-    families: [fcfs, fixed_time, all_way_stop]
-    controllers: [nominal]
