@@ -83,8 +83,6 @@ across scenarios too).
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import os
@@ -101,6 +99,7 @@ import numpy as np
 from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig, _yaml_loader
 from cavenv.geometry import Intersection
+from cavenv.reporting import csv_text, markdown_table, pyplot
 from cavenv.signal_plan import approach_flow, webster_delay
 
 from . import sweep_engine
@@ -576,12 +575,6 @@ def format_interval(mean: float, lo: float, hi: float) -> str:
     return g(mean) if math.isnan(mean) or (lo == mean == hi) else f"{g(mean)} [{g(lo)}, {g(hi)}]"
 
 
-def _markdown(header: list[str], body: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cells) + " |" for cells in body]
-    return "\n".join(lines)
-
-
 def summary_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
     """The Markdown table of :func:`summary_rows`."""
     header = ["scenario", "controller", "n", "collision rate"] + [LABELS.get(m, m) for m in ecfg.metrics]
@@ -593,7 +586,7 @@ def summary_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
             rate += f"; unavoidable {r['unavoidable']}/{r['episodes']}"
         body.append([r["scenario"], r["controller"], str(r["episodes"]), rate]
                     + [format_interval(r[m], r[f"{m}_lo"], r[f"{m}_hi"]) for m in ecfg.metrics])
-    return _markdown(header, body)
+    return markdown_table(header, body)
 
 
 def paired_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
@@ -602,30 +595,12 @@ def paired_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
     header = ["scenario", "controller", "pairs"] + [f"Δ {LABELS.get(m, m)}" for m in names]
     body = [[r["scenario"], f"{r['controller']} − {r['baseline']}", str(r["pairs"])]
             + [format_interval(r[f"{m}_diff"], r[f"{m}_diff_lo"], r[f"{m}_diff_hi"]) for m in names] for r in rows]
-    return _markdown(header, body)
-
-
-def _csv(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    if rows:
-        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    return buf.getvalue()
+    return markdown_table(header, body)
 
 
 # ---------------------------------------------------------------------- plots
 def _panels(ecfg: EvalConfig) -> list[str]:
     return ["collision_rate", *ecfg.metrics]
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _grid(count: int, plt, width: float):
@@ -646,7 +621,7 @@ def _err(row: dict, name: str) -> tuple[float, float, float]:
 
 def plot_bars(ecfg: EvalConfig, rows: list[dict], path: Path) -> None:
     """Collision rate and every metric: bars per controller, grouped by scenario, with intervals."""
-    plt = _pyplot()
+    plt = pyplot()
     names = [sc.name for sc in ecfg.scenarios]
     panels = _panels(ecfg)
     fig, axes = _grid(len(panels), plt, max(4.5, 0.5 * len(names) * len(ecfg.controllers) / 2))
@@ -671,7 +646,7 @@ def plot_bars(ecfg: EvalConfig, rows: list[dict], path: Path) -> None:
 
 def plot_family(ecfg: EvalConfig, rows: list[dict], family: str, path: Path) -> None:
     """Collision rate and every metric against the family's varied parameter, a line per controller."""
-    plt = _pyplot()
+    plt = pyplot()
     members = [sc for sc in ecfg.scenarios if sc.family == family]
     numeric = all(isinstance(sc.value, (int, float)) and not isinstance(sc.value, bool) for sc in members)
     x = np.array([sc.value for sc in members], dtype=float) if numeric else np.arange(len(members))
@@ -702,7 +677,7 @@ def plot_family(ecfg: EvalConfig, rows: list[dict], family: str, path: Path) -> 
 def plot_curve(ecfg: EvalConfig, rows: list[dict], curve: Curve, path: Path) -> None:
     """Mean ``curve.y`` against mean ``curve.x`` along each family, one line per family and
     controller, with both intervals as error bars and each point labelled with its value."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
     by = {(r["scenario"], r["controller"]): r for r in rows}
     for family in curve.families:
@@ -781,8 +756,8 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
             "collision rate, bootstrap (BCa) for means over the episodes where the metric is finite.")
     write_text(out / "summary.md", f"{title}{note}\n\n{table}\n")
     write_text(out / "paired.md", f"{title}Paired differences against {ecfg.baseline} on common seeds.\n\n{pairs}\n")
-    write_text(out / "summary.csv", _csv(rows))
-    write_text(out / "paired.csv", _csv(paired))
+    write_text(out / "summary.csv", csv_text(rows))
+    write_text(out / "paired.csv", csv_text(paired))
     plot_bars(ecfg, rows, out / "bars.png")
     families = dict.fromkeys(sc.family for sc in ecfg.scenarios if sc.family)
     for family in families:

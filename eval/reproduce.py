@@ -15,8 +15,6 @@ closest to it) without FTC.  Writes ``fig5_fault_diagnosis.png``, ``fig6_speed.p
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from pathlib import Path
 
@@ -26,13 +24,14 @@ from tqdm import tqdm
 from cavenv import make_config, rollout, summarize
 from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig
+from cavenv.reporting import csv_text, pyplot
 from cavenv.rollout import Trajectory
 from cavenv.status import CRASHED, DRIVING
 from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from controllers.collaborative_ftc import CollaborativeFTC
 from controllers.nominal import NominalController
 
-from .run_example import markdown_table
+from .run_example import rows_table
 
 REPRODUCE_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "reproduce.yaml"
 REPRODUCE_SEED = 688
@@ -112,13 +111,9 @@ def run_reproduce(out_dir: Path = Path("out/reproduce"), config: Path | None = N
                "second_vehicle": j, "controllers": rows,
                "reproduce_compute_s": seconds["nominal"] + seconds["ftc"]}
     write_json(out_dir / "summary.json", summary, default=float)
-    table = markdown_table(rows, TABLE_KEYS)
+    table = rows_table(rows, TABLE_KEYS)
     write_text(out_dir / "summary.md", table + "\n")
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text(out_dir / "summary.csv", buf.getvalue())
+    write_text(out_dir / "summary.csv", csv_text(rows))
     print(table)
     print(f"\nfaulty CAV {i}, second CAV {j}; nominal + FTC computed in "
           f"{summary['reproduce_compute_s']:.2f} s; wrote {out_dir}/fig5..fig8, summary.json/.md/.csv, traj_*.npz")
@@ -127,10 +122,7 @@ def run_reproduce(out_dir: Path = Path("out/reproduce"), config: Path | None = N
 
 def plot_figures(trajs: dict[str, Trajectory], cfg: CAVConfig, i: int, j: int, out_dir: Path) -> None:
     """The quantities of the paper's figures 5-8, FTC and no FTC overlaid."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     nom, ftc = trajs["nominal"], trajs["ftc"]
     fc = cfg.faults[0]
@@ -197,6 +189,4 @@ def plot_figures(trajs: dict[str, Trajectory], cfg: CAVConfig, i: int, j: int, o
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    pyplot().close(fig)

@@ -14,6 +14,7 @@ import numpy as np
 from cavenv import make_config, rollout, summarize
 from cavenv.atomic_io import write_json
 from cavenv.geometry import Intersection
+from cavenv.reporting import markdown_table, pyplot
 from cavenv.rollout import Trajectory
 from cavenv.status import WAITING
 
@@ -22,21 +23,16 @@ from .sweep_engine import CONTROLLERS, PLANTS
 PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
 
 
-def markdown_table(rows: list[dict], keys: list[str]) -> str:
+def rows_table(rows: list[dict], keys: list[str]) -> str:
     """A Markdown table of ``rows`` with columns ``keys`` (floats to 4 significant digits)."""
     def fmt(v):
         return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r[k]) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_table(keys, [[fmt(r[k]) for k in keys] for r in rows])
 
 
 def plot_episode(traj: Trajectory, path: Path) -> None:
     """Paths in the plane, speeds against M, and nearest distances against delta."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     cfg = traj.config
     inter = Intersection(cfg.intersection)
@@ -128,6 +124,6 @@ def run_example(config: Path | None = None, seed: int = 0, out_dir: Path = Path(
         save_episode_gif(traj, out_dir / "episode.gif", plant=plant)
     keys = ["controller", "vehicles", "exited", "collisions", "min_distance_m", "delta_violation_s",
             "mean_speed_ratio", "J", "duration_s"]
-    print(markdown_table([summary], keys))
+    print(rows_table([summary], keys))
     print(f"\nwrote {out_dir}/summary.json, trajectory.npz, episode.png" + (", episode.gif" if gif else ""))
     return summary

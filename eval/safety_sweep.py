@@ -72,8 +72,6 @@ controller (Wilson); and the draws whose fault was declared in the FTC run (Wils
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 from collections.abc import Callable
@@ -87,9 +85,10 @@ from tqdm import tqdm
 from cavenv.atomic_io import write_text
 from cavenv.config import CAVConfig
 from cavenv.geometry import Intersection
+from cavenv.reporting import csv_text, pyplot
 from cavenv.schedule import build_scenario
 
-from .run_example import markdown_table
+from .run_example import rows_table
 from .statistics import bootstrap_mean_ci, wilson_interval
 from .sweep_engine import Cell, run_cells
 
@@ -297,15 +296,7 @@ def markdown_summary(rows: list[dict]) -> str:
             "false-alarm runs FTC": lambda r: _fmt_rate(r, "ftc_false_alarm"),
             "fault declared (FTC run)": lambda r: "–" if not r["faulty_draws"] else
             f"{r['ftc_detected_runs']}/{r['faulty_draws']} [{r['ftc_detected_lo']:.3f}, {r['ftc_detected_hi']:.3f}]"}
-    return markdown_table([{k: f(r) for k, f in cols.items()} for r in rows], list(cols))
-
-
-def _csv(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    return buf.getvalue()
+    return rows_table([{k: f(r) for k, f in cols.items()} for r in rows], list(cols))
 
 
 def run_safety(draws: int = 1000, root_seed: int = ROOT_SEED, out_dir: str | os.PathLike = Path("out/safety"),
@@ -334,8 +325,8 @@ def run_safety(draws: int = 1000, root_seed: int = ROOT_SEED, out_dir: str | os.
     table = markdown_summary(summary)
     write_text(out_dir / "summary.md", f"Safety sweep: {draws} draws, root seed {root_seed}; "
                "counts / n [95 % interval].\n\n" + table + "\n")
-    write_text(out_dir / "summary.csv", _csv(summary))
-    write_text(out_dir / "draws.csv", _csv(records))
+    write_text(out_dir / "summary.csv", csv_text(summary))
+    write_text(out_dir / "draws.csv", csv_text(records))
     plot_safety(summary, out_dir / "safety.png", f"{draws} draws, root seed {root_seed}")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.csv, draws.csv, safety.png ({len(cells)} cells in {out_dir}/cells)")
@@ -344,10 +335,7 @@ def run_safety(draws: int = 1000, root_seed: int = ROOT_SEED, out_dir: str | os.
 
 def plot_safety(rows: list[dict], path: Path, subtitle: str) -> None:
     """Bars of the collision rate of each controller per group, with 95 % Wilson intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(12, 4.8))
     x = np.arange(len(rows))

@@ -34,8 +34,6 @@ approach and the mean false alarms, as ``fault_free_*``) and ``uncertainty.png``
 
 from __future__ import annotations
 
-import csv
-import io
 import os
 from pathlib import Path
 
@@ -44,9 +42,10 @@ import numpy as np
 from cavenv import make_config
 from cavenv.atomic_io import write_text
 from cavenv.config import CAVConfig
+from cavenv.reporting import csv_text, pyplot
 
 from .reproduce import REPRODUCE_SEED
-from .run_example import markdown_table
+from .run_example import rows_table
 from .sweep_engine import Cell, run_cells
 
 UNCERTAINTY_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "uncertainty.yaml"
@@ -127,13 +126,9 @@ def run_uncertainty(out_dir: str | os.PathLike = Path("out/uncertainty"), config
     rows = [point_row(pt, cfg, results[k * per_point:k * per_point + seeds],
                       results[k * per_point + seeds:(k + 1) * per_point])
             for k, (pt, cfg) in enumerate(zip(points, configs, strict=True))]
-    table = markdown_table(rows, list(COLUMNS))
+    table = rows_table(rows, list(COLUMNS))
     write_text(out_dir / "summary.md", table + "\n")
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text(out_dir / "summary.csv", buf.getvalue())
+    write_text(out_dir / "summary.csv", csv_text(rows, list(COLUMNS)))
     plot_uncertainty(rows, base, out_dir / "uncertainty.png")
     print(table)
     print(f"\nwrote {out_dir}/uncertainty.png, summary.md, summary.csv ({len(cells)} runs in {out_dir}/cells)")
@@ -144,10 +139,7 @@ def plot_uncertainty(rows: list[dict], cfg: CAVConfig, path: Path) -> None:
     """Diagnosis error, detection, false alarms and closest approach with the FTC, and the closest
     approach of the fault-free nominal runs, against drop rate and delay (the no-V2V point as a
     star at its drop rate)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(5, 2, figsize=(10, 13.5), sharex="col", sharey="row")
     sweeps = (("drop_rate", "delay_s", 100.0, "packet drop rate [%] (no delay)"),

@@ -15,7 +15,6 @@ atomically.
 from __future__ import annotations
 
 import csv
-import io
 import json
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 from cavenv.atomic_io import atomic_write, write_json
 from cavenv.controller import Controller
 from cavenv.metrics import summarize
+from cavenv.reporting import csv_text, pyplot
 from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
@@ -80,11 +80,8 @@ def write_references(out: str | Path, cfg: TrainConfig, names: tuple[str, ...] =
 
 def write_evaluations(out: str | Path, rows: list[dict]) -> None:
     """``rows`` (dicts with :data:`EVAL_FIELDS`) as ``<out>/evaluations.csv``."""
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=EVAL_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write(Path(out) / "evaluations.csv", lambda fh: fh.write(buf.getvalue().encode()))
+    text = csv_text(rows, EVAL_FIELDS)
+    atomic_write(Path(out) / "evaluations.csv", lambda fh: fh.write(text.encode()))
 
 
 def read_evaluations(out: str | Path) -> list[dict]:
@@ -110,10 +107,7 @@ def read_references(out: str | Path) -> dict:
 def plot_learning_curve(out: str | Path, label: str = "PPO policy",
                         xlabel: str = "samples trained on [millions]") -> Path | None:
     """Write ``<out>/learning_curve.png`` (module docstring); None when there is nothing to plot."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out = Path(out)
     rows = read_evaluations(out)
