@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from conftest import planned_s, planned_v, single_vehicle
 
-from cavenv import schedule
 from cavenv.config import CAVConfig
 from cavenv.geometry import C_LIN, C_LTOT, Intersection
 from cavenv.safety import overlap_matrix
@@ -23,6 +22,7 @@ from cavenv.schedule import (
     make_phases,
     nominal_setpoints,
     profile_eval,
+    reservation,
 )
 
 POISSON = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.15, "n_max": 24}, "horizon": 40.0})
@@ -342,14 +342,14 @@ def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out(
     # 100 arrivals in about 12 s, more than the box serves in 60 s: it used to take 2,575 scheduling
     # attempts (40 s); behind a car that cannot enter before the horizon nobody is tried again
     calls = []
-    inner = schedule._first_feasible
+    inner = reservation._first_feasible
 
     def counted(*args):
         calls.append(args[0])
         assert len(calls) <= 600, "too many scheduling attempts"
         return inner(*args)
 
-    monkeypatch.setattr(schedule, "_first_feasible", counted)
+    monkeypatch.setattr(reservation, "_first_feasible", counted)
     inter = Intersection(HEAVY.intersection)
     start = time.perf_counter()
     with pytest.warns(UnmetDemandWarning, match="of the 100 vehicles"):
@@ -367,11 +367,11 @@ def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out(
 
 
 def test_progress_bar_only_when_scheduling_many(monkeypatch, capsys):
-    monkeypatch.setattr(schedule, "PROGRESS_DELAY", 0.0)
+    monkeypatch.setattr(reservation, "PROGRESS_DELAY", 0.0)
     cfg = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.1, "n_max": 60}, "horizon": 400.0})
     inter = Intersection(cfg.intersection)
     sc = build_scenario(cfg, inter, np.random.default_rng(0))
-    assert sc.n_present > schedule.PROGRESS_MIN_VEHICLES
+    assert sc.n_present > reservation.PROGRESS_MIN_VEHICLES
     assert "scheduling" in capsys.readouterr().err
     build_scenario(BATCH, Intersection(BATCH.intersection), np.random.default_rng(0))
     assert capsys.readouterr().err == ""
