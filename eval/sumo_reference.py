@@ -92,7 +92,7 @@ import numpy as np
 from cavenv.config import CAVConfig
 from cavenv.geometry import APPROACHES, C_R, Intersection
 from cavenv.metrics import period_summary
-from cavenv.schedule import Scenario, box_speed
+from cavenv.schedule import Scenario, box_speed, same_lane_spacing
 from cavenv.signal_plan import signal_plan
 
 JUNCTIONS = ("traffic_light", "allway_stop", "priority")
@@ -336,8 +336,7 @@ def signal_program(cfg: CAVConfig, net_path: str | Path) -> str:
 # ---------------------------------------------------------------------- demand
 def min_gap(cfg: CAVConfig) -> float:
     """SUMO minGap [m]: the scheduler's closest same-lane centre spacing minus the vehicle length."""
-    gap = max(cfg.vehicle.length + 2.0 * cfg.schedule_margin, cfg.delta + cfg.schedule_margin)
-    return gap - cfg.vehicle.length
+    return same_lane_spacing(cfg) - cfg.vehicle.length
 
 
 def _check_demand(cfg: CAVConfig, scenario: Scenario) -> None:

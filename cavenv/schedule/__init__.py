@@ -60,7 +60,7 @@ which includes the lead (k_d/k_p) v of DESIGN.md note 1 and cancels the coupling
 (``j`` the coupled predecessor, rho = 1 while coupled).
 """
 
-from .demand import UnmetDemandWarning, check_demand, draw_demand
+from .demand import UnmetDemandWarning, check_demand, draw_demand, same_lane_spacing
 from .profiles import (
     DIP_SPEED_STEP,
     MAX_STANDSTILL,
@@ -78,4 +78,4 @@ from .setpoints import nominal_setpoints, plan_setpoints, setpoint_p
 __all__ = ["DIP_SPEED_STEP", "FAULT_NONE", "INSERTION_WAIT", "MAX_STANDSTILL", "N_PHASES", "STANDSTILL_STEP",
            "Scenario", "UnmetDemandWarning", "box_speed", "build_scenario", "check_demand", "draw_demand",
            "make_phases", "make_stop_phases", "nominal_setpoints", "plan_setpoints", "profile_eval",
-           "setpoint_p", "time_to_reach"]
+           "same_lane_spacing", "setpoint_p", "time_to_reach"]

@@ -63,6 +63,13 @@ def _batch_front(cfg: CAVConfig) -> float:
     return max(0.0, cfg.intersection.approach_length - cfg.speed_limit ** 2 / cfg.vehicle.comfort_accel - 10.0)
 
 
+def same_lane_spacing(cfg: CAVConfig) -> float:
+    """The scheduler's closest centre spacing [m] of two vehicles in one lane: max(length + 2 margin,
+    delta + margin) (footprints inflated by ``schedule_margin`` that do not touch, centres farther apart
+    than delta + margin)."""
+    return max(cfg.vehicle.length + 2.0 * cfg.schedule_margin, cfg.delta + cfg.schedule_margin)
+
+
 def check_demand(cfg: CAVConfig, inter: Intersection, routes: list[int] | None = None) -> None:
     """Refuse demand that no schedule can meet, naming the config fields to change.
 
@@ -106,7 +113,7 @@ def check_demand(cfg: CAVConfig, inter: Intersection, routes: list[int] | None =
                 f"{stop:.4g} m; raise vehicle.comfort_accel or intersection.approach_length, or lower speed_limit")
     if not drawn:
         return
-    gap = max(cfg.vehicle.length + 2.0 * cfg.schedule_margin, cfg.delta + cfg.schedule_margin)
+    gap = same_lane_spacing(cfg)
     headway = gap / M
     lanes = len({inter.routes[r].entry_lane_id for r in routes})
     per_lane = math.floor(cfg.horizon / headway) + 1
