@@ -3,7 +3,7 @@ r"""On-board fault diagnosis: the adaptive observer of (13)-(15), discretised ex
 The paper's observer (13) with the adaptive law (15) is Wang & Daley's (IEEE TAC 41(7),
 1996): :math:`\dot{\hat x} = A\hat x + Br + E\hat f + L(y - \hat y)`,
 :math:`\dot{\hat f} = \Gamma F (y - \hat y)` with :math:`F = E^T P` and
-:math:`(A-L)^T P + P(A-L) = -Q`.  Here the full state is measured (C = I, DESIGN.md note 2)
+:math:`(A-L)^T P + P(A-L) = -Q`.  Here the full state is measured (C = I, docs/design.md, note 2)
 and the observer runs in discrete time on **the same exact ZOH model as the plant**
 (:class:`~cavenv.group_model.DiscreteVehicle`; an Euler observer beside an exact plant is
 biased).  For vehicle i with measured (received) state :math:`y_k`, applied set-point

@@ -56,7 +56,7 @@ class _Validated:
 
 @dataclass(frozen=True)
 class VehicleConfig(_Validated):
-    """The per-vehicle closed loop (2) and the vehicle body (DESIGN.md note 1)."""
+    """The per-vehicle closed loop (2) and the vehicle body (docs/design.md, note 1)."""
 
     kp: float = _f(1.0, 0.0, 100.0, "1/s^2", "PD position gain k_p of the tracking loop", lo_open=True)
     kd: float = _f(2.0, 0.0, 100.0, "1/s", "PD damping gain k_d of the tracking loop", lo_open=True)
@@ -186,7 +186,7 @@ class NoiseConfig(_Validated):
 
 @dataclass(frozen=True)
 class EnergyConfig(_Validated):
-    """Power and energy (23)-(25) of each vehicle (Flow's EV power model, DESIGN.md).
+    """Power and energy (23)-(25) of each vehicle (Flow's EV power model, docs/design.md, parameters).
 
     Wheel power P = M v a + 1/2 rho C_D H v^3 + M g dh/dt + C_r M g v (24), with the route
     elevation h of ``intersection.grade`` (flat roads by default); the battery supplies P / eta

@@ -1,8 +1,8 @@
 """The interface every decision law implements, and what it is allowed to see.
 
 A controller never reads simulator internals: at each decision instant it gets a
-:class:`ControllerInput` with what the vehicles broadcast over V2V (DESIGN.md, "the road
-ahead") and returns the set-point increments Delta r (N, 2) [m] of (16).  Controllers live
+:class:`ControllerInput` with what the vehicles broadcast over V2V (docs/design.md,
+note 11) and returns the set-point increments Delta r (N, 2) [m] of (16).  Controllers live
 in the ``controllers`` package; ``cavenv`` only defines the interface, so imports go one way.
 """
 

@@ -11,7 +11,7 @@ Each CAV is a self-closed loop (2) with state :math:`X_i = [p_i, q_i, \dot p_i, 
     B_i = \begin{bmatrix} 0 \\ k_p I_2 \end{bmatrix},\quad
     E_i = [0, 0, 1, 0]^T,
 
-a PD tracking loop :math:`\ddot p = k_p (r_p - p) - k_d \dot p` (DESIGN.md note 1) with the
+a PD tracking loop :math:`\ddot p = k_p (r_p - p) - k_d \dot p` (docs/design.md, note 1) with the
 fault :math:`f_i` [m/s^2] an acceleration (note 3).  The V2V coupling is CACC-like velocity
 coupling of a follower ``i`` to its same-lane predecessor ``j`` (note 5):
 :math:`k_c(\dot p_j - \dot p_i)`, i.e. :math:`C_{ij} = k_c e_3 e_3^T` and

@@ -1,7 +1,7 @@
 """Safety geometry: footprint overlap of two vehicles in the plane (collisions).
 
 Safety (6) is the distance between vehicle centres in the plane, ``||x_i - x_j|| > delta``
-(DESIGN.md note 7).  Because delta = 1.8 m alone lets car bodies overlap, a *collision* is
+(docs/design.md, note 7).  Because delta = 1.8 m alone lets car bodies overlap, a *collision* is
 reported separately: the two oriented rectangles (length x width) intersect.  The test is the
 separating-axis theorem on the four edge normals; a cheap centre-distance rejection comes
 first, so the test costs almost nothing for vehicles far apart.

@@ -32,7 +32,7 @@ settle M dt / 2 behind its plan).  Optional terms:
   Van Loan (:mod:`cavenv.process_noise`);
 * sensor noise on the measured (and broadcast) state, ``noise.position`` / ``noise.speed``.
 
-Then speeds are kept non-negative (``p_dot < 0`` -> 0: the brakes hold the car, DESIGN.md note
+Then speeds are kept non-negative (``p_dot < 0`` -> 0: the brakes hold the car, docs/design.md, note
 3; :func:`cavenv.group_model.speed_floor` is the same rule for the estimators).  Vehicles enter
 at their ``start_step`` (placed at the end of the step before, so a state at step k already
 holds every vehicle due by k) if their entry is clear (:func:`entry_clear`: no footprint on the road,

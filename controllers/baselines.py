@@ -8,7 +8,7 @@
 * :class:`OracleFTC`: the collaborative FTC fed the true fault and its true onset instead of
   the observer's estimate and detection (needs privileged information: ``privileged = True``).
 
-:class:`~controllers.nominal.NominalController` (no FTC) lives in ``nominal.py``.
+:class:`~cavftc.controllers.nominal.NominalController` (no FTC) lives in ``nominal.py``.
 """
 
 from __future__ import annotations

@@ -9,14 +9,14 @@ and is on the road, the healthy vehicles j in its scope (below) tune their longi
     \ \ (t_k \le t < t_{k+1}),\qquad \Delta r_i = 0,                          \tag{16, 17}
 
 a selector of (17a) that keeps the speed entry of :math:`X_j` (lane changes are not used
-at the intersection, so :math:`\Delta r_q = 0`; DESIGN.md note 6).  :math:`\theta_j` is
+at the intersection, so :math:`\Delta r_q = 0`; docs/design.md, note 6).  :math:`\theta_j` is
 piecewise constant over K sub-intervals of a receding window :math:`[t, t + T_w]` and is chosen
 by minimising the objective (12),
 
 .. math:: J = \int (\tilde x^T\tilde x + \vartheta\,\Delta r^T\Delta r)\,dt,\quad
           \tilde x_j = M - \dot p_j,
 
-on the closed-form prediction of :mod:`controllers.prediction` (the exact discrete group model,
+on the closed-form prediction of :mod:`cavftc.controllers.prediction` (the exact discrete group model,
 Delta r held over each sub-interval as in Sec. V.C), then :math:`\theta_{j,k} =
 \Delta r_{j,k} / (\hat f_i \hat{\dot p}_j(t_k))` from the predicted speeds (logged).  The law
 is evaluated on the values the optimiser used, the estimate at the re-optimisation and the
@@ -56,7 +56,7 @@ predicted right, and used to be accepted); its
 *shortfall* is the sum of the squared negative rows (the penalty's measure), its *contact* the
 sum of the squared depths by which footprint covers come closer than touching (+ 0.1 m).  The
 supervisor judges plans on the limited plant: the gap rows of every plan it compares are taken
-on :meth:`~controllers.prediction.WindowPrediction.limited_states` (the same inputs stepped
+on :meth:`~cavftc.controllers.prediction.WindowPrediction.limited_states` (the same inputs stepped
 through the actuator limits, the governor, the floor and the brake hold), the speed and command
 rows on the linear prediction, where they say how far a plan is from the regime in which the
 linear model is the plant.  (Judged on the linear prediction, a plan whose commands were past
@@ -89,7 +89,7 @@ one tolerance the penalty loop also stops at), or else
 and z_fb itself if none is.  The status quo matters: once the FTC has moved cars, z = 0 is a
 jump of the set-point by up to ``max_delta_r`` and not the nominal run any more.  The rule holds
 in the prediction, which is the plant's own model (exact without noise, drag and channel
-effects: :mod:`controllers.prediction`) with the fault estimates held over the window; while an
+effects: :mod:`cavftc.controllers.prediction`) with the fault estimates held over the window; while an
 estimate converges, the 25 % re-optimisation rule (``reopt_change``) replans.
 
 Several faulty vehicles: all are excluded from tuning (17b) and all their estimates enter the
@@ -98,7 +98,7 @@ prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
 **Scope** (decided at every re-optimisation, :meth:`CollaborativeFTC._scope`).  Only a declared
 faulty vehicle that is on the road counts.  Every driving vehicle's path over the prediction
 window + tail [t, t + T_w + tail] is estimated: a faulty vehicle's by the prediction with its
-estimate held (:mod:`controllers.prediction`, with its coupled predecessors), every other one's
+estimate held (:mod:`cavftc.controllers.prediction`, with its coupled predecessors), every other one's
 as its reserved profile shifted by its present offset from it.  A healthy vehicle is *tuned* when
 
 * its route can meet a faulty vehicle's (the centre lines come within a car width + 0.5 m:
@@ -141,7 +141,7 @@ exactly 0 and neither predicts nor optimises; it engages again when a faulty veh
 declared on the road.
 
 **The plant's limits** (:mod:`cavenv.vehicle_limits`).  The prediction stays linear
-(:mod:`controllers.prediction`) and the limits are constraint rows: the command
+(:mod:`cavftc.controllers.prediction`) and the limits are constraint rows: the command
 :math:`a = k_p (r^* + \Delta r - p) - k_d \dot p + u^c + \hat f` of every vehicle z moves at every
 physics step within :math:`[-b_{max}, a_{max}]` and its speed within [0, M] at every sample, in the
 same rows as the speed rooms (the supervisor's at every physics step, the solver's penalty at the
@@ -590,7 +590,7 @@ class CollaborativeFTC:
         aff = P.affected
         Gv_s = Gv[stride][:, aff].reshape(-1, Gv.shape[-1])
         v_nom = np.where(P.on_road[stride][:, aff], P.x_nom[stride][:, aff, 2], np.nan).ravel()
-        # the plant's limits (controllers.prediction): the command of every affected vehicle at every
+        # the plant's limits (cavftc.controllers.prediction): the command of every affected vehicle at every
         # physics step within [-b_max, a_max], so that on a feasible plan the linear prediction is the
         # limited plant's (the speed rows keep the governor and the floor from acting): at every physics
         # step in the supervisor's rows; the solver's penalty takes them at the first step of

@@ -19,8 +19,8 @@ evaluated without torch:
 with :math:`o_j` the vehicle's observation (the layout of :mod:`cavenv.observations`: its own
 state and what V2V delivers about its K nearest neighbours, their fault estimates, detection
 flags and message ages) followed by the presence flag 1 and, for a policy trained with them
-(``meta["route_features"]``, the behaviour-cloned policy of :mod:`training.behaviour_cloning`),
-the 14 route features of :mod:`controllers.route_features` (the most urgent braking-distance
+(``meta["route_features"]``, the behaviour-cloned policy of :mod:`cavftc.training.behaviour_cloning`),
+the 14 route features of :mod:`cavftc.controllers.route_features` (the most urgent braking-distance
 barrier of the vehicle in the CBF-QP's virtual lanes, on its own route and on crossing ones);
 :math:`s` are fixed scales stored with the policy (:func:`observation_scale` from the config, so
 nothing has to be learned about units); for a policy with ``meta["ahead_scale"] = "lead"`` (the
@@ -247,7 +247,7 @@ class LearnedPolicy:
 
     def observations(self, obs: ControllerInput) -> np.ndarray:
         """(N, obs_dim + 1) the vehicles' observations from the coordinator's view (module docstring),
-        followed by the route features of :mod:`controllers.route_features` (N, obs_dim + 1 + 14) for a
+        followed by the route features of :mod:`cavftc.controllers.route_features` (N, obs_dim + 1 + 14) for a
         policy trained with them (``meta["route_features"]``)."""
         cfg = self.cfg
         if cfg is None:

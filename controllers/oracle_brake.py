@@ -15,7 +15,7 @@ reading the tables, not a controller to deploy (it stops the traffic).
 **Who brakes.**  The set B starts as the faulty vehicles (their own actuators do what they can
 with the fault) and grows to a fixed point: a driving vehicle i on route a joins B when, for some
 j in B on route b whose footprints can touch route a's (the virtual lanes of
-:func:`controllers.cbf_qp.virtual_lanes`, with coordinates :math:`u_a = p_a - c_{ab}` [m] and
+:func:`cavftc.controllers.cbf_qp.virtual_lanes`, with coordinates :math:`u_a = p_a - c_{ab}` [m] and
 zones :math:`[z^{lo}_{ab}, z^{hi}_{ab}]`),
 
 * a = b (the same lane): i is behind j, :math:`p_i < p_j`;
@@ -29,7 +29,7 @@ zones :math:`[z^{lo}_{ab}, z^{hi}_{ab}]`),
 A vehicle inside a conflict zone ahead of the braking ones keeps its plan (stopping there would
 block the zone), and so does one ahead of every braking car.  **Braking**: the full brake of the learned policy's action
 map, :math:`\Delta r_p = -(r^*_p - p + m)` [m] with the hold margin m
-(:func:`controllers.learned.hold_margin`), so the loop commands far below -b_max and the plant
+(:func:`cavftc.controllers.learned.hold_margin`), so the loop commands far below -b_max and the plant
 brakes at b_max, then holds the car still.  This needs ``max_delta_r`` above
 :math:`r^*_p - p + m` (the loop's lead (k_d/k_p) M plus m: the presets set 1000 m); with less the
 env clips the brake and the bound is not tight, so :meth:`OracleBrake.reset` refuses it.

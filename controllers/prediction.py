@@ -53,7 +53,7 @@ step, :math:`a = a^{nom} + G_a z`, evaluated, like the plant's limiter, at the s
 step.  While every command is inside :math:`[-b_{max}, a_{max}]`, the speed inside
 :math:`[0, M]` (the floor and the governor do not act) the limited plant *is* the linear one,
 so on a plan that keeps those rows (the FTC's constraint rows,
-:mod:`controllers.collaborative_ftc`) this prediction is the plant's, limits included.
+:mod:`cavftc.controllers.collaborative_ftc`) this prediction is the plant's, limits included.
 Vehicles whose rows z cannot change are not limited by the FTC's plans; their prediction is
 the linear one.
 

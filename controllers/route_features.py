@@ -4,8 +4,8 @@ virtual lanes of the CBF-QP, on its own route and on the routes that cross or me
 The K-nearest-neighbour observation (:mod:`cavenv.observations`) says where the other cars are,
 not which of them a vehicle must yield to: at a crossing that is decided by the reservation
 order, and whether a car ahead is a danger depends on both speeds and the braking limit.  These
-features give a learned set-point law h(X_j) of (18) (:mod:`controllers.learned`) the quantities
-the CBF-QP's constraints are made of (:mod:`controllers.cbf_qp`, "Virtual lanes", "Order",
+features give a learned set-point law h(X_j) of (18) (:mod:`cavftc.controllers.learned`) the quantities
+the CBF-QP's constraints are made of (:mod:`cavftc.controllers.cbf_qp`, "Virtual lanes", "Order",
 "Barrier"): for every engaged pair (follower f, leader l) in a virtual lane, the leader being the
 car reserved earlier at the pair's reference point (or a wreck),
 
@@ -35,7 +35,7 @@ index  name        meaning                                                      
 indices 0-6 for ``own``, 7-13 for ``cross``; zeros where a vehicle follows nobody (and for
 vehicles not driving or not heard).  :data:`FEATURE_SCALE` gives O(1) scales.  The features are
 computed from the coordinator's view (:class:`~cavenv.controller.ControllerInput`, received
-states and fault estimates) by :meth:`controllers.cbf_qp.CBFSafetyFilter.engaged_rows`, with its
+states and fault estimates) by :meth:`cavftc.controllers.cbf_qp.CBFSafetyFilter.engaged_rows`, with its
 order locks: a :class:`RouteFeatures` instance is stateful over an episode, like the filter.
 """
 

@@ -27,7 +27,7 @@ One call of :func:`run_bench` measures, each for a fixed wall time after a warm-
 7. The reproduce computation: the paper's example (``cavftc reproduce``) with the nominal
    controller and with the collaborative FTC, 10,000 physics steps each, without imports and
    plotting (best of 3 after a warm-up run).
-8. Sweep scaling: one sweep of N identical-cost cells (:mod:`eval.sweep_engine`: the
+8. Sweep scaling: one sweep of N identical-cost cells (:mod:`cavftc.eval.sweep_engine`: the
    collaborative FTC on the reproduction scenario, the same traffic and the ideal channel, so
    only the cell key differs; N = 24 over 100 s, 6 over 20 s with ``quick``) run with 1 local
    worker (in this process, warmed up) and with 2 (the spawn pool), each into its own folder.
@@ -52,7 +52,7 @@ import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -61,6 +61,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cavenv.atomic_io import write_json
+from cavftc.presets import preset_path
 
 SECONDS_FULL, SECONDS_QUICK = 3.0, 0.5
 WARMUP_FULL, WARMUP_QUICK = 0.5, 0.1
@@ -106,7 +107,7 @@ KEY_SCALING = "sweep_speedup_2_over_1_workers"
 KEY_PPO = "ppo_training_samples_per_s"
 KEY_PPO_ENV_SHARE = "ppo_env_share_of_wall_time"
 PPO_ENV_SHARE_TARGET = 0.10
-PPO_PRESET = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"
+PPO_PRESET = preset_path("train/default.yaml")
 PPO_SECONDS_FULL, PPO_SECONDS_QUICK = 10.0, 1.0  # [s] of whole rollouts + updates timed, after one
 SCALING_CELLS_FULL, SCALING_CELLS_QUICK = 24, 6
 SCALING_HORIZON_FULL, SCALING_HORIZON_QUICK = 100.0, 20.0  # [s]
@@ -115,6 +116,13 @@ INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BAT
                  KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE, KEY_SCALING, KEY_PPO,
                  KEY_PPO_ENV_SHARE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_HIGHWAY_BRIDGE, KEY_SUMO_RAW, KEY_SUMO_SET)
+# the sections of a run, in order ("build" makes the batch of scenarios the batched figures share)
+SECTIONS = ("env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
+            "reproduce", "scaling")
+EXTERNAL_SECTIONS = ("highway-env", "highway-bridge", "sumo")
+# what a section needs measured or built before it
+NEEDS = {"numpy": ("build",), "batched": ("build", "numpy"), "limits": ("build",), "uncertain": ("build",),
+         "highway-bridge": ("highway-env",)}
 
 
 # ---------------------------------------------------------------------- helpers
@@ -502,8 +510,8 @@ def _bench_ppo(seconds: float) -> tuple[dict, dict]:
     system, unit = "PPO training (SB3, configs/train/default.yaml)", "samples/s"
     share_system = "PPO training: environment share of wall time"
     try:
-        from training.ppo_trainer import build_model, single_threaded
-        from training.train_config import TrainConfig
+        from cavftc.training.ppo_trainer import build_model, single_threaded
+        from cavftc.training.train_config import TrainConfig
     except ImportError as exc:
         return (_failed(system, unit, "skipped", f"needs the 'rl' extra: {exc}"),
                 _failed(share_system, "share", "skipped", f"needs the 'rl' extra: {exc}"))
@@ -626,7 +634,7 @@ def _bench_highway_bridge(seconds: float, warmup: float, reference: dict) -> dic
     system, unit = "cavftc highway-env bridge, paper's example (nominal)", "physics steps/s"
     try:
         from cavenv.highway_bridge import run_highway
-        from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
+        from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
     except ImportError as exc:
         return _failed(system, unit, "not installed", f"not installed ({exc})")
     vehicle_steps = 0
@@ -767,7 +775,7 @@ def _bench_sumo(seconds: float, warmup: float) -> tuple[dict, dict]:
 def _bench_reproduce(repeats: int) -> dict:
     """Seconds for the reproduce computation: nominal and FTC rollouts of the paper's example."""
     from cavenv import make_config, rollout
-    from controllers.collaborative_ftc import CollaborativeFTC
+    from cavftc.controllers.collaborative_ftc import CollaborativeFTC
 
     from .reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
@@ -897,23 +905,45 @@ def _json_safe(obj):
     return obj
 
 
-def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
-    """Measure everything once, print the Markdown table and write ``out`` (JSON).
+def bench_sections(only: Sequence[str] | None = None, external: bool = True) -> list[str]:
+    """The sections a run measures, in order: all (of :data:`SECTIONS`, and :data:`EXTERNAL_SECTIONS` when
+    ``external``), or ``only`` those with what they need (:data:`NEEDS`).
+
+    :raises ValueError: an unknown section, or an external one with ``external`` false."""
+    if only is None:
+        return list(SECTIONS) + (list(EXTERNAL_SECTIONS) if external else [])
+    names = SECTIONS + EXTERNAL_SECTIONS
+    unknown = [name for name in only if name not in names or name == "build"]
+    if unknown or not only:
+        raise ValueError(f"only: {list(only)!r}; expected one or more of {[n for n in names if n != 'build']}")
+    if not external and set(only) & set(EXTERNAL_SECTIONS):
+        raise ValueError(f"only: {sorted(set(only) & set(EXTERNAL_SECTIONS))} are external sections, measured "
+                         "only with external=True (no --skip-external)")
+    chosen = set(only)
+    for name in only:
+        chosen.update(NEEDS.get(name, ()))
+    return [name for name in names if name in chosen]
+
+
+def run_bench(out: Path, quick: bool = False, external: bool = True, only: Sequence[str] | None = None) -> dict:
+    """Measure everything once (or the sections ``only``), print the Markdown table and write ``out`` (JSON).
 
     :param out: the JSON file to write (parent folders are created; written atomically).
     :param quick: ~0.5 s per figure and 128 batched scenarios instead of ~3 s and 1024.
     :param external: also measure highway-env and SUMO (libsumo).
+    :param only: measure just these sections (:func:`bench_sections`); the JSON then holds their rows only,
+        and ``sections`` says which ran.
     :returns: the data written to ``out``.
+    :raises ValueError: for an unknown section (before anything is measured).
     """
     out = Path(out)
+    sections = bench_sections(only, external)
     seconds = SECONDS_QUICK if quick else SECONDS_FULL
     warmup = WARMUP_QUICK if quick else WARMUP_FULL
     n_batch = BATCH_QUICK if quick else BATCH_FULL
     started = time.perf_counter()
     machine = _machine()
     results: dict[str, dict] = {}
-    sections = ["env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
-                "reproduce", "scaling"] + (["highway-env", "highway-bridge", "sumo"] if external else [])
     built = None
     bar = tqdm(sections, desc="cavftc bench", unit="section", file=sys.stderr, leave=False)
     for name in bar:
@@ -966,7 +996,7 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
         elif name == "sumo":
             results[KEY_SUMO_RAW], results[KEY_SUMO_SET] = _bench_sumo(seconds, warmup)
     bar.close()
-    if not external:
+    if not external and only is None:
         for key, system, unit in ((KEY_HIGHWAY, f"highway-env {HIGHWAY_ENV_ID}", "env steps/s"),
                                   (KEY_HIGHWAY_BRIDGE, "cavftc highway-env bridge, paper's example (nominal)",
                                    "physics steps/s"),
@@ -977,7 +1007,8 @@ def run_bench(out: Path, quick: bool = False, external: bool = True) -> dict:
     machine["loadavg_end"] = _loadavg()
     data = _json_safe({
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "quick": quick, "external": external, "seconds_per_figure": seconds, "warmup_seconds": warmup,
+        "quick": quick, "external": external, "sections": [name for name in sections if name != "build"],
+        "seconds_per_figure": seconds, "warmup_seconds": warmup,
         "total_seconds": time.perf_counter() - started,
         "machine": machine,
         "figures": {key: row["value"] for key, row in results.items()},

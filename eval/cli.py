@@ -23,35 +23,49 @@ def _int_from(lo: int) -> Callable[[str], int]:
     return parse
 
 
-def _config_file(text: str) -> Path:
-    """An argparse type: a YAML file holding a valid config (checked here, loaded by the command)."""
-    from cavenv.config import CAVConfig
+def _preset_or_file(text: str, kind: str) -> Path:
+    """A config file as given, else the shipped preset of that name (:func:`cavftc.presets.resolve_config`)."""
+    from cavftc.presets import resolve_config
 
     try:
-        CAVConfig.from_yaml(text)
+        return resolve_config(text, kind)
+    except FileNotFoundError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _config_file(text: str) -> Path:
+    """An argparse type: a YAML file, or a preset's name, holding a valid config (checked here, loaded by
+    the command)."""
+    from cavenv.config import CAVConfig
+
+    path = _preset_or_file(text, "plant")
+    try:
+        CAVConfig.from_yaml(path)
     except OSError as exc:
         raise argparse.ArgumentTypeError(f"{text}: {exc.strerror}; expected a YAML config file") from None
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-    return Path(text)
+    return path
 
 
 def _train_config_file(text: str):
-    """An argparse type: a YAML training config (:class:`training.train_config.TrainConfig`), loaded."""
-    from training.train_config import TrainConfig
+    """An argparse type: a YAML training config or a train preset's name
+    (:class:`cavftc.training.train_config.TrainConfig`), loaded."""
+    from cavftc.training.train_config import TrainConfig
 
     try:
-        return TrainConfig.from_yaml(text)
+        return TrainConfig.from_yaml(_preset_or_file(text, "train"))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _eval_config_file(text: str):
-    """An argparse type: an eval config YAML (:class:`eval.eval_sweep.EvalConfig`), loaded and validated."""
+    """An argparse type: an eval config YAML or an eval preset's name
+    (:class:`cavftc.eval.eval_sweep.EvalConfig`), loaded and validated."""
     from .eval_sweep import EvalConfig
 
     try:
-        return EvalConfig.from_yaml(text)
+        return EvalConfig.from_yaml(_preset_or_file(text, "eval"))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -89,7 +103,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run the paper's example (Sec. VI) and save a summary and pictures")
-    run.add_argument("--config", type=_config_file, default=None, help="YAML config (default: the paper's example)")
+    run.add_argument("--config", type=_config_file, default=None,
+                     help="YAML config or preset name (default: paper, the paper's example)")
     run.add_argument("--seed", type=_int_from(0), default=0, help="scenario seed (default 0)")
     run.add_argument("--out", type=_out_folder, default=Path("out/run"), help="output folder (default out/run)")
     run.add_argument("--gif", action="store_true", help="also save the episode as an animated GIF")
@@ -101,14 +116,15 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="the paper's example with and without FTC: figures 5-8 and a summary")
     rep.add_argument("--out", type=_out_folder, default=Path("out/reproduce"),
                      help="output folder (default out/reproduce)")
-    rep.add_argument("--config", type=_config_file, default=None, help="YAML config (default configs/reproduce.yaml)")
+    rep.add_argument("--config", type=_config_file, default=None,
+                     help="YAML config or preset name (default: reproduce)")
     rep.add_argument("--seed", type=_int_from(0), default=None, help="scenario seed (default 688)")
 
     unc = sub.add_parser("uncertainty", help="diagnosis and FTC safety against V2V packet drops and delays")
     unc.add_argument("--out", type=_out_folder, default=Path("out/uncertainty"),
                      help="output folder; runs already in it are reused (default out/uncertainty)")
     unc.add_argument("--config", type=_config_file, default=None,
-                     help="YAML config (default configs/uncertainty.yaml)")
+                     help="YAML config or preset name (default: uncertainty)")
     unc.add_argument("--seeds", type=_int_from(1), default=5, help="noise and channel draws per point (default 5)")
     unc.add_argument("--workers", type=_int_from(1), default=2, help="worker processes (default 2)")
 
@@ -125,7 +141,8 @@ def _parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="controllers x scenarios x seeds from an eval config: tables with 95 %% "
                         "intervals, paired differences, plots, episodes.parquet")
     ev.add_argument("--config", type=_eval_config_file, required=True,
-                    help="eval config YAML (presets in configs/eval/: quick, compare, schedulers, full)")
+                    help="eval config YAML, or a preset's name: quick, compare, schedulers, full, highway, "
+                    "highway_example")
     ev.add_argument("--out", type=_out_folder, required=True, help="output folder; cells already in it are reused")
     ev.add_argument("--workers", type=_int_from(1), default=2,
                     help="worker processes, or the CPUs of a local Ray (default 2)")
@@ -135,8 +152,8 @@ def _parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train the set-point law h(X_j) of (18) by PPO or by cloning the CBF-QP "
                         "(the config's method; needs the 'rl' extra)")
-    tr.add_argument("--config", type=_train_config_file, default="configs/train/default.yaml",
-                    help="training YAML (default configs/train/default.yaml)")
+    tr.add_argument("--config", type=_train_config_file, default="default",
+                    help="training YAML or preset name: default (PPO, the default), cloning")
     tr.add_argument("--out", type=_out_folder, default=Path("out/train"), help="output folder (default out/train)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
 
@@ -145,6 +162,9 @@ def _parser() -> argparse.ArgumentParser:
                        help="JSON output (default out/bench.json)")
     bench.add_argument("--quick", action="store_true", help="shorter measurements (for tests)")
     bench.add_argument("--skip-external", action="store_true", help="do not measure highway-env and SUMO")
+    bench.add_argument("--only", type=lambda text: text.split(","), default=None, metavar="SECTION[,SECTION...]",
+                       help="measure only these sections: env, rollout, kernel, numpy, batched, limits, uncertain, "
+                            "vector, ppo, reproduce, scaling, highway-env, highway-bridge, sumo")
     return p
 
 
@@ -187,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(str(exc)) from None
         elif args.command == "train" and args.config.method == "cloning":
             try:
-                from training.behaviour_cloning import train_cloning
+                from cavftc.training.behaviour_cloning import train_cloning
             except ImportError as exc:
                 raise ValueError(f"needs the 'rl' extra (torch): {exc}") from None
             done = train_cloning(args.config, args.out)
@@ -195,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"collision per round: {list(done.crashed)}); policy: {done.policy}")
         elif args.command == "train":
             try:
-                from training.ppo_trainer import train
+                from cavftc.training.ppo_trainer import train
             except ImportError as exc:
                 raise ValueError(f"needs the 'rl' extra (torch, stable-baselines3): {exc}") from None
             result = train(args.config, args.out, resume=args.resume)
@@ -205,11 +225,30 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "bench":
             from .bench import run_bench
 
-            run_bench(out=args.out, quick=args.quick, external=not args.skip_external)
+            run_bench(out=args.out, quick=args.quick, external=not args.skip_external, only=args.only)
     except (ValueError, OSError) as exc:  # bad input or an unusable path: say what was wrong, no traceback
         print(f"cavftc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C: one line saying what is kept, the shell's status for SIGINT
+        print(f"\ncavftc {args.command}: {_interrupted(args.command, exc)}", file=sys.stderr)
+        return INTERRUPTED
     return 0
+
+
+# the exit status after Ctrl-C (128 + SIGINT, as a shell reports it)
+INTERRUPTED = 130
+
+
+def _interrupted(command: str, exc: KeyboardInterrupt) -> str:
+    """What a Ctrl-C of ``command`` leaves: the sweep's count of stored cells, else what a rerun does."""
+    from .sweep_engine import SweepInterrupted
+
+    if isinstance(exc, SweepInterrupted):
+        return str(exc)
+    if command == "train":
+        return "interrupted; rerun with --resume to continue from the last checkpoint (cloning: rerun, its " \
+               "finished rounds are reused)"
+    return "interrupted; nothing was kept of the unfinished run, rerun it"
 
 
 if __name__ == "__main__":

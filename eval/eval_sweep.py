@@ -2,7 +2,7 @@
 
 An **eval config** (YAML, ``configs/eval/*.yaml``; :class:`EvalConfig`) names a base plant, a
 list of scenarios (each a set of config overrides), the controllers, the seeds and the table
-columns.  Every (scenario, controller, seed) is a cell of :mod:`eval.sweep_engine`, which keys,
+columns.  Every (scenario, controller, seed) is a cell of :mod:`cavftc.eval.sweep_engine`, which keys,
 stores, resumes and parallelises them (``local`` process pool or ``ray``) and writes every
 episode to ``<out>/episodes.parquet``.  Keys (unknown keys and bad values fail naming the field):
 
@@ -15,7 +15,7 @@ key              meaning                                                        
 ``overrides``    config changes applied on top of ``base`` (same keys as a config       ``{}``
                  file, nested groups partial)
 ``scenarios``    list (at least one) of scenarios, each with the keys below             required
-``controllers``  names from :data:`eval.sweep_engine.CONTROLLERS` (``nominal``, ``ftc``,  required
+``controllers``  names of :mod:`cavftc.controllers.registry` (``nominal``, ``ftc``,        required
                  ``ftc_paper``, ``local``, ``fixed_theta``, ``oracle_ftc``, ...)
 ``baseline``     controller the paired differences are taken against                    ``nominal``
 ``seeds``        episodes per (scenario, controller): seeds i = 0 .. seeds - 1, or an    required
@@ -24,12 +24,12 @@ key              meaning                                                        
                  for every scenario and controller (common random numbers); not given    a count
                  with an explicit list
 ``metrics``      table columns after the collision rate: per-episode metrics of         :data:`DEFAULT_METRICS`
-                 :func:`eval.sweep_engine.cell_metrics` or of :data:`DERIVED`
+                 :func:`cavftc.eval.sweep_engine.cell_metrics` or of :data:`DERIVED`
 ``confidence``   level of every interval                                                0.95
-``plants``       the plants every scenario runs on (:data:`eval.sweep_engine.PLANTS`):    ``[kernel]``
-                 ``kernel`` (ours), ``highway`` (highway-env's vehicles, extra
-                 ``highway``) and ``sumo`` (Eclipse SUMO's drivers on the same
-                 arrivals, extra ``sumo``: fault-free Poisson scenarios only, run by
+``plants``       the plants every scenario runs on                                      ``[kernel]``
+                 (:data:`~cavftc.eval.sweep_engine.PLANTS`): ``kernel`` (ours),
+                 ``highway`` (highway-env's vehicles, extra ``highway``) and ``sumo``
+                 (Eclipse SUMO's drivers on the same arrivals, extra ``sumo``: fault-free Poisson scenarios only, run by
                  the ``nominal`` row alone, which must be the baseline); on a plant
                  other than the first a scenario is named ``<name>@<plant>`` (and a
                  family ``<family>@<plant>``)
@@ -62,7 +62,7 @@ Outputs in ``--out`` (besides ``cells/`` and ``episodes.parquet``):
   finite (``min_distance_m`` is inf when no two cars were ever on the road together, a
   ``detection_delay_s`` NaN when the fault was not declared): the CSV also has ``<m>_lo``,
   ``<m>_hi`` and ``<m>_n`` (episodes counted).  Where a scenario also runs ``oracle_brake``
-  (:mod:`controllers.oracle_brake`), every row of it shows how many of the seeds no controller of
+  (:mod:`cavftc.controllers.oracle_brake`), every row of it shows how many of the seeds no controller of
   the scenario got through without a collision, the oracle included ("k/n ...; unavoidable u/n",
   CSV column ``unavoidable``; empty where the oracle did not run): an upper bound of the collisions
   physics makes unavoidable on those draws (the oracle alone is no bound: braking everyone can cause
@@ -101,13 +101,13 @@ from cavenv.config import CAVConfig, _yaml_loader
 from cavenv.geometry import Intersection
 from cavenv.reporting import csv_text, markdown_table, pyplot
 from cavenv.signal_plan import approach_flow, webster_delay
+from cavftc.controllers.registry import controller_names
 
 from . import sweep_engine
 from .statistics import bootstrap_mean_ci, paired_difference_ci, wilson_interval
 from .sumo_reference import require_sumo
 from .sweep_engine import BACKENDS, HIGHWAY_METRICS, PLANTS, Cell, run_cells
 
-EVAL_CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "eval"
 KEYS = ("description", "base", "overrides", "scenarios", "controllers", "baseline", "seeds", "root_seed", "metrics",
         "confidence", "curves", "plants")
 SCENARIO_KEYS = ("name", "fault", "overrides", "vary", "controllers")
@@ -147,7 +147,7 @@ LABELS = {
 @cache
 def known_metrics() -> tuple[str, ...]:
     """Names a table column may take: the numeric metrics of one (tiny) cell, those of a highway cell
-    only (:data:`eval.sweep_engine.HIGHWAY_METRICS`; missing, not counted, on the kernel) and :data:`DERIVED`."""
+    only (:data:`cavftc.eval.sweep_engine.HIGHWAY_METRICS`; missing, not counted, on the kernel) and :data:`DERIVED`."""
     from cavenv import rollout
 
     cfg = CAVConfig(horizon=0.2, demand={"n_min": 1, "n_max": 1}, faults=[{"vehicle": 0, "onset": 0.1}])
@@ -242,7 +242,7 @@ class EvalConfig:
         if not isinstance(description, str):
             raise ValueError(f"description: expected a string, got {type(description).__name__}")
         base = _base_config(data.get("base"), Path(folder), data.get("overrides"))
-        controllers = _names(data["controllers"], "controllers", sorted(sweep_engine.CONTROLLERS))
+        controllers = _names(data["controllers"], "controllers", controller_names())
         baseline = data.get("baseline", "nominal")
         if baseline not in controllers:
             raise ValueError(f"baseline: {baseline!r} is not one of the controllers {list(controllers)}")
@@ -568,7 +568,7 @@ def paired_rows(ecfg: EvalConfig, results: Sequence[dict]) -> list[dict]:
 
 def format_interval(mean: float, lo: float, hi: float) -> str:
     """``"mean [lo, hi]"`` with 3 significant digits (``—`` for NaN; the mean alone for a point
-    interval).  Not :func:`eval.statistics.format_ci`, whose fixed decimal places do not fit
+    interval).  Not :func:`cavftc.eval.statistics.format_ci`, whose fixed decimal places do not fit
     columns from 1e-5 m to 1e3 (J)."""
     def g(v: float) -> str:
         return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3g}"
@@ -720,7 +720,7 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
     :param ecfg: an :class:`EvalConfig` or the path of its YAML file.
     :param out_dir: output folder; cells already in ``out_dir/cells`` are reused.
     :param workers: worker processes (``local``) or CPUs of a local Ray (``ray``).
-    :param backend: ``"local"`` or ``"ray"`` (:mod:`eval.sweep_engine`).
+    :param backend: ``"local"`` or ``"ray"`` (:mod:`cavftc.eval.sweep_engine`).
     :param address: a Ray cluster to run on (``ray`` only).
     :returns: ``{"rows", "paired", "cells", "seconds"}``.
     """

@@ -27,23 +27,27 @@ from cavenv.config import CAVConfig
 from cavenv.reporting import csv_text, pyplot
 from cavenv.rollout import Trajectory
 from cavenv.status import CRASHED, DRIVING
-from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
-from controllers.collaborative_ftc import CollaborativeFTC
-from controllers.nominal import NominalController
+from cavftc.controllers.nominal import NominalController
+from cavftc.controllers.registry import make_controller
+from cavftc.presets import preset_path
 
 from .run_example import rows_table
 
-REPRODUCE_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "reproduce.yaml"
+REPRODUCE_CONFIG = preset_path("reproduce.yaml")
 REPRODUCE_SEED = 688
 TABLE_KEYS = ["controller", "collisions", "min_distance_m", "delta_violation_steps", "delta_violation_s",
               "speeding_s", "max_decel_mps2", "limit_s", "governor_s", "mean_speed_ratio", "J", "energy_kJ",
               "detection_delay_s", "f_hat_settle_s", "f_hat_steady_error"]
 
 
+# the controllers compared (names of cavftc.controllers.registry): no FTC, the baselines, and the paper's FTC in
+# two variants
+CONTROLLERS = ("nominal", "local", "fixed_theta", "ftc_paper", "ftc", "oracle_ftc")
+
+
 def controllers() -> list:
-    """The controllers compared: no FTC, the baselines, and the paper's FTC in two variants."""
-    return [NominalController(), LocalAccommodation(), FixedTheta(), CollaborativeFTC("paper"),
-            CollaborativeFTC("constrained"), OracleFTC()]
+    """A fresh controller of each of :data:`CONTROLLERS` (the nominal one as an object, for its name)."""
+    return [make_controller(name) or NominalController() for name in CONTROLLERS]
 
 
 def diagnosis_metrics(traj: Trajectory, cfg: CAVConfig) -> dict:

@@ -1,6 +1,6 @@
 """``cavftc run``: one episode of the paper's example (or any config), a summary table and pictures.
 
-Any controller of :data:`eval.sweep_engine.CONTROLLERS` (default ``nominal``), on our plant or on
+Any controller of :mod:`cavftc.controllers.registry` (default ``nominal``), on our plant or on
 highway-env's vehicles (``plant="highway"``: :func:`cavenv.highway_bridge.run_highway`, drawn by
 highway-env's own graphics in the GIF, :mod:`cavenv.highway_rendering`).
 """
@@ -17,10 +17,12 @@ from cavenv.geometry import Intersection
 from cavenv.reporting import markdown_table, pyplot
 from cavenv.rollout import Trajectory
 from cavenv.status import WAITING
+from cavftc.controllers.registry import make_controller
+from cavftc.presets import preset_path
 
-from .sweep_engine import CONTROLLERS, PLANTS
+from .sweep_engine import PLANTS
 
-PAPER_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
+PAPER_CONFIG = preset_path("paper.yaml")
 
 
 def rows_table(rows: list[dict], keys: list[str]) -> str:
@@ -101,19 +103,18 @@ def run_example(config: Path | None = None, seed: int = 0, out_dir: Path = Path(
     """Run one episode of ``config`` (default ``configs/paper.yaml``) with the controller named
     ``controller`` on ``plant`` (``"kernel"`` or ``"highway"``); print a summary table, write
     summary.json, trajectory.npz, episode.png (and episode.gif)."""
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller: {controller!r} is not one of {sorted(CONTROLLERS)}")
+    law = make_controller(controller)  # raises for an unknown name, with the names there are
     if plant not in PLANTS:
         raise ValueError(f"plant: {plant!r} is not one of {list(PLANTS)}")
     cfg = make_config(config if config is not None else PAPER_CONFIG)
     if plant == "kernel":
-        traj = rollout(cfg, CONTROLLERS[controller](), seed=seed)
+        traj = rollout(cfg, law, seed=seed)
         summary = summarize(traj)
     else:
         from cavenv.highway_bridge import require_highway_env, run_highway, summarize_highway
 
         require_highway_env()
-        run = run_highway(cfg, CONTROLLERS[controller](), seed=seed)
+        run = run_highway(cfg, law, seed=seed)
         traj, summary = run.trajectory, summarize_highway(run)
     out_dir = Path(out_dir)
     traj.save(out_dir / "trajectory.npz")

@@ -47,9 +47,9 @@ scenario seed    integer in [0, 2^31) from the same generator                 un
 ===============  ==========================================================  ===================
 
 Each draw runs three controllers, ``nominal`` (no FTC), ``ftc`` (the constraint-aware
-:class:`~controllers.collaborative_ftc.CollaborativeFTC`) and ``oracle_brake`` (the bound of
-unavoidable collisions, :mod:`controllers.oracle_brake`), on the same config and seed: cells of
-:mod:`eval.sweep_engine` (which stores, resumes and parallelises them; per-cell metrics there:
+:class:`~cavftc.controllers.collaborative_ftc.CollaborativeFTC`) and ``oracle_brake`` (the bound of
+unavoidable collisions, :mod:`cavftc.controllers.oracle_brake`), on the same config and seed: cells of
+:mod:`cavftc.eval.sweep_engine` (which stores, resumes and parallelises them; per-cell metrics there:
 every metric of :func:`cavenv.summarize`, ``false_alarms``, ``detected``, ``detection_delay_s``,
 ``speeding_healthy_s``).  All on the limited plant (:mod:`cavenv.vehicle_limits`).
 
@@ -61,7 +61,7 @@ groups, ``batch N >= 25`` and ``poisson >= 0.2 veh/s`` (the dense end of the dis
 group: the draws n; runs where the FTC collides and nominal does not (count, rate, 95 % Wilson
 interval); the collision rate of each controller (Wilson), the oracle's, and the draws on which
 all three collide (unavoidable, an upper bound of what physics makes unavoidable; the oracle alone
-is no bound, :mod:`controllers.oracle_brake`); the
+is no bound, :mod:`cavftc.controllers.oracle_brake`); the
 paired difference FTC - nominal of the collision rate (95 % BCa bootstrap over draws); the
 vehicle-seconds at the speed governor of nominal and FTC (mean with bootstrap interval) and the
 runs with any speeding above M + tolerance (0 by construction); runs with a false alarm for each
@@ -87,15 +87,15 @@ from cavenv.config import CAVConfig
 from cavenv.geometry import Intersection
 from cavenv.reporting import csv_text, pyplot
 from cavenv.schedule import build_scenario
+from cavftc.presets import preset_path
 
 from .run_example import rows_table
 from .statistics import bootstrap_mean_ci, wilson_interval
 from .sweep_engine import Cell, run_cells
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 ROOT_SEED = 4242  # fixed before any tuning
 HELD_OUT_ROOT_SEED = 20261218  # chosen before the present distribution was ever run (module docstring)
-PLANTS = {"paper": CONFIGS / "paper.yaml", "reproduce": CONFIGS / "reproduce.yaml"}
+PLANTS = {"paper": preset_path("paper.yaml"), "reproduce": preset_path("reproduce.yaml")}
 HORIZON = 100.0  # [s], batch demand
 POISSON_HORIZON = 300.0  # [s]
 HOLD_ROOM = 10_000.0  # [m] max_delta_r: more than M * POISSON_HORIZON (4.0 km) plus the loop's lead

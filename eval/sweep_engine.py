@@ -1,26 +1,29 @@
 """One sweep engine for the evaluation commands: keyed, cached, resumable, parallel cells.
 
-A **cell** is one closed-loop episode, ``rollout(config, CONTROLLERS[controller](), seed)``
-(:func:`cavenv.rollout`), given by a :class:`Cell` (a :class:`~cavenv.config.CAVConfig`, a
-controller name and a scenario seed).  A cell may instead fix the traffic and vary only the
-noise and the channel: with ``scenario_seed`` set, the scenario is drawn from ``scenario_seed``
-and ``seed`` gives only the key of its noise and channel draws (:attr:`Cell.scenario_seed`).
+A **cell** is one closed-loop episode, ``rollout(config, make_controller(controller, **params), seed)``
+(:func:`cavenv.rollout`, :func:`cavftc.controllers.registry.make_controller`), given by a :class:`Cell`
+(a :class:`~cavenv.config.CAVConfig`, a controller name, its parameters and a scenario seed).  A cell
+may instead fix the traffic and vary only the noise and the channel: with ``scenario_seed`` set, the
+scenario is drawn from ``scenario_seed`` and ``seed`` gives only the key of its noise and channel draws
+(:attr:`Cell.scenario_seed`).
 Its **key** is the SHA-256 of the canonical JSON of the full config dict
-(:meth:`CAVConfig.to_dict`), the controller name, the seed, the scenario seed and
-:data:`RESULTS_VERSION`, so two cells share a result exactly when they are the same episode.
+(:meth:`CAVConfig.to_dict`), the controller name and parameters, the seed, the scenario seed and
+the fingerprint of the code that runs it (:func:`cavftc.eval.code_fingerprint.code_fingerprint`: the
+source of ``cavenv`` and ``cavftc`` without comments and docstrings, the policy files, the numerical
+libraries' versions), so two cells share a result exactly when they are the same episode of the same
+code: change a default, a model line or a policy and every cell recomputes.
 A cell may carry a ``scenario`` label and the ``overrides`` that made its config (for the
 tables); they are not part of the key.
 
 A cell runs on our plant (``plant="kernel"``, the default: :func:`cavenv.rollout`), on
 highway-env's vehicles (``plant="highway"``: :func:`cavenv.highway_bridge.run_highway`, the
 optional extra ``highway``; the same scenario, controller and diagnosis on highway-env's kinematic
-bicycles), or in Eclipse SUMO (``plant="sumo"``: :func:`eval.sumo_reference.run_sumo`, the extra
+bicycles), or in Eclipse SUMO (``plant="sumo"``: :func:`cavftc.eval.sumo_reference.run_sumo`, the extra
 ``sumo``; the scenario's arrivals and routes driven by SUMO's own drivers through the SUMO junction
-standing for the cell's ``scheduler.kind``, :data:`eval.sumo_reference.JUNCTION_OF_SCHEDULER`: no
+standing for the cell's ``scheduler.kind``, :data:`cavftc.eval.sumo_reference.JUNCTION_OF_SCHEDULER`: no
 set-point controller acts, so a SUMO cell's controller is ``nominal``, and it measures the traffic
-columns and SUMO's collisions only).  The plant is part of the key of a highway or SUMO cell only
-(a SUMO cell's also holds the vehicle type's tau), so the keys of kernel cells are those of before
-the plant existed.
+columns and SUMO's collisions only).  The plant is part of the key of a highway or SUMO cell (a SUMO
+cell's also holds the vehicle type's tau).
 
 Storage.  :func:`run_cells` stores each finished cell as ``<out>/cells/<key>.json`` (written
 atomically by :func:`cavenv.atomic_io.write_json`, by this process as each result arrives: the
@@ -61,21 +64,15 @@ collision [s], vehicle counts), plus
 * on the highway plant also ``collisions_footprint`` and ``collisions_highway_env`` (vehicles our
   footprint check and highway-env's ``crashed`` flag saw in a collision; ``collisions`` counts
   either) and ``max_lateral_m`` [m] (largest |q| of a driving vehicle);
-* on the SUMO plant only the traffic columns of :func:`eval.sumo_reference.sumo_traffic_metrics`
+* on the SUMO plant only the traffic columns of :func:`cavftc.eval.sumo_reference.sumo_traffic_metrics`
   (the same definitions on SUMO's tripinfo), ``collisions`` (vehicles SUMO saw collide) and the
   vehicle counts; every other metric is missing (NaN in the tables).
 
-Controllers (:data:`CONTROLLERS`): ``nominal`` (Delta r = 0), ``ftc`` (the constraint-aware
-:class:`~controllers.collaborative_ftc.CollaborativeFTC`), ``ftc_paper`` (its ``paper``
-variant), ``local``, ``fixed_theta`` and ``oracle_ftc`` (:mod:`controllers.baselines`) and
-``cbf_qp`` (:class:`controllers.cbf_qp.CBFSafetyFilter` on the nominal Delta r = 0),
-``oracle_brake`` (the bound of unavoidable collisions, :mod:`controllers.oracle_brake`) and
-``learned`` (the shipped policy, :meth:`controllers.learned.LearnedPolicy.shipped`), ``learned_ppo``
-(the PPO policy, :data:`controllers.learned.PPO_POLICY`) and ``learned_shielded`` (the shipped policy
-under the CBF-QP filter); the SHA-256 of a policy file is part of the cell key
-(:data:`CONTROLLER_FINGERPRINTS`).
+Controllers: every name of :mod:`cavftc.controllers.registry` (``nominal``, ``ftc``, ``ftc_paper``,
+``local``, ``fixed_theta``, ``oracle_ftc``, ``cbf_qp``, ``oracle_brake``, ``learned``, ``learned_ppo``,
+``learned_shielded``).
 
-Statistics for the tables are in :mod:`eval.statistics`.
+Statistics for the tables are in :mod:`cavftc.eval.statistics`.
 """
 
 from __future__ import annotations
@@ -85,6 +82,8 @@ import json
 import math
 import multiprocessing
 import os
+import signal
+import threading
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -99,89 +98,14 @@ from tqdm import tqdm
 from cavenv import rollout, summarize
 from cavenv.atomic_io import atomic_write, write_json
 from cavenv.config import CAVConfig
-from cavenv.controller import Controller
 from cavenv.counter_rng import draw_key
 from cavenv.geometry import Intersection
 from cavenv.metrics import traffic_metrics
 from cavenv.rollout import Trajectory
 from cavenv.schedule import build_scenario
-from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
-from controllers.collaborative_ftc import CollaborativeFTC
-from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy
-from eval.sumo_reference import DEFAULT_TAU, JUNCTION_OF_SCHEDULER, run_sumo, sumo_traffic_metrics
-
-# part of every cell key: bump it when the simulator, a controller or the metrics change what a cell gives
-RESULTS_VERSION = 11  # 11: control delay (HCM: insertion wait included, free flow at each route's own speed
-# limits, an analysis period after the config's warmup), the all-way stop resolving conflicts where paths cross;
-# 10: a physics step that leaves the actuator limits within the step is taken at the bound;
-# 9: the FTC's supervisor on the limited plant, its checked stand-down, the CBF-QP's exact
-# fallback; 8: the brake hold of a standing car; 7: the governor at M + speed_tolerance;
-# 6: the plant's physical limits (cavenv.vehicle_limits);
-# 5: order-aware CBF-QP, a controller's fingerprint in the key; 4: the traffic metrics (throughput, delay, stops, TTC)
-# in every cell; 3: J integrates the step of a crash or an exit (metrics.driven_rows)
-
-
-def _learned() -> Controller:
-    """The shipped policy (:meth:`controllers.learned.LearnedPolicy.shipped`)."""
-    return LearnedPolicy.shipped()
-
-
-def _learned_ppo() -> Controller:
-    """The PPO policy trained without route features (:data:`controllers.learned.PPO_POLICY`)."""
-    policy = LearnedPolicy.load(PPO_POLICY)
-    policy.name = "learned_ppo"
-    return policy
-
-
-def _learned_shielded() -> Controller:
-    """The shipped policy under the CBF-QP filter (its Delta r filtered as the nominal's)."""
-    from controllers.cbf_qp import CBFSafetyFilter
-
-    shield = CBFSafetyFilter(nominal=LearnedPolicy.shipped())
-    shield.name = "learned_shielded"
-    return shield
-
-
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else "missing"
-
-
-def _cbf_qp() -> Controller:
-    """The CBF-QP safety filter on Delta r = 0 (imported on first use)."""
-    from controllers.cbf_qp import CBFSafetyFilter
-
-    return CBFSafetyFilter()
-
-
-def _oracle_brake() -> Controller:
-    """The bound of unavoidable collisions (:class:`controllers.oracle_brake.OracleBrake`)."""
-    from controllers.oracle_brake import OracleBrake
-
-    return OracleBrake()
-
-
-# controller name -> zero-argument factory (None: Delta r = 0).  Register new controllers here, at
-# import time: the worker processes look controllers up by name in their own import of this module.
-CONTROLLERS: dict[str, Callable[[], Controller | None]] = {
-    "nominal": lambda: None,
-    "ftc": CollaborativeFTC,
-    "ftc_paper": lambda: CollaborativeFTC("paper"),
-    "local": LocalAccommodation,
-    "fixed_theta": FixedTheta,
-    "oracle_ftc": OracleFTC,
-    "cbf_qp": _cbf_qp,
-    "learned": _learned,
-    "learned_ppo": _learned_ppo,
-    "learned_shielded": _learned_shielded,
-    "oracle_brake": _oracle_brake,
-}
-
-# controller name -> what else its results depend on, part of the cell key (a retrained policy is new cells)
-CONTROLLER_FINGERPRINTS: dict[str, Callable[[], str]] = {
-    "learned": lambda: _file_sha256(SHIPPED_POLICY),
-    "learned_ppo": lambda: _file_sha256(PPO_POLICY),
-    "learned_shielded": lambda: _file_sha256(SHIPPED_POLICY),
-}
+from cavftc.controllers.registry import FACTORIES, controller_parameters, make_controller
+from cavftc.eval.code_fingerprint import code_fingerprint
+from cavftc.eval.sumo_reference import DEFAULT_TAU, JUNCTION_OF_SCHEDULER, run_sumo, sumo_traffic_metrics
 
 BACKENDS = ("local", "ray")
 EPISODES_FILE = "episodes.parquet"
@@ -217,6 +141,9 @@ class Cell:
     its noise and channel draws, ``draw_key(np.random.default_rng([scenario_seed, seed]))``:
     the same traffic under different noise and channel realisations.
 
+    ``params`` (a mapping, stored as its canonical JSON text) are the controller's constructor
+    parameters (:func:`~cavftc.controllers.registry.make_controller`); part of the key.
+
     ``plant`` is one of :data:`PLANTS` (module docstring).
 
     ``scenario`` (a label) and ``overrides`` (a mapping, stored as its canonical JSON text: the
@@ -231,12 +158,22 @@ class Cell:
     scenario: str = field(default="", compare=False)
     overrides: str = field(default="{}", compare=False)
     plant: str = "kernel"
+    params: str = "{}"
 
     def __post_init__(self) -> None:
         if not isinstance(self.config, CAVConfig):
             raise ValueError(f"config: expected a CAVConfig, got {type(self.config).__name__}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller: {self.controller!r} is not one of {sorted(CONTROLLERS)}")
+        if self.controller not in FACTORIES:
+            raise ValueError(f"controller: {self.controller!r} is not one of {sorted(FACTORIES)}")
+        if isinstance(self.params, Mapping):
+            unknown = sorted(set(self.params) - set(controller_parameters(self.controller)))
+            if unknown:
+                raise ValueError(f"params: controller {self.controller!r} takes no parameter(s) "
+                                 f"{', '.join(unknown)}; it takes {controller_parameters(self.controller)}")
+            object.__setattr__(self, "params", json.dumps(dict(self.params), sort_keys=True))
+        elif not isinstance(self.params, str):
+            raise ValueError(f"params: expected a mapping of the controller's parameters, got "
+                             f"{type(self.params).__name__}")
         object.__setattr__(self, "seed", _check_seed("seed", self.seed))
         object.__setattr__(self, "scenario_seed", _check_seed("scenario_seed", self.scenario_seed, optional=True))
         if self.plant not in PLANTS:
@@ -250,12 +187,10 @@ class Cell:
 
     @property
     def key(self) -> str:
-        """SHA-256 (64 hex digits) of the full config, the controller, the seeds, RESULTS_VERSION and
-        (a highway cell only) the plant."""
-        fingerprint = CONTROLLER_FINGERPRINTS.get(self.controller)
-        fields = {"config": self.config.to_dict(), "controller": self.controller, "seed": self.seed,
-                  "scenario_seed": self.scenario_seed, "results_version": RESULTS_VERSION,
-                  "controller_fingerprint": None if fingerprint is None else fingerprint()}
+        """SHA-256 (64 hex digits) of the full config, the controller and its parameters, the seeds, the
+        code fingerprint and (a highway or SUMO cell) the plant."""
+        fields = {"config": self.config.to_dict(), "controller": self.controller, "params": json.loads(self.params),
+                  "seed": self.seed, "scenario_seed": self.scenario_seed, "code": code_fingerprint()}
         if self.plant != "kernel":
             fields["plant"] = self.plant
         if self.plant == "sumo":
@@ -292,7 +227,7 @@ def cell_metrics(traj: Trajectory) -> dict:
 
 def simulate_cell(cell: Cell) -> dict:
     """Run one cell on its plant and measure it (no caching)."""
-    controller = CONTROLLERS[cell.controller]()
+    controller = make_controller(cell.controller, **json.loads(cell.params))
     cfg, seed, sc = cell.config, cell.seed, None
     if cell.scenario_seed is not None:
         seed = cell.scenario_seed
@@ -316,7 +251,8 @@ def simulate_cell(cell: Cell) -> dict:
 
 def _store(cell: Cell, path: Path, metrics: dict) -> None:
     """Write the cell file of ``cell`` (atomically)."""
-    write_json(path, {"key": cell.key, "results_version": RESULTS_VERSION, "controller": cell.controller,
+    write_json(path, {"key": cell.key, "code": code_fingerprint(), "controller": cell.controller,
+                      "params": json.loads(cell.params),
                       "seed": cell.seed, "scenario_seed": cell.scenario_seed, "plant": cell.plant,
                       "config": cell.config.to_dict(), "metrics": metrics})
 
@@ -335,12 +271,38 @@ def _load(path: Path, key: str) -> dict | None:
     return data["metrics"]
 
 
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`run_cells`: ``done`` of ``total`` cells are stored, a rerun resumes from them."""
+
+    def __init__(self, done: int, total: int):
+        super().__init__(f"interrupted; {done} of {total} cells done, rerun to resume")
+        self.done, self.total = done, total
+
+
 def _init_worker() -> None:
-    """Pool initializer: one BLAS and one numba thread in the worker."""
+    """Pool initializer: one BLAS and one numba thread in the worker, Ctrl-C left to the parent (which stops
+    the pool), and a thread lock for tqdm's bars (its default is a multiprocessing lock, which a stopped
+    worker would leave registered: "leaked semaphore objects" at exit)."""
     import numba
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    tqdm.set_lock(threading.RLock())
     numba.set_num_threads(1)
     threadpool_limits(1)
+
+
+@contextmanager
+def _ctrl_c_ignored() -> Iterator[None]:
+    """SIGINT ignored in this process meanwhile (in the main thread only), so that the workers started
+    meanwhile inherit it ignored from their first instruction (a Ctrl-C reaches the whole process group)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 @contextmanager
@@ -405,6 +367,8 @@ def run_cells(cells: Sequence[Cell], out_dir: str | os.PathLike, workers: int = 
         An exception raised by a cell stops the sweep (the cells finished so far stay stored) and
         is raised again here.
     :raises ImportError: for ``ray`` without the extra installed (with the install hint).
+    :raises SweepInterrupted: on Ctrl-C (a ``KeyboardInterrupt``: the workers are stopped, the cells
+        finished so far stay stored).
     """
     _check_backend(backend, workers, address)
     folder = Path(out_dir) / "cells"
@@ -416,7 +380,19 @@ def run_cells(cells: Sequence[Cell], out_dir: str | os.PathLike, workers: int = 
         if metrics is not None:
             done[key] = metrics
     todo = [unique[key] for key in unique if key not in done]
-    with tqdm(total=len(unique), initial=len(done), desc=desc, unit="cell") as bar:
+    try:
+        _run_todo(todo, done, folder, workers, desc, backend, address, len(unique))
+    except KeyboardInterrupt:
+        raise SweepInterrupted(len(done), len(unique)) from None
+    results = [done[cell.key] for cell in cells]
+    write_episodes(Path(out_dir) / EPISODES_FILE, cells, results)
+    return results
+
+
+def _run_todo(todo: list[Cell], done: dict[str, dict], folder: Path, workers: int, desc: str, backend: str,
+              address: str | None, total: int) -> None:
+    """Run ``todo`` on ``backend``, storing each result in ``folder`` and ``done`` as it arrives."""
+    with tqdm(total=total, initial=len(done), desc=desc, unit="cell") as bar:
 
         def finished(cell: Cell, metrics: dict) -> None:
             _store(cell, folder / f"{cell.key}.json", metrics)
@@ -431,26 +407,34 @@ def run_cells(cells: Sequence[Cell], out_dir: str | os.PathLike, workers: int = 
                     finished(cell, simulate_cell(cell))
         else:
             _run_pool(todo, workers, finished)
-    results = [done[cell.key] for cell in cells]
-    write_episodes(Path(out_dir) / EPISODES_FILE, cells, results)
-    return results
 
 
 def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], None]) -> None:
-    """Run ``todo`` over a spawn process pool, calling ``finished`` as each result arrives."""
+    """Run ``todo`` over a spawn process pool, calling ``finished`` as each result arrives.  On Ctrl-C the
+    queued cells are cancelled and the workers (which ignore it) terminated."""
+    before = set(multiprocessing.active_children())
     with _single_threaded_children(), ProcessPoolExecutor(
             max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker) as pool:
-        futures = {pool.submit(simulate_cell, cell): cell for cell in todo}
-        pending = set(futures)
-        while pending:
-            ready, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in ready:
-                if fut.exception() is not None:
-                    for other in pending:
-                        other.cancel()
-                    raise fut.exception()
-                finished(futures[fut], fut.result())
+        try:
+            with _ctrl_c_ignored():  # the workers start during the submits
+                futures = {pool.submit(simulate_cell, cell): cell for cell in todo}
+            pending = set(futures)
+            while pending:
+                ready, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in ready:
+                    if fut.exception() is not None:
+                        for other in pending:
+                            other.cancel()
+                        raise fut.exception()
+                    finished(futures[fut], fut.result())
+        except KeyboardInterrupt:
+            # stop the workers first: the pool then fails what is left and cleans up as for a lost worker
+            for child in set(multiprocessing.active_children()) - before:
+                child.terminate()
+                child.join()
+            pool.shutdown(wait=True)
+            raise
 
 
 def _import_ray():

@@ -9,16 +9,16 @@ observer, Kalman filter) at three kinds of channel point (:mod:`cavenv.v2v_chann
 * no V2V: ``v2v_range`` = 0 m, with Bernoulli drops of :data:`NO_V2V_DROP_RATE`.
 
 Each point is repeated over ``seeds`` draws of the noise and the channel on the same traffic:
-the scenario of seed :data:`~eval.reproduce.REPRODUCE_SEED`, with the key of its noise and
+the scenario of seed :data:`~cavftc.eval.reproduce.REPRODUCE_SEED`, with the key of its noise and
 channel draws taken from seed ``s = 0 .. seeds - 1`` (``Cell.scenario_seed`` of
-:mod:`eval.sweep_engine`).  At every point and seed the nominal controller also runs the config
+:mod:`cavftc.eval.sweep_engine`).  At every point and seed the nominal controller also runs the config
 without its fault: fault-free traffic has to stay safe at every channel point, however stale
 the links (issue 8).
 
-Every run is a cell of :mod:`eval.sweep_engine`, which keys, stores (``<out>/cells/<key>.json``,
+Every run is a cell of :mod:`cavftc.eval.sweep_engine`, which keys, stores (``<out>/cells/<key>.json``,
 atomically), resumes and parallelises the runs: an interrupted sweep resumes where it stopped,
 and a cell file that cannot be read is recomputed with a warning naming it.  Measured per run
-(:func:`eval.sweep_engine.cell_metrics`):
+(:func:`cavftc.eval.sweep_engine.cell_metrics`):
 
 * ``diag_rmse`` [m/s^2]: RMS of f_hat - f of the faulty vehicle while it drives after the onset;
 * ``detection_delay_s`` [s]: declaration minus onset (NaN when the fault is not declared after
@@ -43,12 +43,13 @@ from cavenv import make_config
 from cavenv.atomic_io import write_text
 from cavenv.config import CAVConfig
 from cavenv.reporting import csv_text, pyplot
+from cavftc.presets import preset_path
 
 from .reproduce import REPRODUCE_SEED
 from .run_example import rows_table
 from .sweep_engine import Cell, run_cells
 
-UNCERTAINTY_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "uncertainty.yaml"
+UNCERTAINTY_CONFIG = preset_path("uncertainty.yaml")
 DROP_RATES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 0.9)
 DELAYS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.5, 1.0)  # [s]
 NO_V2V_DROP_RATE = 0.01  # Bernoulli drops of the no-V2V point (v2v_range = 0)

@@ -2,7 +2,7 @@
 # Quick start, tests: set up .venv with every extra, lint, and run the whole test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh dev,sumo,highway,rl,marl,ray
+bash scripts/setup.sh dev,sumo,highway,rl,marl,ray,docs
 .venv/bin/ruff check .
 set +e
 .venv/bin/python -m pytest "$@"

@@ -3,6 +3,8 @@ independent (numpy) evaluation of the planned speed profiles."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -67,13 +69,40 @@ def same_values(a, b) -> bool:
 
 
 class CountingSimulateCell:
-    """A stand-in for ``eval.sweep_engine.simulate_cell`` that counts its calls (monkeypatch it in)."""
+    """A stand-in for ``cavftc.eval.sweep_engine.simulate_cell`` that counts its calls (monkeypatch it in)."""
 
     def __init__(self):
-        from eval import sweep_engine
+        from cavftc.eval import sweep_engine
 
         self.calls, self.real = 0, sweep_engine.simulate_cell
 
     def __call__(self, cell) -> dict:
         self.calls += 1
         return self.real(cell)
+
+
+# Warnings the libraries' checkers give on this project's envs, each for a known reason (pattern -> reason).
+CHECKER_WARNINGS = {
+    "recommend using a symmetric and normalized space": "Gymnasium's advice: the centralised view's action is "
+                                                        "Delta r [m] (a normalised view exists: normalize_actions)",
+    r"reset options \['options'\] ignored": "PettingZoo's api_test resets with an unknown option; the env says so",
+    "Observation numpy array is all zeros": "the fixed-agent view's observation of a slot whose vehicle has not "
+                                            "entered yet",
+    "demand: only": "a 5 s horizon cannot schedule the whole batch (UnmetDemandWarning)",
+}
+
+
+@contextlib.contextmanager
+def known_warnings(*patterns: str):
+    """Record every warning of the block and fail on any that matches none of ``patterns`` (keys of
+    :data:`CHECKER_WARNINGS`), so a checker's new complaint is seen instead of silenced."""
+    import re
+    import warnings
+
+    unexplained = [p for p in patterns if p not in CHECKER_WARNINGS]
+    assert unexplained == [], f"say why in CHECKER_WARNINGS: {unexplained}"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield caught
+    unknown = sorted({str(w.message) for w in caught if not any(re.search(p, str(w.message)) for p in patterns)})
+    assert unknown == [], unknown

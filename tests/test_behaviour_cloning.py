@@ -1,4 +1,4 @@
-"""Behaviour cloning of the CBF-QP (training.behaviour_cloning): the labels invert the action map, a run
+"""Behaviour cloning of the CBF-QP (cavftc.training.behaviour_cloning): the labels invert the action map, a run
 is reproducible and resumable, and its policy runs as a controller."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 pytest.importorskip("torch", reason="needs the 'rl' extra (torch)")
 
 from cavenv.rollout import rollout  # noqa: E402
-from controllers.learned import ActionMap, LearnedPolicy  # noqa: E402
-from training.behaviour_cloning import label_actions, train_cloning  # noqa: E402
-from training.train_config import TrainConfig  # noqa: E402
+from cavftc.controllers.learned import ActionMap, LearnedPolicy  # noqa: E402
+from cavftc.training.behaviour_cloning import label_actions, train_cloning  # noqa: E402
+from cavftc.training.train_config import TrainConfig  # noqa: E402
 
 TINY = {"method": "cloning", "seed": 1, "speedup": 5.0, "deadzone": 0.3, "eval_episodes": 2,
         "env": {"horizon": 12.0, "max_delta_r": 1000.0, "demand": {"n_min": 2, "n_max": 4}},
@@ -45,7 +45,7 @@ def test_a_run_is_reproducible_resumable_and_its_policy_drives(tmp_path):
     policy = LearnedPolicy.load(first.policy)
     assert policy.route_features and policy.meta["rounds"] == 1 and policy.meta["samples"] == first.samples
     # the learning curve: one held-out evaluation per round, against nominal, FTC and CBF-QP
-    from training.learning_curve import read_evaluations, read_references
+    from cavftc.training.learning_curve import read_evaluations, read_references
 
     rows = read_evaluations(tmp_path / "a")
     assert [r["samples"] for r in rows][-1] == first.samples and len(rows) == 2
@@ -84,7 +84,7 @@ def test_a_policy_reads_the_set_point_offset_relative_to_its_loops_lead():
     """With meta ahead_scale = lead, r*_p - p is divided by the steady lead (k_d/k_p) M of the config
     the policy runs on: a cruising car of the slow loop (lead 53.6 m) reads as one of the paper's (26.8 m)."""
     from cavenv.config import CAVConfig
-    from controllers.learned import AHEAD, steady_lead
+    from cavftc.controllers.learned import AHEAD, steady_lead
 
     fast, slow = CAVConfig(), CAVConfig(vehicle={"kp": 0.25, "kd": 1.0})
     assert steady_lead(fast) == pytest.approx(2.0 * fast.speed_limit) and steady_lead(slow) == 2 * steady_lead(fast)
@@ -112,8 +112,8 @@ def test_a_policy_reads_the_set_point_offset_relative_to_its_loops_lead():
 
 def test_demonstrations_of_other_loop_gains_are_recorded_in_the_training_loops_scale():
     from cavenv.config import CAVConfig
-    from controllers.learned import AHEAD
-    from training.behaviour_cloning import Demonstrations
+    from cavftc.controllers.learned import AHEAD
+    from cavftc.training.behaviour_cloning import Demonstrations
 
     class Spy(Demonstrations):
         raw: list
@@ -133,7 +133,7 @@ def test_demonstrations_of_other_loop_gains_are_recorded_in_the_training_loops_s
 
 
 def test_a_share_of_the_demonstration_episodes_has_poisson_arrivals(monkeypatch):
-    from training import behaviour_cloning as bc
+    from cavftc.training import behaviour_cloning as bc
 
     seen = []
     real = bc.rollout

@@ -1,50 +1,63 @@
-"""Tests of eval.bench: the quick bench runs, writes its JSON and the CLI wraps it (no speed thresholds)."""
+"""Tests of cavftc.eval.bench on a tiny run: the JSON it writes has its schema, the sections asked for ran
+(with what they need), bad sections are refused, and the CLI wraps it.  No speed is judged here: the
+figures are in the README, measured by ``cavftc bench``."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 
-from eval import bench
-from eval.cli import main
+import pytest
 
-MACHINE_KEYS = {"cpu_count", "python", "numpy", "numba", "platform"}
+from cavftc.eval import bench
+from cavftc.eval.cli import main
 
-
-def _check_payload(data: dict) -> None:
-    assert MACHINE_KEYS <= set(data["machine"])
-    assert data["machine"]["cpu_count"] >= 1
-    results, figures = data["results"], data["figures"]
-    rl = importlib.util.find_spec("stable_baselines3") is not None
-    for key in bench.INTERNAL_KEYS:
-        if not rl and key in (bench.KEY_PPO, bench.KEY_PPO_ENV_SHARE):  # the 'rl' extra is missing: skipped, said so
-            assert results[key]["status"] == "skipped" and "'rl' extra" in results[key]["note"]
-            continue
-        value = figures[key]
-        assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
-        row = results[key]
-        assert row["value"] == value and row["status"] == "ok"
-        assert {"system", "unit", "target", "note", "target_met"} <= set(row)
-    for key in bench.EXTERNAL_KEYS:  # skipped, not measured
-        assert results[key]["status"] == "skipped" and figures[key] is None
+MACHINE_KEYS = {"cpu_count", "python", "numpy", "numba", "platform", "cpu_model"}
+TOP_KEYS = {"created", "quick", "external", "sections", "seconds_per_figure", "warmup_seconds", "total_seconds",
+            "machine", "figures", "results"}
+ROW_KEYS = {"system", "value", "unit", "target", "note", "status", "target_met"}
 
 
-def test_run_bench_quick_writes_json(tmp_path, capsys):
+def _check_schema(data: dict, keys: set[str]) -> None:
+    assert set(data) == TOP_KEYS
+    assert MACHINE_KEYS <= set(data["machine"]) and data["machine"]["cpu_count"] >= 1
+    assert set(data["results"]) == keys == set(data["figures"])
+    for key, row in data["results"].items():
+        assert ROW_KEYS <= set(row), (key, set(row))
+        assert row["status"] in ("ok", "skipped", "failed")
+        assert data["figures"][key] == row["value"]
+        if row["status"] == "ok":
+            assert isinstance(row["value"], float) and math.isfinite(row["value"]), (key, row)
+            assert row["target_met"] in (None, True, False)
+
+
+def test_a_tiny_run_writes_its_json_with_the_schema(tmp_path, capsys):
     path = tmp_path / "sub" / "b.json"
-    returned = bench.run_bench(path, quick=True, external=False)
-    assert path.exists()
+    returned = bench.run_bench(path, quick=True, external=False, only=["kernel", "numpy"])
     data = json.loads(path.read_text())
-    assert data == returned
-    assert data["quick"] is True and data["external"] is False
-    _check_payload(data)
+    assert data == returned and data["quick"] is True and data["external"] is False
+    assert data["sections"] == ["kernel", "numpy"]  # numpy's scenarios were built, not reported
+    _check_schema(data, {bench.KEY_KERNEL, bench.KEY_NUMPY})
     assert not list(path.parent.glob("*.tmp"))  # the temporary file was moved into place
-    table = capsys.readouterr().out
-    assert table.startswith("| system | figure | unit | target | note |")
-    assert "plain numpy limit" in table and "skipped" in table
+    assert capsys.readouterr().out.startswith("| system | figure | unit | target | note |")
 
 
-def test_cli_bench_quick(tmp_path):
+def test_sections_bring_what_they_need_and_bad_ones_are_refused():
+    assert bench.bench_sections(["batched"]) == ["build", "numpy", "batched"]
+    assert bench.bench_sections(["highway-bridge"]) == ["highway-env", "highway-bridge"]
+    assert bench.bench_sections(None, external=False) == list(bench.SECTIONS)
+    assert bench.bench_sections(None) == list(bench.SECTIONS + bench.EXTERNAL_SECTIONS)
+    with pytest.raises(ValueError, match=r"only: \['kernal'\]; expected one or more of \['env', 'rollout'"):
+        bench.bench_sections(["kernal"])
+    with pytest.raises(ValueError, match=r"\['sumo'\] are external sections"):
+        bench.bench_sections(["sumo"], external=False)
+    with pytest.raises(ValueError, match="only"):
+        bench.bench_sections([])
+
+
+def test_cli_bench_only(tmp_path, capsys):
     path = tmp_path / "cli.json"
-    assert main(["bench", "--quick", "--skip-external", "--out", str(path)]) == 0
-    _check_payload(json.loads(path.read_text()))
+    assert main(["bench", "--quick", "--skip-external", "--only", "env", "--out", str(path)]) == 0
+    _check_schema(json.loads(path.read_text()), {bench.KEY_ENV})
+    assert main(["bench", "--quick", "--only", "kernal", "--out", str(path)]) == 2
+    assert "only: ['kernal']" in capsys.readouterr().err

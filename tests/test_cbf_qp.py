@@ -15,8 +15,15 @@ from cavenv import CAVConfig, ControllerInput, rollout, summarize
 from cavenv.geometry import Intersection
 from cavenv.group_model import group_matrices, zoh
 from cavenv.schedule import build_scenario, time_to_reach
-from controllers import CBFSafetyFilter
-from controllers.cbf_qp import GEOMETRY_STEP, circle_cover, lane_rows, planned_arrival, true_barrier, virtual_lanes
+from cavftc.controllers import CBFSafetyFilter
+from cavftc.controllers.cbf_qp import (
+    GEOMETRY_STEP,
+    circle_cover,
+    lane_rows,
+    planned_arrival,
+    true_barrier,
+    virtual_lanes,
+)
 
 CFG = CAVConfig()
 V = CFG.vehicle
@@ -446,7 +453,7 @@ def test_faulty_paper_scenario_counts_and_rows():
 def test_filters_a_given_nominal_controller_and_passes_zero_when_safe():
     """Alone on the road no pair is constrained: the filter returns the nominal increments it filters
     (FixedTheta: 0 without a fault), up to the speed row, which acts by < 1 mm as the car settles at M."""
-    from controllers.baselines import FixedTheta
+    from cavftc.controllers.baselines import FixedTheta
 
     cfg = CAVConfig.from_yaml("configs/fault_free.yaml").replace(horizon=5.0, demand={"n_min": 1, "n_max": 1})
     ctrl = CBFSafetyFilter(nominal=FixedTheta(0.3))

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
+from conftest import known_warnings
 from gymnasium.utils.env_checker import check_env
 
 from cavenv.centralised import CentralisedEnv
 
 
 def test_gymnasium_check_env():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # advice on action scaling and render modes, not failures
+    with known_warnings("recommend using a symmetric and normalized space") as caught:
         check_env(CentralisedEnv(horizon=10.0), skip_render_check=True)
+    assert len(caught) == 1  # that one, and nothing else
 
 
 def test_spaces_stack_every_vehicle_slot():

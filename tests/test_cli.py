@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cavenv.rollout import Trajectory
-from eval.cli import main
+from cavftc.eval.cli import main
 
 
 def test_run_writes_summary_trajectory_and_pictures(tmp_path, capsys):
@@ -33,7 +33,7 @@ def test_run_takes_any_registered_controller_and_refuses_others(tmp_path, capsys
 
 def test_the_highway_plant_without_its_extra_is_refused_before_running(tmp_path, capsys, monkeypatch):
     from cavenv import highway_bridge
-    from eval.eval_sweep import EvalConfig, run_eval
+    from cavftc.eval.eval_sweep import EvalConfig, run_eval
 
     def missing():
         raise ImportError(highway_bridge.MISSING_EXTRA)
@@ -122,3 +122,43 @@ def test_unwritable_out_folder(tmp_path, capsys):
     assert main(["run", "--out", str(locked / "run")]) == 2
     err = capsys.readouterr().err
     assert f"cavftc run: error: argument --out: {locked}/run: the folder {locked} is not writable" in err
+
+
+def test_ctrl_c_on_a_sweep_says_what_is_kept_and_exits_130(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) during a 2-worker safety sweep:
+    one line with the count of stored cells, exit 130, no traceback from the parent or the workers; the
+    stored cells are the ones the line counts."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "safety"
+    proc = subprocess.Popen([sys.executable, "-m", "cavftc.eval.cli", "safety", "--draws", "40", "--workers", "2",
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "TQDM_DISABLE": "1"})
+    deadline = time.monotonic() + 300
+    while not list((out / "cells").glob("*.json")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "SystemError" not in err, err
+    last = err.strip().splitlines()[-1]
+    said = re.fullmatch(r"cavftc safety: interrupted; (\d+) of 120 cells done, rerun to resume", last)
+    assert said, err
+    assert int(said.group(1)) == len(list((out / "cells").glob("*.json"))) >= 1
+
+
+def test_ctrl_c_elsewhere_says_what_a_rerun_does(monkeypatch, capsys):
+    from cavftc.eval import reproduce
+
+    def interrupted(**_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(reproduce, "run_reproduce", interrupted)
+    assert main(["reproduce"]) == 130
+    said = capsys.readouterr().err.strip()
+    assert said == "cavftc reproduce: interrupted; nothing was kept of the unfinished run, rerun it"

@@ -10,11 +10,11 @@ import pytest
 from cavenv import CAVConfig, make_config, rollout, summarize
 from cavenv.group_model import group_discrete
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
-from controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
-from controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
-from controllers.nominal import NominalController
-from controllers.prediction import predict_window
-from eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
+from cavftc.controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
+from cavftc.controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
+from cavftc.controllers.nominal import NominalController
+from cavftc.controllers.prediction import predict_window
+from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
 REPRO = make_config(REPRODUCE_CONFIG)
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -35,7 +35,7 @@ def random_faults(n: int, seed: int = 0) -> list[tuple[CAVConfig, int]]:
     return out
 
 
-# Two draws of the held-out safety sweep (root seed 551177, draws 9 and 69) as eval.safety_sweep
+# Two draws of the held-out safety sweep (root seed 551177, draws 9 and 69) as cavftc.eval.safety_sweep
 # drew them at b74372a, pinned here field by field so that they do not change with the sweep's
 # distribution: both FTC-only collisions of that sweep (on the unlimited plant), each after the
 # faulty vehicle had left.
@@ -402,7 +402,7 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(in
     8): 372 (lossy, loss of effectiveness) kept a plan whose linear prediction said the cars stayed apart
     while its commands were past the actuators' reach; 686 (ideal, ramp) released a car it had pushed
     ahead of its reservation the moment the faulty one left, into a crossing car."""
-    from eval.safety_sweep import sample_draw
+    from cavftc.eval.safety_sweep import sample_draw
 
     d = sample_draw(4242, index)
     cfg = d.config()

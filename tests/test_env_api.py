@@ -3,11 +3,9 @@ spaces, agents joining and leaving, rewards with known answers and parity with r
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
-from conftest import same_values
+from conftest import known_warnings, same_values
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from cavenv import cavftc_v0, rollout
@@ -30,8 +28,7 @@ def test_parallel_api_test_batch():
 
 
 def test_parallel_api_test_poisson():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with known_warnings(r"reset options \['options'\] ignored"):
         parallel_api_test(cavftc_v0.parallel_env(POISSON_SHORT), num_cycles=450)
 
 
@@ -40,8 +37,7 @@ def test_parallel_seed_test():
 
 
 def test_aec_api_test():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with known_warnings(r"reset options \['options'\] ignored", "demand: only"):
         api_test(cavftc_v0.env(horizon=5.0), num_cycles=60)
 
 

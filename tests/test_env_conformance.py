@@ -17,7 +17,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
-from conftest import same_values
+from conftest import known_warnings, same_values
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, seed_test
 
 from cavenv import cavftc_v0
@@ -29,6 +29,9 @@ POISSON_SHORT = {"demand": {"mode": "poisson", "rate": 0.3, "n_max": 14}, "horiz
                  "intersection": {"approach_length": 50.0, "exit_length": 10.0}}
 # PettingZoo's warnings of a parallel env whose dicts do not match its live agents
 AGENT_WARNINGS = ("Live agent was not given", "but was dead last turn", "No agents present")
+# the known checker warnings these tests accept (conftest.CHECKER_WARNINGS says why)
+_WHY = (r"reset options \['options'\] ignored", "Observation numpy array is all zeros", "demand: only",
+        "recommend using a symmetric and normalized space")
 
 
 # ---------------------------------------------------------------------- fixed_agents: API tests
@@ -43,8 +46,7 @@ def test_parallel_api_test_fixed_agents(config):
 
 
 def test_aec_api_test_fixed_agents():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # e.g. "all zeros" for the observation of an absent agent
+    with known_warnings(*_WHY[:3]):
         api_test(cavftc_v0.env(horizon=5.0, **FIXED), num_cycles=60)
 
 
@@ -105,8 +107,7 @@ def test_pettingzoo_max_cycles_test(view):
     kw = VIEWS[view]
     module = types.SimpleNamespace(parallel_env=_seeded(functools.partial(cavftc_v0.parallel_env, **kw), 0),
                                    env=_seeded(functools.partial(cavftc_v0.env, **kw), 0))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with known_warnings(*_WHY):
         max_cycles_test(module)
 
 
@@ -149,9 +150,9 @@ def test_gymnasium_check_env_with_render_and_an_episode_through_make():
     from gymnasium.utils.env_checker import check_env
 
     env = gymnasium.make("cavftc/Centralised-v0", render_mode="rgb_array")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # check_env's notes on bounds that are not +-inf, etc.
+    with known_warnings(_WHY[3]) as caught:
         check_env(env.unwrapped)  # with the render check
+    assert len(caught) == 1
     # a whole default episode through make()'s wrappers (order enforcing, passive env checker)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs) and isinstance(info, dict)

@@ -5,7 +5,6 @@ config refuses bad input naming the field, the tables' statistics, and the CLI e
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
 import os
@@ -21,11 +20,12 @@ import pytest
 from conftest import CountingSimulateCell, same_values
 
 from cavenv.config import CAVConfig
-from eval import eval_sweep, sweep_engine
-from eval.cli import main
-from eval.eval_sweep import EvalConfig, paired_rows, summary_markdown, summary_rows
-from eval.statistics import wilson_interval
-from eval.sweep_engine import Cell, episode_rows, read_episodes, run_cells, write_episodes
+from cavftc.controllers import registry
+from cavftc.eval import eval_sweep, sweep_engine
+from cavftc.eval.cli import main
+from cavftc.eval.eval_sweep import EvalConfig, paired_rows, summary_markdown, summary_rows
+from cavftc.eval.statistics import wilson_interval
+from cavftc.eval.sweep_engine import Cell, episode_rows, read_episodes, run_cells, write_episodes
 
 ROOT = Path(__file__).resolve().parent.parent
 REPRODUCE = str(ROOT / "configs" / "reproduce.yaml")
@@ -157,7 +157,7 @@ def test_labels_are_not_part_of_the_key():
 _KILLED_SWEEP = """
 import sys
 from cavenv.config import CAVConfig
-from eval.sweep_engine import Cell, run_cells
+from cavftc.eval.sweep_engine import Cell, run_cells
 cfg = CAVConfig.from_yaml(sys.argv[1]).replace(horizon=12.0)
 run_cells([Cell(cfg, "ftc", s) for s in range(int(sys.argv[3]))], sys.argv[2], workers=2)
 """
@@ -210,7 +210,7 @@ def test_a_controller_that_raises_stops_the_sweep_and_the_rerun_finishes_it(tmp_
         def act(self, obs):
             return np.zeros((obs.X.shape[0], 2))
 
-    monkeypatch.setitem(sweep_engine.CONTROLLERS, "flaky", Failing)
+    monkeypatch.setitem(registry.FACTORIES, "flaky", Failing)
     cells = [Cell(SHORT, "flaky", s) for s in range(5)]
     with pytest.raises(RuntimeError, match="controller failed"):
         run_cells(cells, tmp_path)
@@ -303,11 +303,8 @@ def test_every_scenario_runs_on_every_plant_and_the_plant_keys_only_highway_cell
     kernel, highway = cells[0], cells[len(cells) // 2]
     assert (kernel.config, kernel.controller, kernel.seed) == (highway.config, highway.controller, highway.seed)
     assert kernel.key != highway.key
-    # a kernel cell's key is the key of before plants existed (its cached cells stay valid)
-    before = json.dumps({"config": kernel.config.to_dict(), "controller": "nominal", "seed": kernel.seed,
-                         "scenario_seed": None, "results_version": sweep_engine.RESULTS_VERSION,
-                         "controller_fingerprint": None}, sort_keys=True)
-    assert kernel.controller == "nominal" and kernel.key == hashlib.sha256(before.encode()).hexdigest()
+    # a kernel cell is the plain cell of its config, controller and seed
+    assert kernel.controller == "nominal" and kernel.key == Cell(kernel.config, "nominal", kernel.seed).key
     assert EvalConfig.from_dict(_spec()).cells()[0].key == kernel.key
     # a single plant names nothing, and is the plant its cells run on
     alone = EvalConfig.from_dict(_spec(plants=["highway"]))
@@ -542,8 +539,8 @@ def test_the_cli_refuses_bad_eval_arguments(tmp_path, capsys):
 def test_every_registered_controller_builds_under_its_own_name():
     from cavenv.controller import Controller
 
-    for name, factory in sweep_engine.CONTROLLERS.items():
-        controller = factory()
+    for name in registry.controller_names():
+        controller = registry.make_controller(name)
         if name == "nominal":
             assert controller is None  # Delta r = 0
         else:
@@ -571,7 +568,7 @@ def test_a_family_over_a_categorical_parameter_is_plotted(tmp_path):
 
 
 def test_a_scenario_may_run_a_subset_of_the_controllers(tmp_path):
-    from eval.eval_sweep import EvalConfig, paired_rows, summary_rows
+    from cavftc.eval.eval_sweep import EvalConfig, paired_rows, summary_rows
 
     spec = {"overrides": {"horizon": 4.0, "demand": {"n_min": 2, "n_max": 2}}, "controllers": ["nominal", "local"],
             "seeds": 2, "root_seed": 1,

@@ -116,7 +116,7 @@ def test_reset_and_step_reject_bad_input():
         cavftc_v0.vector_env(num_scenarios=0)
 
 
-@pytest.mark.parametrize("module", ["cavenv.gymnasium_vector_env", "cavenv.vector_env"])
+@pytest.mark.parametrize("module", ["cavenv.gymnasium_vector_env", "cavenv.vector_env", "cavenv.cavftc_v0"])
 def test_the_module_examples_run(module):
     import doctest
     import importlib

@@ -17,7 +17,7 @@ from cavenv.geometry import C_KIND, C_LBOX, C_LIN, C_LTOT, Intersection  # noqa:
 from cavenv.highway_bridge import highway_network, run_highway, summarize_highway  # noqa: E402
 from cavenv.rollout import Trajectory, rollout  # noqa: E402
 from cavenv.status import CRASHED, DRIVING, EXITED  # noqa: E402
-from eval.sweep_engine import cell_metrics  # noqa: E402
+from cavftc.eval.sweep_engine import cell_metrics  # noqa: E402
 
 REPRODUCE = "configs/reproduce.yaml"
 SEED = 688  # the seed of `cavftc reproduce`
@@ -145,8 +145,8 @@ def test_same_seed_same_result(tmp_path):
 def test_controllers_run_unchanged():
     """The constraint-aware FTC runs unchanged on highway-env and, as on our plant, gets every CAV
     of the paper's example across (measured: J 382.9 against our 378.9); CBF-QP runs to the end."""
-    from controllers.cbf_qp import CBFSafetyFilter
-    from controllers.collaborative_ftc import CollaborativeFTC
+    from cavftc.controllers.cbf_qp import CBFSafetyFilter
+    from cavftc.controllers.collaborative_ftc import CollaborativeFTC
 
     run = run_highway(REPRODUCE, CollaborativeFTC(), SEED)
     s = summarize_highway(run)
@@ -175,9 +175,9 @@ TINY_EVAL = {"base": "configs/reproduce.yaml",
 
 
 def test_an_eval_runs_every_scenario_on_both_plants(tmp_path):
-    from controllers.collaborative_ftc import CollaborativeFTC
-    from eval.eval_sweep import EvalConfig, run_eval
-    from eval.sweep_engine import read_episodes
+    from cavftc.controllers.collaborative_ftc import CollaborativeFTC
+    from cavftc.eval.eval_sweep import EvalConfig, run_eval
+    from cavftc.eval.sweep_engine import read_episodes
 
     ecfg = EvalConfig.from_dict(TINY_EVAL, folder=".")
     out = run_eval(ecfg, tmp_path, workers=1)
@@ -203,7 +203,7 @@ def test_cavftc_run_on_highway_writes_a_gif_drawn_by_highway_env(tmp_path):
     import yaml
     from PIL import Image
 
-    from eval.cli import main
+    from cavftc.eval.cli import main
 
     cfg = tmp_path / "short.yaml"
     cfg.write_text(yaml.safe_dump({**yaml.safe_load(open(REPRODUCE)), "horizon": 4.0}))
@@ -245,7 +245,7 @@ def test_highway_frames_are_north_up_with_our_colours():
 
 
 def test_the_bench_measures_the_bridge_beside_highway_env():
-    from eval import bench
+    from cavftc.eval import bench
 
     reference = bench._bench_highway(0.1, 0.0)
     row = bench._bench_highway_bridge(0.1, 0.0, reference)

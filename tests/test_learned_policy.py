@@ -14,7 +14,7 @@ from conftest import single_vehicle
 
 from cavenv import rollout, summarize
 from cavenv.config import CAVConfig
-from controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy, hold_margin
+from cavftc.controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy, hold_margin
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -36,7 +36,7 @@ def test_the_shipped_policy_runs_without_torch():
     """In a fresh interpreter: load the policy and drive one short episode; torch never imported."""
     code = ("import sys\n"
             "from cavenv import rollout, summarize\n"
-            "from controllers.learned import LearnedPolicy\n"
+            "from cavftc.controllers.learned import LearnedPolicy\n"
             "pol = LearnedPolicy.shipped()\n"
             "cfg = pol.meta['train_config']['env']\n"
             "from cavenv.config import CAVConfig\n"
@@ -73,7 +73,7 @@ def test_the_shipped_policy_drives_the_paper_example_on_its_slow_loop():
 def _constant_policy(cfg, a):
     """A policy whose output is ``a`` whatever it observes (zero weights, bias a)."""
     from cavenv.geometry import C_LTOT, Intersection
-    from controllers.learned import observation_scale
+    from cavftc.controllers.learned import observation_scale
 
     scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
     return LearnedPolicy([(np.zeros((4, len(scale))), np.zeros(4)), (np.zeros((1, 4)), np.array([a]))], scale,

@@ -1,4 +1,4 @@
-"""The oracle_brake bound (controllers.oracle_brake): who brakes, that it brakes within the plant's
+"""The oracle_brake bound (cavftc.controllers.oracle_brake): who brakes, that it brakes within the plant's
 limit, and that it avoids the collisions nominal has where braking in time can."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 from cavenv import CAVConfig, rollout, summarize
 from cavenv.controller import ControllerInput
 from cavenv.geometry import Intersection
-from controllers.oracle_brake import OracleBrake
+from cavftc.controllers.oracle_brake import OracleBrake
 
 PAPER = CAVConfig.from_yaml("configs/paper.yaml").replace(max_delta_r=1000.0, horizon=40.0)
 

@@ -17,7 +17,7 @@ from cavenv import Controller, Trajectory, rollout, summarize
 from cavenv.config import CAVConfig
 from cavenv.simulator import CRASHED, DRIVING, EXITED, WAITING, SimParams, current_setpoints
 from cavenv.vehicle_limits import LIMIT_ACCEL, LIMIT_BRAKE, LIMIT_GOVERNOR
-from controllers.nominal import NominalController
+from cavftc.controllers.nominal import NominalController
 
 CFG = CAVConfig.from_dict({"demand": {"mode": "poisson", "rate": 0.2, "n_min": 1, "n_max": 8}, "horizon": 8.0,
                            "faults": [{"vehicle": 0, "onset": 2.0, "kind": "bias", "magnitude": -0.5}]})

@@ -1,4 +1,4 @@
-"""Route features of the learned policy (controllers.route_features): known answers in one virtual lane."""
+"""Route features of the learned policy (cavftc.controllers.route_features): known answers in one virtual lane."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from cavenv.config import make_config
 from cavenv.controller import ControllerInput
-from controllers.route_features import FEATURE_NAMES, N_FEATURES, RouteFeatures
+from cavftc.controllers.route_features import FEATURE_NAMES, N_FEATURES, RouteFeatures
 
 OWN = {name: k for k, name in enumerate(FEATURE_NAMES)}
 

@@ -13,9 +13,9 @@ from cavenv.adaptive_observer import design_observer
 from cavenv.diagnosis import run_observer
 from cavenv.group_model import DiscreteVehicle, speed_floor
 from cavenv.metrics import contact_rows
-from controllers.collaborative_ftc import CollaborativeFTC
-from eval.reproduce import REPRODUCE_CONFIG
-from eval.uncertainty_sweep import UNCERTAINTY_CONFIG
+from cavftc.controllers.collaborative_ftc import CollaborativeFTC
+from cavftc.eval.reproduce import REPRODUCE_CONFIG
+from cavftc.eval.uncertainty_sweep import UNCERTAINTY_CONFIG
 
 REPRO = make_config(REPRODUCE_CONFIG)
 

@@ -15,11 +15,11 @@ from scipy import stats
 from cavenv.config import CAVConfig
 from cavenv.geometry import Intersection
 from cavenv.schedule import build_scenario
-from eval import safety_sweep, sweep_engine
-from eval.cli import _parser
-from eval.safety_sweep import sample_draw
-from eval.statistics import bootstrap_mean_ci, wilson_interval
-from eval.sweep_engine import Cell, run_cells
+from cavftc.eval import safety_sweep, sweep_engine
+from cavftc.eval.cli import _parser
+from cavftc.eval.safety_sweep import sample_draw
+from cavftc.eval.statistics import bootstrap_mean_ci, wilson_interval
+from cavftc.eval.sweep_engine import Cell, run_cells
 
 SHORT = CAVConfig.from_yaml("configs/reproduce.yaml").replace(horizon=20.0)  # fault on vehicle 8 at 5 s
 
@@ -29,16 +29,18 @@ def _same(a: list[dict], b: list[dict]) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
-def test_a_cell_key_covers_config_controller_seed_and_version(monkeypatch):
+def test_a_cell_key_covers_config_controller_params_seed_and_code(monkeypatch):
     cell = Cell(SHORT, "ftc", 3)
     assert len(cell.key) == 64 and cell.key == Cell(SHORT.replace(), "ftc", 3).key
     others = {Cell(SHORT, "nominal", 3).key, Cell(SHORT, "ftc", 4).key,
               Cell(SHORT.replace(channel={"drop_rate": 0.1, "drop_model": "bernoulli"}), "ftc", 3).key}
     key = cell.key
     assert key not in others and len(others) == 3
-    monkeypatch.setattr(sweep_engine, "RESULTS_VERSION", sweep_engine.RESULTS_VERSION + 1)
+    assert Cell(SHORT, "ftc", 3, params={"window": 8.0}).key not in others | {key}
+    assert Cell(SHORT, "ftc", 3, params={}).key == key
+    monkeypatch.setattr(sweep_engine, "code_fingerprint", lambda: "0" * 64)  # other code
     assert cell.key != key
-    for bad in ({"controller": "oracle"}, {"seed": -1}, {"seed": 1.5}):
+    for bad in ({"controller": "oracle"}, {"seed": -1}, {"seed": 1.5}, {"params": {"windw": 8.0}}, {"params": 8}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             Cell(**{"config": SHORT, "controller": "ftc", "seed": 0, **bad})
 

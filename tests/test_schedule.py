@@ -110,7 +110,7 @@ def test_nominal_setpoint_of_a_free_vehicle(alone_cfg):
     r = nominal_setpoints(alone_cfg, sc, t)
     assert r.shape == (5, 1, 2)
     v, M = alone_cfg.vehicle, alone_cfg.speed_limit
-    # r*_p = s + (s'' + kd s') / kp with s = M (t - 2): the lead (kd/kp) v of DESIGN note 1
+    # r*_p = s + (s'' + kd s') / kp with s = M (t - 2): the lead (kd/kp) v of docs/design.md, note 1
     expected = np.where(t >= 2.0, M * (t - 2.0) + v.kd * M / v.kp, 0.0)
     np.testing.assert_allclose(r[:, 0, 0], expected, atol=1e-9)
     np.testing.assert_array_equal(r[:, 0, 1], 0.0)

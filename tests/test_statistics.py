@@ -1,4 +1,4 @@
-"""Tests of eval.statistics: Wilson intervals against textbook values, bootstrap intervals of the
+"""Tests of cavftc.eval.statistics: Wilson intervals against textbook values, bootstrap intervals of the
 mean, paired differences and the interquartile mean (known answers, coverage, shrinkage,
 degenerate samples without warnings), properties (hypothesis) and every bad input."""
 
@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from eval.statistics import (
+from cavftc.eval.statistics import (
     bootstrap_mean_ci,
     format_ci,
     format_rate,

@@ -1,4 +1,4 @@
-"""eval.sumo_reference: SUMO on the library's demand, geometry, routes, turn speeds and signal plan."""
+"""cavftc.eval.sumo_reference: SUMO on the library's demand, geometry, routes, turn speeds and signal plan."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from cavenv.config import make_config  # noqa: E402
 from cavenv.geometry import C_LBOX, C_R, Intersection  # noqa: E402
 from cavenv.schedule import UnmetDemandWarning, box_speed, build_scenario  # noqa: E402
 from cavenv.signal_plan import signal_plan  # noqa: E402
-from eval import sumo_reference as sr  # noqa: E402
+from cavftc.eval import sumo_reference as sr  # noqa: E402
 
 try:
     sr.sumo_binary("netconvert")

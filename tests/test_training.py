@@ -12,10 +12,10 @@ from cavenv import cavftc_v0  # noqa: E402
 from cavenv.metrics import summarize  # noqa: E402
 from cavenv.rollout import rollout  # noqa: E402
 from cavenv.vector_env import CAVFTCVectorEnv  # noqa: E402
-from controllers.learned import LearnedPolicy  # noqa: E402
-from training.fault_mix import FaultMix  # noqa: E402
-from training.sb3_vec_env import SlotVecEnv  # noqa: E402
-from training.train_config import TrainConfig  # noqa: E402
+from cavftc.controllers.learned import LearnedPolicy  # noqa: E402
+from cavftc.training.fault_mix import FaultMix  # noqa: E402
+from cavftc.training.sb3_vec_env import SlotVecEnv  # noqa: E402
+from cavftc.training.train_config import TrainConfig  # noqa: E402
 
 SMALL_ENV = {"horizon": 12.0, "demand": {"n_min": 2, "n_max": 4}}
 
@@ -63,7 +63,7 @@ def test_slot_vec_env_contract():
 def test_training_checkpoints_and_resumes_to_the_same_parameters(tmp_path):
     import torch
 
-    from training.ppo_trainer import train
+    from cavftc.training.ppo_trainer import train
 
     cfg = _tiny()
     whole = train(cfg, tmp_path / "whole", progress=False)
@@ -88,7 +88,7 @@ def test_training_checkpoints_and_resumes_to_the_same_parameters(tmp_path):
 
 
 def test_resume_refuses_a_missing_or_different_run(tmp_path):
-    from training.ppo_trainer import train
+    from cavftc.training.ppo_trainer import train
 
     with pytest.raises(ValueError, match="no checkpoint"):
         train(_tiny(), tmp_path / "none", resume=True, progress=False)
@@ -104,7 +104,7 @@ def test_learned_policy_loads_without_torch_or_pickle_and_matches_the_env_observ
     rng = np.random.default_rng(0)
     cfg = cavftc_v0.parallel_env(**SMALL_ENV).config
     from cavenv.geometry import C_LTOT, Intersection
-    from controllers.learned import observation_scale
+    from cavftc.controllers.learned import observation_scale
 
     D = 11 + 8 * cfg.n_neighbors + 1
     scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
@@ -156,7 +156,7 @@ def test_bad_train_config_names_the_field(bad, match):
 
 
 def test_cli_train_rejects_a_bad_config_and_resume_without_a_run(tmp_path, capsys):
-    from eval.cli import main
+    from cavftc.eval.cli import main
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("num_envs: 0\n")
@@ -169,7 +169,7 @@ def test_cli_train_rejects_a_bad_config_and_resume_without_a_run(tmp_path, capsy
 
 
 def test_the_action_map_brakes_by_a_fraction_of_the_lead_and_hurries_by_at_most_speedup():
-    from controllers.learned import ActionMap
+    from cavftc.controllers.learned import ActionMap
 
     a = np.array([-1.0, -0.75, -0.5, -0.2, 0.0, 0.5, 1.0, 3.0, -2.0, -1.0])
     ahead = np.array([54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 54.0, 10.0, -3.0])
@@ -195,7 +195,7 @@ def test_the_action_map_brakes_by_a_fraction_of_the_lead_and_hurries_by_at_most_
 def test_the_policy_maps_its_output_through_the_action_map():
     from cavenv.episode import controller_input
     from cavenv.geometry import C_LTOT, Intersection
-    from controllers.learned import AHEAD, hold_margin, observation_scale
+    from cavftc.controllers.learned import AHEAD, hold_margin, observation_scale
 
     env = cavftc_v0.parallel_env(**SMALL_ENV, max_delta_r=1000.0)
     env.reset(seed=2)
@@ -253,7 +253,7 @@ def test_the_policy_sees_wrecks_as_the_env_does(tmp_path):
     from cavenv.config import CAVConfig
     from cavenv.episode import controller_input
     from cavenv.geometry import C_LTOT, Intersection
-    from controllers.learned import observation_scale
+    from cavftc.controllers.learned import observation_scale
 
     cfg = CAVConfig.from_yaml(Path(__file__).parent.parent / "configs" / "reproduce.yaml").replace(horizon=22.0)
     env = cavftc_v0.parallel_env(fixed_agents=True, config=cfg)
@@ -282,7 +282,7 @@ def test_the_learners_reward_is_12_plus_the_closing_in_term_on_a_logged_episode(
     same Delta r); over the logged steps the rewards sum to that.  tau_0 = 20 s makes the term
     non-zero on some steps, where the term of the observation after the step differs."""
     from cavenv.objective import reward_scale
-    from controllers.learned import AHEAD, hold_margin
+    from cavftc.controllers.learned import AHEAD, hold_margin
 
     env = {**SMALL_ENV, "horizon": 20.0, "max_delta_r": 1000.0,
            "reward": {"delta_penalty": 0.0, "collision_penalty": 0.0, "speeding_penalty": 0.0}}

@@ -13,10 +13,10 @@ from conftest import CountingSimulateCell
 
 from cavenv import make_config
 from cavenv.counter_rng import draw_key
-from eval import sweep_engine, uncertainty_sweep
-from eval.cli import _parser, main
-from eval.reproduce import REPRODUCE_SEED
-from eval.sweep_engine import Cell
+from cavftc.eval import sweep_engine, uncertainty_sweep
+from cavftc.eval.cli import _parser, main
+from cavftc.eval.reproduce import REPRODUCE_SEED
+from cavftc.eval.sweep_engine import Cell
 
 BASE = make_config(uncertainty_sweep.UNCERTAINTY_CONFIG)
 

@@ -1,12 +1,12 @@
 r"""Behaviour cloning of the CBF-QP into the learned set-point law h(X_j) of (18), with DAgger.
 
-The teacher is :class:`controllers.cbf_qp.CBFSafetyFilter` over the nominal controller, on the
-plant with physical limits; the student is the MLP of :mod:`controllers.learned`, whose
+The teacher is :class:`cavftc.controllers.cbf_qp.CBFSafetyFilter` over the nominal controller, on the
+plant with physical limits; the student is the MLP of :mod:`cavftc.controllers.learned`, whose
 observation is the vehicle's own (:mod:`cavenv.observations`) followed by the route features of
-:mod:`controllers.route_features` (``meta["route_features"] = true``).
+:mod:`cavftc.controllers.route_features` (``meta["route_features"] = true``).
 
 **Labels.**  The teacher's set-point increment :math:`\Delta r_p` [m] is mapped into the action
-space of the :class:`~controllers.learned.ActionMap` (d_0 = ``deadzone``, d_+ = ``speedup``, the
+space of the :class:`~cavftc.controllers.learned.ActionMap` (d_0 = ``deadzone``, d_+ = ``speedup``, the
 lead :math:`\ell` and the hold margin m of that module), as the inverse of the map:
 
 .. math::
@@ -27,7 +27,7 @@ The student is fitted on the union of all rounds by a weighted squared error, we
 ``brake_weight`` on braking labels (:math:`a < -d_0`, a third of the samples) and 1 elsewhere,
 with Adam; its output is clipped to [-1, 1] as at evaluation.
 
-Episodes are drawn as PPO's are (:class:`training.fault_mix.FaultMix` on the env's scenarios):
+Episodes are drawn as PPO's are (:class:`cavftc.training.fault_mix.FaultMix` on the env's scenarios):
 episode e of round k from the rollout seed ``SeedSequence((seed, k, e))``; with
 ``cloning.loop_gains`` each episode also draws its loop's (k_p, k_d) uniformly from that list
 (from ``default_rng([episode seed, 1])``; the traffic is the same whatever the gains), so
@@ -57,9 +57,9 @@ from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, NEIGHBOUR_DIM, OWN_DIM, 
 from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
-from controllers.cbf_qp import CBFSafetyFilter
-from controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
-from controllers.route_features import FEATURE_SCALE, N_FEATURES
+from cavftc.controllers.cbf_qp import CBFSafetyFilter
+from cavftc.controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
+from cavftc.controllers.route_features import FEATURE_SCALE, N_FEATURES
 
 from .learning_curve import evaluate, plot_learning_curve, write_evaluations, write_references
 from .train_config import TrainConfig
@@ -84,9 +84,9 @@ def label_actions(dr_p: np.ndarray, ahead: np.ndarray, speed: np.ndarray, action
 
 
 def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
-    """The student's fixed input scales: :func:`controllers.learned.observation_scale` with the fault
+    """The student's fixed input scales: :func:`cavftc.controllers.learned.observation_scale` with the fault
     estimates divided by ``fault_scale`` [m/s^2] (O(1) for a stopped car, which the diagnosis threshold
-    would make -500), then :data:`controllers.route_features.FEATURE_SCALE`."""
+    would make -500), then :data:`cavftc.controllers.route_features.FEATURE_SCALE`."""
     s = observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
     s[F_HAT] = fault_scale
     s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + NEIGHBOUR_DIM * cav.n_neighbors:NEIGHBOUR_DIM] = fault_scale
@@ -240,7 +240,7 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
     """Rounds 0 .. ``cloning.dagger_rounds`` (module docstring); each round's demonstrations are written
     to ``out/round_k.npz`` and reused by a rerun of the same config (``out/config.json``); the policy
     of the last round is ``out/policy.npz``.  After each round the policy is evaluated on the held-out
-    episodes of :mod:`training.learning_curve` (``eval_episodes`` from ``eval_seed``; the references
+    episodes of :mod:`cavftc.training.learning_curve` (``eval_episodes`` from ``eval_seed``; the references
     nominal, FTC and CBF-QP once, ``reference.json``): ``evaluations.csv`` and ``learning_curve.png``
     (evaluation time is not counted in the result's ``seconds``)."""
     import json

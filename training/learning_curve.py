@@ -27,6 +27,7 @@ from cavenv.reporting import csv_text, pyplot
 from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
+from cavftc.controllers.registry import make_controller
 
 from .train_config import TrainConfig
 
@@ -57,18 +58,10 @@ def evaluate(controller: Controller | None, cfg: TrainConfig) -> dict:
 
 
 def reference_controller(name: str) -> Controller | None:
-    """A reference of :data:`REFERENCES` by name (imported on first use)."""
-    if name == "nominal":
-        return None
-    if name == "ftc":
-        from controllers.collaborative_ftc import CollaborativeFTC
-
-        return CollaborativeFTC()
-    if name == "cbf_qp":
-        from controllers.cbf_qp import CBFSafetyFilter
-
-        return CBFSafetyFilter()
-    raise ValueError(f"reference: {name!r} is not one of {list(REFERENCES)}")
+    """A reference of :data:`REFERENCES` by name (:func:`cavftc.controllers.registry.make_controller`)."""
+    if name not in REFERENCES:
+        raise ValueError(f"reference: {name!r} is not one of {list(REFERENCES)}")
+    return make_controller(name)
 
 
 def write_references(out: str | Path, cfg: TrainConfig, names: tuple[str, ...] = REFERENCES) -> dict:

@@ -1,8 +1,8 @@
 """PPO (stable-baselines3) learning the set-point law h(X_j) of (18) over the batched simulator.
 
 ``train(config, out)`` runs :class:`stable_baselines3.PPO` with one MLP shared by every vehicle
-(:class:`training.sb3_vec_env.SlotVecEnv` over :class:`cavenv.vector_env.CAVFTCVectorEnv`,
-faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes to ``out``:
+(:class:`cavftc.training.sb3_vec_env.SlotVecEnv` over :class:`cavenv.vector_env.CAVFTCVectorEnv`,
+faults drawn per episode from :class:`cavftc.training.fault_mix.FaultMix`), and writes to ``out``:
 
 * ``checkpoint/``: the model (``model.zip``: weights and optimiser) and ``state.npz`` (the
   vector env, the slots' episode counters, the last observations, torch's and numpy's global
@@ -11,13 +11,13 @@ faults drawn per episode from :class:`training.fault_mix.FaultMix`), and writes 
   over the old one).  ``train(..., resume=True)`` continues from it
   and ends with the same parameters as an uninterrupted run with the same seed (tested);
 * ``policy_last.npz`` and ``policy_best.npz``: the deterministic policy as a
-  :class:`controllers.learned.LearnedPolicy` (numpy, no pickle); best = fewest collisions, then
+  :class:`cavftc.controllers.learned.LearnedPolicy` (numpy, no pickle); best = fewest collisions, then
   highest mean J-reward, over ``eval_episodes`` held-out rollouts (seeds ``eval_seed`` ...) drawn
   with the same fault mix from seeds the training never uses;
 * ``evaluations.csv`` (samples, wall time, collisions, mean reward, mean J), ``reference.json``
   (the nominal controller, the collaborative FTC and the CBF-QP on the same held-out episodes),
   ``learning_curve.png``
-  (:mod:`training.learning_curve`), ``progress.json``
+  (:mod:`cavftc.training.learning_curve`), ``progress.json``
   (samples, wall time, the time share spent in the environment, the padding share) and SB3's
   log (``sb3_log_from_<samples>/progress.csv``, TensorBoard files too when the ``tensorboard``
   package is installed).
@@ -36,7 +36,7 @@ import numpy as np
 
 from cavenv.atomic_io import write_json
 from cavenv.vector_env import CAVFTCVectorEnv
-from controllers.learned import ActionMap, LearnedPolicy
+from cavftc.controllers.learned import ActionMap, LearnedPolicy
 
 from .learning_curve import evaluate, plot_learning_curve, read_evaluations, write_evaluations, write_references
 from .sb3_vec_env import SlotVecEnv

@@ -46,11 +46,11 @@ Closing-in penalty (training only)
     charged for the situation it acted in, never for the next episode's first observation.  The
     evaluations and the exported policy's tables report J and collisions without it.
 
-Observations are scaled by the fixed scales of :func:`controllers.learned.observation_scale`
+Observations are scaled by the fixed scales of :func:`cavftc.controllers.learned.observation_scale`
 and carry the presence flag last.  The action is one number a in [-1, 1] per vehicle, turned into
-Delta r_p [m] by the action map of :mod:`controllers.learned` (a braking fraction of r*_p - p below
+Delta r_p [m] by the action map of :mod:`cavftc.controllers.learned` (a braking fraction of r*_p - p below
 -d_0, an advance of at most d_+ metres above 0), with Delta r_q = 0: the same
-:class:`~controllers.learned.ActionMap` that the exported policy runs.
+:class:`~cavftc.controllers.learned.ActionMap` that the exported policy runs.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ from cavenv.geometry import C_LTOT
 from cavenv.metrics import pair_time_to_collision
 from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM
 from cavenv.vector_env import CAVFTCVectorEnv
-from controllers.learned import AHEAD, SPEED, ActionMap, hold_margin, observation_scale
+from cavftc.controllers.learned import AHEAD, SPEED, ActionMap, hold_margin, observation_scale
 
 __all__ = ["SlotVecEnv"]
 

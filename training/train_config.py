@@ -2,8 +2,8 @@
 PPO or behaviour cloning of the CBF-QP (``method``).
 
 Groups: ``env`` (overrides of :class:`cavenv.config.CAVConfig`, validated by it), ``ppo``
-(stable-baselines3 PPO hyper-parameters), ``cloning`` (:mod:`training.behaviour_cloning`),
-``fault_mix`` (:class:`training.fault_mix.FaultMix`) and the run itself (seed, length, batch of
+(stable-baselines3 PPO hyper-parameters), ``cloning`` (:mod:`cavftc.training.behaviour_cloning`),
+``fault_mix`` (:class:`cavftc.training.fault_mix.FaultMix`) and the run itself (seed, length, batch of
 scenarios, evaluation, checkpoints).  Unknown keys and values out of range raise ``ValueError``
 naming the field.
 """
@@ -38,7 +38,7 @@ class PPOConfig(_Validated):
     log_std_init: float = _f(-1.0, -10.0, 2.0, "", "initial log std of the Gaussian policy")
     hidden: tuple = _f((64, 64), doc="hidden layer widths of the policy and value MLPs (tanh)")
     normalize_advantage: bool = _f(False, doc="normalise advantages per minibatch (off: padding samples keep "
-                                   "advantage 0, training.sb3_vec_env)")
+                                   "advantage 0, cavftc.training.sb3_vec_env)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -49,7 +49,7 @@ class PPOConfig(_Validated):
 
 @dataclass(frozen=True)
 class CloningConfig(_Validated):
-    """Behaviour cloning of the CBF-QP with DAgger (:mod:`training.behaviour_cloning`)."""
+    """Behaviour cloning of the CBF-QP with DAgger (:mod:`cavftc.training.behaviour_cloning`)."""
 
     teacher_episodes: int = _f(400, 1, 10**6, "", "episodes of round 0, driven by the teacher")
     dagger_rounds: int = _f(2, 0, 100, "", "rounds driven by the previous round's student, labelled by the teacher")
@@ -102,19 +102,19 @@ class CloningConfig(_Validated):
 class TrainConfig(_Validated):
     """One training run (module docstring): PPO, or behaviour cloning of the CBF-QP (``method``)."""
 
-    method: str = _f("ppo", doc="ppo: stable-baselines3 PPO (training.ppo_trainer); cloning: behaviour cloning "
-                     "of the CBF-QP with DAgger (training.behaviour_cloning)", choices=("ppo", "cloning"))
+    method: str = _f("ppo", doc="ppo: stable-baselines3 PPO (cavftc.training.ppo_trainer); cloning: behaviour cloning "
+                     "of the CBF-QP with DAgger (cavftc.training.behaviour_cloning)", choices=("ppo", "cloning"))
     seed: int = _f(0, 0, 2**31 - 1, "", "root seed of the scenarios, the faults and the network")
     speedup: float = _f(5.0, 0.0, 1000.0, "m", "d_+ of the action map: the most the policy may move a set-point "
-                        "ahead of r* (controllers.learned; it brakes by a fraction of r*_p - p)")
+                        "ahead of r* (cavftc.controllers.learned; it brakes by a fraction of r*_p - p)")
     ttc_weight: float = _f(0.0, 0.0, 1e6, "1/s", "weight of the closing-in penalty of the learner's reward "
-                           "(training.sb3_vec_env; 0: the env's reward alone)")
+                           "(cavftc.training.sb3_vec_env; 0: the env's reward alone)")
     ttc_horizon: float = _f(3.0, 0.01, 60.0, "s", "time to collision below which the closing-in penalty starts")
     ttc_distance: float = _f(3.0, 0.1, 50.0, "m", "centre distance that counts as a collision for that penalty")
     brake_decel: float | None = _f(None, 0.01, 100.0, "m/s^2", "deceleration of a full brake of the action map "
                                    "(null: the set-point onto the car)")
     horizon_terminal: bool = _f(False, doc="report the end at the horizon as a termination (no value "
-                                "bootstrap): the horizon is part of the task (training.sb3_vec_env)")
+                                "bootstrap): the horizon is part of the task (cavftc.training.sb3_vec_env)")
     deadzone: float = _f(0.5, 0.0, 0.999, "", "d_0 of the action map: outputs in [-d_0, 0] keep the nominal set-point")
     total_timesteps: int = _f(2_000_000, 1, 10**10, "", "samples to train on (slots x steps, padding included)")
     num_envs: int = _f(64, 1, 65536, "", "scenarios stepped together (sub-environments: num_envs x n_max)")

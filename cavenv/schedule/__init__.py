@@ -56,7 +56,7 @@ follow s(t) exactly in the fault-free case is
 .. math:: r^*_p = s + \big(\ddot s + k_d \dot s - \rho\, k_c(\dot s_j - \dot s)\big)/k_p,
           \qquad r^*_q = 0,
 
-which includes the lead (k_d/k_p) v of DESIGN.md note 1 and cancels the coupling term
+which includes the lead (k_d/k_p) v of docs/design.md, note 1 and cancels the coupling term
 (``j`` the coupled predecessor, rho = 1 while coupled).
 """
 

@@ -3,7 +3,7 @@
 seed: 20261215          # root seed, fixed before any tuning
 speedup: 5.0            # d_+ [m]: the policy may move its set-point up to 5 m ahead of r*
 deadzone: 0.3           # d_0: outputs in [-0.3, 0] keep r*; below, it brakes by a fraction of r*_p - p
-ttc_weight: 1.0         # closing-in penalty [1/s] of the learner's reward (training.sb3_vec_env), dense before a crash
+ttc_weight: 1.0         # closing-in penalty [1/s] of the learner's reward (cavftc.training.sb3_vec_env), dense before a crash
 ttc_horizon: 3.0        # [s] time to collision below which it starts
 ttc_distance: 3.0       # [m] centre distance counted as contact for it
 total_timesteps: 60000000  # samples (slots x steps, padding included)

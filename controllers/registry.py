@@ -1,0 +1,168 @@
+"""Every controller by name: the one registry of ``cavftc eval``, ``safety``, ``uncertainty``, ``reproduce``,
+``run`` and the learning curve.
+
+``make_controller(name, **params)`` builds a fresh controller; ``params`` are its constructor's keyword
+arguments (``make_controller("ftc", window=8.0)``), checked against the signature, so a misspelt one fails
+with the names there are.  ``nominal`` is ``None``: :func:`cavenv.rollout` runs Delta r = 0 without a
+controller call (:class:`~cavftc.controllers.nominal.NominalController` is the same law as an object).
+The optional-dependency ones (OSQP for ``cbf_qp``) are imported on first use.
+
+=====================  ==================================================================================
+name                   controller
+=====================  ==================================================================================
+``nominal``            none: Delta r = 0, every vehicle tracks r*
+``ftc``                :class:`~cavftc.controllers.collaborative_ftc.CollaborativeFTC` (constrained)
+``ftc_paper``          its ``paper`` variant, (17) as published
+``local``              :class:`~cavftc.controllers.baselines.LocalAccommodation`
+``fixed_theta``        :class:`~cavftc.controllers.baselines.FixedTheta`
+``oracle_ftc``         :class:`~cavftc.controllers.baselines.OracleFTC` (true fault and onset)
+``cbf_qp``             :class:`~cavftc.controllers.cbf_qp.CBFSafetyFilter` on Delta r = 0
+``oracle_brake``       :class:`~cavftc.controllers.oracle_brake.OracleBrake` (the bound of unavoidable
+                       collisions)
+``learned``            the shipped policy, :meth:`~cavftc.controllers.learned.LearnedPolicy.shipped`
+``learned_ppo``        the PPO policy without route features (:data:`~cavftc.controllers.learned.PPO_POLICY`)
+``learned_shielded``   the shipped policy under the CBF-QP filter (its Delta r filtered as the nominal's)
+=====================  ==================================================================================
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+from cavenv.controller import Controller
+
+
+def _ftc(**params: Any) -> Controller:
+    from .collaborative_ftc import CollaborativeFTC
+
+    return CollaborativeFTC(**params)
+
+
+def _ftc_paper(**params: Any) -> Controller:
+    from .collaborative_ftc import CollaborativeFTC
+
+    return CollaborativeFTC("paper", **params)
+
+
+def _local(**params: Any) -> Controller:
+    from .baselines import LocalAccommodation
+
+    return LocalAccommodation(**params)
+
+
+def _fixed_theta(**params: Any) -> Controller:
+    from .baselines import FixedTheta
+
+    return FixedTheta(**params)
+
+
+def _oracle_ftc(**params: Any) -> Controller:
+    from .baselines import OracleFTC
+
+    return OracleFTC(**params)
+
+
+def _cbf_qp(**params: Any) -> Controller:
+    from .cbf_qp import CBFSafetyFilter
+
+    return CBFSafetyFilter(**params)
+
+
+def _oracle_brake(**params: Any) -> Controller:
+    from .oracle_brake import OracleBrake
+
+    return OracleBrake(**params)
+
+
+def _learned() -> Controller:
+    from .learned import LearnedPolicy
+
+    return LearnedPolicy.shipped()
+
+
+def _learned_ppo() -> Controller:
+    from .learned import PPO_POLICY, LearnedPolicy
+
+    policy = LearnedPolicy.load(PPO_POLICY)
+    policy.name = "learned_ppo"
+    return policy
+
+
+def _learned_shielded(**params: Any) -> Controller:
+    from .cbf_qp import CBFSafetyFilter
+    from .learned import LearnedPolicy
+
+    shield = CBFSafetyFilter(nominal=LearnedPolicy.shipped(), **params)
+    shield.name = "learned_shielded"
+    return shield
+
+
+def _nominal() -> None:
+    return None
+
+
+# name -> factory taking the controller's keyword parameters.  Workers look controllers up by name in their
+# own import of this module, so a controller registered at run time (a test's stand-in) must be registered
+# before the pool starts, in the parent's module state of a fork, or here.
+FACTORIES: dict[str, Callable[..., Controller | None]] = {
+    "nominal": _nominal,
+    "ftc": _ftc,
+    "ftc_paper": _ftc_paper,
+    "local": _local,
+    "fixed_theta": _fixed_theta,
+    "oracle_ftc": _oracle_ftc,
+    "cbf_qp": _cbf_qp,
+    "learned": _learned,
+    "learned_ppo": _learned_ppo,
+    "learned_shielded": _learned_shielded,
+    "oracle_brake": _oracle_brake,
+}
+
+# the classes whose constructor signature a factory forwards to (for the parameter check and its message)
+_SIGNATURES = {"ftc": ("collaborative_ftc", "CollaborativeFTC"), "ftc_paper": ("collaborative_ftc", "CollaborativeFTC"),
+               "local": ("baselines", "LocalAccommodation"), "fixed_theta": ("baselines", "FixedTheta"),
+               "oracle_ftc": ("collaborative_ftc", "CollaborativeFTC"), "cbf_qp": ("cbf_qp", "CBFSafetyFilter"),
+               "oracle_brake": ("oracle_brake", "OracleBrake"), "learned_shielded": ("cbf_qp", "CBFSafetyFilter")}
+# parameters a factory sets itself
+_FIXED = {"ftc_paper": {"variant"}, "learned_shielded": {"nominal"}}
+
+
+def controller_names() -> list[str]:
+    """The registered names, sorted."""
+    return sorted(FACTORIES)
+
+
+def controller_parameters(name: str) -> list[str]:
+    """The keyword parameters ``make_controller(name, ...)`` takes (empty for ``nominal`` and the policies)."""
+    _check_name(name)
+    if name not in _SIGNATURES:
+        return []
+    import importlib
+
+    module, cls = _SIGNATURES[name]
+    init = getattr(importlib.import_module(f"{__package__}.{module}"), cls).__init__
+    params = [p.name for p in inspect.signature(init).parameters.values()
+              if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    return [p for p in params if p not in _FIXED.get(name, ())]
+
+
+def make_controller(name: str, **params: Any) -> Controller | None:
+    """A new controller of the registered ``name`` with constructor ``params`` (None for ``nominal``).
+
+    :raises ValueError: an unknown name, or a parameter the controller does not take (the message lists
+        the names or the parameters there are); the constructor's own checks raise as they do."""
+    _check_name(name)
+    if params:
+        allowed = controller_parameters(name)
+        unknown = sorted(set(params) - set(allowed))
+        if unknown:
+            takes = f"it takes {', '.join(allowed)}" if allowed else "it takes none"
+            raise ValueError(f"controller {name!r}: unknown parameter(s) {', '.join(unknown)}; {takes}")
+    return FACTORIES[name](**params)
+
+
+def _check_name(name: str) -> None:
+    if name not in FACTORIES:
+        raise ValueError(f"controller: {name!r} is not one of {controller_names()}")
