@@ -207,6 +207,7 @@ class CAVFTCEnv(ParallelEnv):
         self._obs_space = {a: gymnasium.spaces.Box(lo, hi, (len(lo),), np.float32) for a in self.possible_agents}
         m = np.float32(1.0 if self.normalize_actions else self.config.max_delta_r)
         self._act_space = {a: gymnasium.spaces.Box(-m, m, (2,), np.float32) for a in self.possible_agents}
+        self._bound = float(m)  # every action's bound (the spaces' high)
         big = np.float32(1e6)
         self.state_space = gymnasium.spaces.Box(-big, big, (5 * n + 1,), np.float32)
         self.agents: list[str] = []
@@ -220,6 +221,7 @@ class CAVFTCEnv(ParallelEnv):
         self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
         self._finished: set[str] = set()
         self._carry = empty_carry((1, n))
+        self._carrying = False
         self._cycles = 0
         self._viewer = None
 
@@ -254,6 +256,7 @@ class CAVFTCEnv(ParallelEnv):
         self._finished = set()
         self._cycles = 0
         self._carry = empty_carry((1, self.config.max_vehicles))
+        self._carrying = False  # whether _carry holds a partial step
         if self.fixed_agents:
             self.agents = list(self.possible_agents)
         else:
@@ -366,8 +369,8 @@ class CAVFTCEnv(ParallelEnv):
             stacked = None
         if stacked is None or stacked.dtype.kind not in "biuf" or stacked.shape != (len(actions), 2):
             stacked = np.array([self._action_row(a, v) for a, v in actions.items()])
-        m = float(self._act_space[self.possible_agents[0]].high[0])
-        if not (np.abs(stacked) <= m).all():  # one check in the common case; NaN fails it too
+        m = self._bound
+        if not np.abs(stacked).max() <= m:  # one check in the common case; NaN fails it too
             if not np.isfinite(stacked).all():
                 bad = ", ".join(f"actions[{a!r}]" for a, row in zip(actions, stacked, strict=True)
                                 if not np.isfinite(row).all())
@@ -403,8 +406,12 @@ class CAVFTCEnv(ParallelEnv):
         status_before = self._state.status.copy()
         self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], self.config.substeps,
                                       inplace=True)
-        add_carry(acc, self._carry)
-        carry_partial_step(acc, entered_during(status_before, self._state.status), self._carry)
+        if self._carrying:  # rarely: only in the step after an entry
+            add_carry(acc, self._carry)
+        entered = entered_during(status_before, self._state.status)
+        if entered.any() or self._carrying:
+            carry_partial_step(acc, entered, self._carry)
+            self._carrying = bool(entered.any())
         return acc[0]
 
     def _step_fixed(self, acc: np.ndarray, truncate: bool):

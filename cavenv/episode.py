@@ -38,6 +38,8 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .config import CAVConfig
@@ -74,14 +76,26 @@ from .simulator import (
 ADDITIVE = np.array([A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME])
 
 
+#: the accumulator columns a reward is made of (the weights of :func:`reward_weights`, in this order)
+REWARD_COLUMNS = np.array([A_OBJECTIVE, A_DELTA_TIME, A_SPEEDING_TIME, A_CAUSED_NOW, A_CRASHED_NOW, A_ENERGY])
+
+
+@functools.lru_cache(maxsize=64)
+def reward_weights(cfg: CAVConfig) -> np.ndarray:
+    """The reward of the module docstring as weights of the accumulator columns :data:`REWARD_COLUMNS`:
+    it is linear in them (the collision term c_c ([caused] + s_v ([collided] - [caused])) is
+    c_c (1 - s_v) [caused] + c_c s_v [collided]), so one product gives every slot's reward."""
+    w = cfg.reward
+    weights = np.array([reward_scale(w.objective_weight, cfg.speed_limit), w.delta_penalty, w.speeding_penalty,
+                        w.collision_penalty * (1.0 - w.victim_share), w.collision_penalty * w.victim_share,
+                        w.energy_weight * 1e-3])
+    weights.flags.writeable = False
+    return -weights
+
+
 def step_rewards(cfg: CAVConfig, acc: np.ndarray) -> np.ndarray:
     """(B, N) rewards of the step from the accumulators ``acc`` (B, N, N_ACC) (module docstring)."""
-    w = cfg.reward
-    return -(reward_scale(w.objective_weight, cfg.speed_limit) * acc[..., A_OBJECTIVE]
-             + w.delta_penalty * acc[..., A_DELTA_TIME] + w.speeding_penalty * acc[..., A_SPEEDING_TIME]
-             + w.collision_penalty * (acc[..., A_CAUSED_NOW] + w.victim_share * (acc[..., A_CRASHED_NOW]
-                                                                                  - acc[..., A_CAUSED_NOW]))
-             + w.energy_weight * 1e-3 * acc[..., A_ENERGY])
+    return acc[..., REWARD_COLUMNS] @ reward_weights(cfg)
 
 
 def step_terminated(acc: np.ndarray) -> np.ndarray:

@@ -385,7 +385,8 @@ class Recording:
 
 
 def _kernel_args(params: SimParams, batch: BatchScenario, st: SimState) -> tuple:
-    k0 = np.ascontiguousarray(np.broadcast_to(np.asarray(st.k, dtype=np.int64), batch.present.shape[:1]))
+    k0 = (np.full(batch.present.shape[0], st.k, dtype=np.int64) if np.ndim(st.k) == 0
+          else np.ascontiguousarray(st.k, dtype=np.int64))
     return (k0, params.scalars, params.channel, params.matrices, params.inter.table, batch.route, batch.phases,
             batch.start_step, batch.pred, batch.fault, batch.present, batch.key, st.X, st.status, st.Y, st.est, st.P,
             st.ring, st.arrivals, st.rx_s, st.rx_y, st.rx_new, st.ge)

@@ -48,8 +48,8 @@ Info
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import replace
+from collections.abc import Callable, Mapping
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
@@ -72,6 +72,10 @@ from .geometry import C_LTOT
 from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale
 from .schedule import Scenario, build_scenario
 from .simulator import A_MIN_DIST, DRIVING, BatchScenario, SimParams, SimState, advance
+
+# the env's own arrays of a get_state() snapshot: name -> attribute
+_STATE_ARRAYS = {"episode": "_episode", "episode_seeds": "episode_seeds", "cycles": "_cycles", "carry": "_carry",
+                 "obs": "_obs"}
 
 __all__ = ["CAVFTCVectorEnv", "episode_seed"]
 
@@ -192,6 +196,40 @@ class CAVFTCVectorEnv:
 
     def close(self) -> None:
         """Nothing to release (kept for the vector-env protocol)."""
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Everything :meth:`step` depends on, as named arrays (copies, ``np.savez``-ready): the root
+        seed, the batch's scenarios (``batch.<field>``), the simulator state (``state.<field>``), each row's
+        episode counter and seed, its cycle count, the accumulators carried over a partial step and the
+        observation buffer.  :meth:`set_state` on an env of the same config and size continues
+        bit for bit (a scenario pool is rebuilt from the root seed)."""
+        if self._state is None:
+            raise RuntimeError("get_state() before reset(): there is no state yet")
+        out = {"root": np.array(self._root, dtype=np.int64)}
+        out.update({f"batch.{f.name}": getattr(self._batch, f.name).copy() for f in fields(BatchScenario)})
+        out.update({f"state.{f.name}": np.array(getattr(self._state, f.name), copy=True) for f in fields(SimState)})
+        out.update({name: getattr(self, attr).copy() for name, attr in _STATE_ARRAYS.items()})
+        return out
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Continue from a :meth:`get_state` snapshot (arrays copied in).
+
+        :raises ValueError: a missing or unknown entry, or an array whose shape is not this env's (named)."""
+        want = {"root", *(f"batch.{f.name}" for f in fields(BatchScenario)),
+                *(f"state.{f.name}" for f in fields(SimState)), *_STATE_ARRAYS}
+        missing, unknown = sorted(want - set(state)), sorted(set(state) - want)
+        if missing or unknown:
+            raise ValueError(f"state: missing {missing}, unknown {unknown}; expected the keys of get_state()")
+        for name, attr in _STATE_ARRAYS.items():
+            if np.shape(state[name]) != getattr(self, attr).shape:
+                raise ValueError(f"state[{name!r}]: shape {np.shape(state[name])}, expected "
+                                 f"{getattr(self, attr).shape} (num_envs = {self.num_envs}, "
+                                 f"max_vehicles = {self.n_agents})")
+        self._root, self._pool = int(state["root"]), None
+        self._batch = BatchScenario(*(np.array(state[f"batch.{f.name}"], copy=True) for f in fields(BatchScenario)))
+        self._state = SimState(*(np.array(state[f"state.{f.name}"], copy=True) for f in fields(SimState)))
+        for name, attr in _STATE_ARRAYS.items():
+            getattr(self, attr)[...] = state[name]
 
     # ------------------------------------------------------------------ internals
     def _draw(self, rows: np.ndarray) -> list[Scenario]:

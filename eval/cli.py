@@ -1,5 +1,5 @@
 """The ``cavftc`` command line: ``cavftc run``, ``reproduce``, ``uncertainty``, ``safety``, ``eval``, ``train``,
-``bench``."""
+``warmup``, ``bench``."""
 
 from __future__ import annotations
 
@@ -157,6 +157,9 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", type=_out_folder, default=Path("out/train"), help="output folder (default out/train)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
 
+    sub.add_parser("warmup", help="compile and cache the numba kernels once after an install (~1 min), so that "
+                   "the first run starts at once")
+
     bench = sub.add_parser("bench", help="measure simulator speed and compare with other simulators")
     bench.add_argument("--out", type=_out_file, default=Path("out/bench.json"),
                        help="JSON output (default out/bench.json)")
@@ -222,6 +225,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"trained on {result.samples:,} samples in {result.seconds / 60:.1f} min "
                   f"({100 * result.env_share:.0f} % in the environment, {100 * result.padded_share:.0f} % padding); "
                   f"best policy: {result.best}")
+        elif args.command == "warmup":
+            from .warmup import warm_caches
+
+            seconds = warm_caches()
+            print(f"numba kernels compiled and cached in {sum(seconds.values()):.1f} s")
         elif args.command == "bench":
             from .bench import run_bench
 

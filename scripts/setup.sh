@@ -13,6 +13,7 @@ stamp=".venv/.cavftc-installed-$(cat pyproject.toml constraints.txt | sha256sum 
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
   .venv/bin/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e ".[${extras}]"
+  .venv/bin/cavftc warmup  # compile and cache the numba kernels once (about 1.5 min), not in the first run
   rm -f .venv/.cavftc-installed-*
   touch "$stamp"
 fi

@@ -20,19 +20,22 @@ def zeros(env):
     return {a: np.zeros(2, dtype=np.float32) for a in env.agents}
 
 
+def physics_step(env) -> int:
+    """The env's physics step, from its public global state (its last entry is t [s])."""
+    return round(float(env.state()[-1]) / env.config.dt)
+
+
 def snapshot(env):
-    st = env._state
-    return st.k, st.X.copy(), st.status.copy(), list(env.agents)
+    return physics_step(env), env.state(), list(env.agents)
 
 
 def assert_unchanged_then_usable(env, before):
-    k, X, status, agents = snapshot(env)
-    assert k == before[0] and agents == before[3]
-    np.testing.assert_array_equal(X, before[1])
-    np.testing.assert_array_equal(status, before[2])
+    k, state, agents = snapshot(env)
+    assert k == before[0] and agents == before[2]
+    np.testing.assert_array_equal(state, before[1])  # every X, the driving mask and t
     obs, rew, term, trunc, infos = env.step(zeros(env))  # a valid step afterwards works
-    assert env._state.k == before[0] + env.config.substeps
-    assert set(rew) >= set(before[3])
+    assert physics_step(env) == before[0] + env.config.substeps
+    assert set(rew) >= set(before[2])
     assert all(np.isfinite(r) for r in rew.values())
 
 
@@ -179,11 +182,11 @@ def test_step_after_the_episode_is_over_raises_until_reset():
     e.reset(seed=0)
     while e.agents:
         e.step(zeros(e))
-    k = e._state.k
+    k = physics_step(e)
     for _ in range(2):
         with pytest.raises(RuntimeError, match=r"episode is over.*reset\(\)"):
             e.step({})
-    assert e._state.k == k <= e.config.n_steps  # not advanced any further
+    assert physics_step(e) == k <= e.config.n_steps  # not advanced any further
     e.reset(seed=1)
     e.step(zeros(e))
 
@@ -207,17 +210,17 @@ def test_aec_bad_action_raises_at_that_agents_turn_and_the_env_stays_usable(kind
     agent = e.agent_selection
     with pytest.raises(ValueError, match=re.escape(f"actions[{agent!r}]")):
         e.step(AEC_BAD[kind])
-    assert e.agent_selection == agent and e.unwrapped._state.k == 0  # nothing stored, nothing stepped
+    assert e.agent_selection == agent and physics_step(e.unwrapped) == 0  # nothing stored, nothing stepped
     e.step(ok)  # the same agent, now with a valid action
     if turn == "first":
         for _ in agents[1:]:
             e.step(ok)
-    assert e.unwrapped._state.k == e.unwrapped.config.substeps  # one parallel step, the cycle completed
+    assert physics_step(e.unwrapped) == e.unwrapped.config.substeps  # one parallel step, the cycle completed
     for _agent in e.agent_iter(max_iter=10 * len(agents)):  # and the episode runs on
         _, reward, term, trunc, _ = e.last()
         assert np.isfinite(reward)
         e.step(None if term or trunc else ok)
-    assert e.unwrapped._state.k > e.unwrapped.config.substeps
+    assert physics_step(e.unwrapped) > e.unwrapped.config.substeps
 
 
 def test_aec_action_for_an_agent_that_is_done():

@@ -19,7 +19,10 @@ from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 REPRO = make_config(REPRODUCE_CONFIG)
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 N_FAULTS = 50  # the random faults of the full sweep (marked slow: ~150 rollouts)
-N_PER_GROUP = 3  # the default suite's sample: this many faults of the sweep that break safety without FTC,
+TUNING_SEED = 0  # the sweep's faults: the 50 the FTC's defaults were tuned on (README)
+FRESH_SEED = 20261223  # the default suite's faults: drawn from this seed, fixed before any run of it, none tuned on
+N_FRESH = 400  # at most this many fresh faults are scanned (the nominal runs alone) to fill the sample
+N_PER_GROUP = 3  # the default suite's sample: this many faults of the fresh draws that break safety without FTC,
 # and as many that do not (sample_of_the_sweep)
 
 
@@ -88,10 +91,11 @@ def sample_of_the_sweep(faults: list[tuple[CAVConfig, int]], per_group: int) -> 
 @pytest.fixture(scope="module", params=[pytest.param("sample", id="sample"),
                                         pytest.param("sweep", id="sweep", marks=pytest.mark.slow)])
 def fault_runs(request):
-    """Summaries of nominal, fixed-theta and constrained-FTC runs over the random faults:
-    ``sweep``, all N_FAULTS of them (slow: ``scripts/test_slow.sh``); ``sample``, the default
-    suite's stratified sample of the same sweep (:func:`sample_of_the_sweep`)."""
-    faults = random_faults(N_FAULTS)
+    """Summaries of nominal, fixed-theta and constrained-FTC runs over random faults: ``sweep``, the
+    N_FAULTS of TUNING_SEED (slow: ``scripts/test_slow.sh``); ``sample``, the default suite's stratified
+    sample (:func:`sample_of_the_sweep`) of up to N_FRESH fresh faults of FRESH_SEED, none of them tuned on (a
+    small bias rarely breaks safety without FTC: 1 of the first 50 does)."""
+    faults = random_faults(N_FAULTS, TUNING_SEED) if request.param == "sweep" else random_faults(N_FRESH, FRESH_SEED)
     if request.param == "sweep":
         cases = [(cfg, seed, summarize(rollout(cfg, NominalController(), seed))) for cfg, seed in faults]
     else:

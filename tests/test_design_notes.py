@@ -14,7 +14,7 @@ def test_every_cited_design_note_exists():
     assert notes == set(range(1, max(notes) + 1)), notes  # numbered 1..n, none missing
     cited = []
     for path in [*ROOT.glob("*/**/*.py"), ROOT / "README.md", *ROOT.glob("docs/*.md")]:
-        if path.parts[len(ROOT.parts)] in (".venv", "out", "build"):
+        if path.parts[len(ROOT.parts)] in (".venv", ".venv-rllib", "out", "build", "site"):
             continue
         text = re.sub(r"\s+", " ", path.read_text())  # a citation may break across lines
         cited += [(path.relative_to(ROOT).as_posix(), int(n)) for n in re.findall(r"docs/design\.md, note (\d+)", text)]

@@ -52,9 +52,9 @@ def installed(tmp_path_factory):
     return python, empty, wheel, site
 
 
-def _run(installed, *argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+def _run(installed, *argv: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
     python, empty, _, _ = installed
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    env = {**{k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}, **(env or {})}
     return subprocess.run([str(python), *argv], cwd=empty, env=env, capture_output=True, text=True,
                           timeout=timeout, check=False)
 
@@ -68,6 +68,24 @@ def test_the_wheel_holds_two_top_level_names_and_every_preset(installed):
                      if n.startswith("cavftc/configs/") and n.endswith(".yaml"))
     assert shipped == presets.available()
     assert "cavftc/controllers/policies/cloned_default.npz" in names
+
+
+def test_after_warmup_the_env_and_a_rollout_compile_nothing(installed):
+    """``cavftc warmup`` on the fresh install (a cold numba cache) caches every kernel the env and a rollout
+    use: with numba's cache report on, a first reset, step and rollout then save no new machine code."""
+    python, _, _, _ = installed
+    done = _run(installed, str(python.parent / "cavftc"), "warmup")
+    assert done.returncode == 0 and "numba kernels compiled and cached" in done.stdout, done.stderr
+    code = ("from cavenv import cavftc_v0, rollout, make_config\n"
+            "from cavftc.presets import preset_path\n"
+            "env = cavftc_v0.parallel_env()\n"
+            "env.reset(seed=1)\n"
+            "env.step({a: env.action_space(a).sample() for a in env.agents})\n"
+            "rollout(make_config(preset_path('paper.yaml'), horizon=5.0), None, seed=3)\n")
+    first = _run(installed, "-c", code, env={"NUMBA_DEBUG_CACHE": "1"})
+    assert first.returncode == 0, first.stderr
+    assert "data saved" not in first.stdout + first.stderr, first.stdout[-2000:]
+    assert "data loaded" in first.stdout + first.stderr  # the report is on, and the kernels came from the cache
 
 
 def test_the_installed_package_runs_the_env_from_an_empty_folder(installed):
@@ -123,7 +141,7 @@ def test_no_module_imports_a_generic_top_level_name():
     bare = ("eval", "training", "controllers", "configs")
     found = []
     for path in sorted(ROOT.glob("*/**/*.py")):
-        if path.parts[len(ROOT.parts)] in (".venv", "out", "build"):
+        if path.parts[len(ROOT.parts)] in (".venv", ".venv-rllib", "out", "build", "site"):
             continue
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)

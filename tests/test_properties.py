@@ -99,8 +99,8 @@ def _check_step_outputs(env, obs, rewards, terms, truncs, infos):
             assert info[key] >= 0.0 and (math.isfinite(info[key]) or info[key] == math.inf)
         assert isinstance(info["collided"], bool) and isinstance(info["exited"], bool)
     assert set(obs) >= set(env.agents)
-    assert np.all(env._state.X[0, :, 2] >= 0.0)  # true speeds never go negative
     state = env.state()
+    assert np.all(state[:-1 - env.config.max_vehicles].reshape(-1, 4)[:, 2] >= 0.0)  # true speeds never go negative
     assert env.state_space.contains(state)
 
 

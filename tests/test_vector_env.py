@@ -35,7 +35,7 @@ def test_shapes_dtypes_bounds_and_the_alive_mask():
         ended = term | trunc
         assert np.all(info["final_observation"][~ended] == 0.0)
         assert np.any(info["final_observation"][ended] != 0.0) or not ended.any()
-    assert venv._episode.min() >= 1
+    assert venv.get_state()["episode"].min() >= 1
 
 
 @pytest.mark.parametrize("demand", [{}, {"mode": "poisson", "rate": 0.1, "n_max": 8}])
@@ -52,25 +52,26 @@ def test_a_batch_of_one_matches_parallel_env_step_for_step(demand):
 
     def catch_up():
         nonlocal vobs, vinfo
-        while venv._state.k[0] < env._state.k:
+        while venv.get_state()["state.k"][0] < round(float(env.state()[-1]) / env.config.dt):
             assert not vinfo["alive"].any()
             vobs, vrew, _, _, vinfo = venv.step(zero)
             assert not vrew.any()
 
     catch_up()
+    slot = {a: i for i, a in enumerate(env.possible_agents)}
     joins = steps = 0
     while env.agents:
         assert sorted(env.agents) == sorted(f"cav_{i}" for i in np.flatnonzero(vinfo["alive"][0]))
         for a in env.agents:
-            np.testing.assert_array_equal(obs[a], vobs[0, env._index[a]])
+            np.testing.assert_array_equal(obs[a], vobs[0, slot[a]])
         act = _random_actions(rng, vinfo["alive"], 5.0)
         before = set(env.agents)
-        obs, rew, term, trunc, info = env.step({a: act[0, env._index[a]] for a in env.agents})
+        obs, rew, term, trunc, info = env.step({a: act[0, slot[a]] for a in env.agents})
         vobs, vrew, vterm, vtrunc, vinfo = venv.step(act)
         steps += 1
         joins += len(set(env.agents) - before)
         for a in rew:
-            i = env._index[a]
+            i = slot[a]
             assert rew[a] == pytest.approx(float(vrew[0, i]), rel=1e-6, abs=1e-9)
             assert term[a] == vterm[0, i] and trunc[a] == vtrunc[0, i]
             assert info[a]["energy_J"] == pytest.approx(vinfo["energy_J"][0, i], rel=1e-12)
@@ -95,15 +96,16 @@ def test_rows_do_not_depend_on_the_batch_size_or_on_other_rows_resets():
         ob, rb, tb, _, ib = b.step(act)
         np.testing.assert_array_equal(ra, rb[:2])
     assert [episode_seed(3, 1, e) for e in range(2)] != [episode_seed(3, 0, e) for e in range(2)]
-    assert ia["episode_seed"][1] == episode_seed(3, 1, a._episode[1])
+    assert ia["episode_seed"][1] == episode_seed(3, 1, a.get_state()["episode"][1])
 
 
 def test_scenario_pool_reuses_scenarios_with_fresh_noise_keys():
     venv = cavftc_v0.batched_env(num_envs=16, seed=0, scenario_pool=2, noise={"position": 0.05})
     venv.reset()
-    routes = {tuple(r) for r in venv._batch.route.tolist()}
+    state = venv.get_state()
+    routes = {tuple(r) for r in state["batch.route"].tolist()}
     assert len(routes) <= 2
-    assert len(set(venv._batch.key.tolist())) == 16
+    assert len(set(state["batch.key"].tolist())) == 16
 
 
 def test_normalised_actions_are_scaled_to_max_delta_r():
@@ -192,3 +194,30 @@ def test_rewards_and_infos_of_an_episode_sum_to_J_and_the_energy_of_summarize(fi
 def test_bad_parallel_env_options_name_the_argument(kwargs, match):
     with pytest.raises(ValueError, match=match):
         cavftc_v0.parallel_env(**kwargs)
+
+
+def test_get_state_and_set_state_continue_bit_for_bit():
+    """A snapshot taken mid-run, set into a fresh env of the same config, continues exactly as the original
+    does, across resets of rows; a snapshot of another size or with a missing entry is refused."""
+    a = cavftc_v0.batched_env(num_envs=3, seed=5, **SHORT)
+    a.reset()
+    rng = np.random.default_rng(0)
+    alive = np.ones((3, a.n_agents), bool)
+    for _ in range(40):
+        a.step(_random_actions(rng, alive, 2.0))
+    snap = a.get_state()
+    b = cavftc_v0.batched_env(num_envs=3, seed=99, **SHORT)  # another root seed: set_state replaces it
+    b.set_state(snap)
+    for _ in range(150):
+        act = _random_actions(rng, alive, 2.0)
+        oa, ra, ta, ua, ia = a.step(act)
+        ob, rb, tb, ub, ib = b.step(act)
+        for x, y in ((oa, ob), (ra, rb), (ta, tb), (ua, ub), (ia["reset"], ib["reset"])):
+            np.testing.assert_array_equal(x, y)
+    assert ia["reset"].any() or a.get_state()["episode"].max() > 0  # rows were reset on the way
+    with pytest.raises(ValueError, match=r"missing \['root'\]"):
+        b.set_state({k: v for k, v in snap.items() if k != "root"})
+    with pytest.raises(ValueError, match=r"state\['episode'\]: shape \(3,\), expected \(2,\)"):
+        cavftc_v0.batched_env(num_envs=2, seed=5, **SHORT).set_state(snap)
+    with pytest.raises(RuntimeError, match="before reset"):
+        cavftc_v0.batched_env(num_envs=2, seed=5, **SHORT).get_state()

@@ -42,7 +42,6 @@ from .learning_curve import evaluate, plot_learning_curve, read_evaluations, wri
 from .sb3_vec_env import SlotVecEnv
 from .train_config import TrainConfig
 
-_VENV_ARRAYS = ("_episode", "episode_seeds", "_cycles", "_carry", "_obs")
 _SLOT_ARRAYS = ("_alive", "_ahead", "_speed", "_ret", "_len")
 
 
@@ -118,15 +117,9 @@ def _save_checkpoint(model, vec: SlotVecEnv, folder: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     model.save(tmp / "model.zip")
-    v, st, b = vec.venv, vec.venv._state, vec.venv._batch
-    arrays = {f"state.{i}": a for i, a in enumerate(st.arrays())}
-    arrays["state.k"] = np.asarray(st.k)
-    arrays.update({f"batch.{name}": getattr(b, name) for name in
-                   ("present", "route", "phases", "start_step", "pred", "fault", "key")})
-    arrays.update({f"venv.{name}": getattr(v, name) for name in _VENV_ARRAYS})
+    arrays = {f"venv.{name}": value for name, value in vec.venv.get_state().items()}
     arrays.update({f"slot.{name}": getattr(vec, name) for name in _SLOT_ARRAYS})
     arrays["slot.counts"] = np.array([vec.samples, vec.padded])
-    arrays["venv.root"] = np.array(v._root)
     arrays["model.last_obs"] = model._last_obs
     arrays["model.last_episode_starts"] = model._last_episode_starts
     arrays["model.counts"] = np.array([model.num_timesteps, model._n_updates])
@@ -147,19 +140,10 @@ def _load_checkpoint(folder: Path, cfg: TrainConfig):
     import torch
     from stable_baselines3 import PPO
 
-    from cavenv.simulator import BatchScenario, SimState
-
     vec = _make(cfg)
     model = PPO.load(folder / "model.zip", env=vec, device="cpu")
     with np.load(folder / "state.npz", allow_pickle=False) as z:
-        v = vec.venv
-        v._root = int(z["venv.root"])
-        v._batch = BatchScenario(*(z[f"batch.{name}"].copy() for name in
-                                   ("present", "route", "phases", "start_step", "pred", "fault", "key")))
-        n = sum(1 for name in z.files if name.startswith("state.") and name != "state.k")
-        v._state = SimState(z["state.k"].copy(), *(z[f"state.{i}"].copy() for i in range(n)))
-        for name in _VENV_ARRAYS:
-            getattr(v, name)[...] = z[f"venv.{name}"]
+        vec.venv.set_state({name.removeprefix("venv."): z[name] for name in z.files if name.startswith("venv.")})
         for name in _SLOT_ARRAYS:
             setattr(vec, name, z[f"slot.{name}"].copy())
         vec.samples, vec.padded = (int(c) for c in z["slot.counts"])
