@@ -136,10 +136,8 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .config import CAVConfig, check_int, make_config
 from .episode import (
-    add_carry,
-    carry_partial_step,
+    advance_env_step,
     empty_carry,
-    entered_during,
     episode_over,
     horizon_reached,
     step_rewards,
@@ -166,7 +164,6 @@ from .simulator import (
     BatchScenario,
     SimParams,
     SimState,
-    advance,
 )
 
 __all__ = ["env", "parallel_env", "raw_env", "vector_env", "batched_env", "CAVFTCEnv"]
@@ -403,15 +400,8 @@ class CAVFTCEnv(ParallelEnv):
         """One env step of the kernel with the increments ``dr`` (N, 2) [m]; returns the
         accumulator (N, N_ACC) with the carried partial step of vehicles that entered during
         the step before (:mod:`cavenv.episode`) added."""
-        status_before = self._state.status.copy()
-        self._state, acc, _ = advance(self.params, self._batch, self._state, dr[None], self.config.substeps,
-                                      inplace=True)
-        if self._carrying:  # rarely: only in the step after an entry
-            add_carry(acc, self._carry)
-        entered = entered_during(status_before, self._state.status)
-        if entered.any() or self._carrying:
-            carry_partial_step(acc, entered, self._carry)
-            self._carrying = bool(entered.any())
+        self._state, acc, self._carrying = advance_env_step(self.params, self._batch, self._state, dr[None],
+                                                            self.config.substeps, self._carry, self._carrying)
         return acc[0]
 
     def _step_fixed(self, acc: np.ndarray, truncate: bool):

@@ -30,7 +30,8 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
   decision instants drives part of the step before it has an observation.  That partial step
   (its objective, time closer than delta, speeding time, energy and closest distance) is carried
   into its first full step (:func:`add_carry`), so no part of an episode is lost from the
-  rewards and infos;
+  rewards and infos; :func:`advance_env_step` is the kernel call with this carry, the one both env
+  views make (before it, the vector view skipped the carry of a vehicle that entered an empty road);
 * :func:`step_info_arrays`: the per-slot info of the step as (B, N) arrays;
 * :func:`controller_input`: what a :class:`~cavenv.controller.Controller` sees of one scenario;
 * :func:`reset_rows`: new scenarios in some rows of a batch (per-scenario resets).
@@ -68,6 +69,7 @@ from .simulator import (
     BatchScenario,
     SimParams,
     SimState,
+    advance,
     current_setpoints,
     received_states,
 )
@@ -132,6 +134,28 @@ def add_carry(acc: np.ndarray, carry: np.ndarray) -> None:
     acc[..., ADDITIVE] += carry[..., ADDITIVE]
     np.minimum(acc[..., A_MIN_DIST], carry[..., A_MIN_DIST], out=acc[..., A_MIN_DIST])
     np.maximum(acc[..., A_MAX_DECEL], carry[..., A_MAX_DECEL], out=acc[..., A_MAX_DECEL])
+
+
+def advance_env_step(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray, n_sub: int,
+                     carry: np.ndarray, carrying: bool) -> tuple[SimState, np.ndarray, bool]:
+    """One env step of the kernel for a batch, the one both env views take: :func:`cavenv.simulator.advance`
+    of ``n_sub`` physics steps with ``delta_r`` (B, N, 2) [m] held (in place: the caller owns ``state``), then
+    the partial-step carry: the partial step held in ``carry`` (B, N, N_ACC; ``carrying``: some slot entered
+    during the step before) is added to this step's accumulators, and the partial step of the slots that
+    enter during this one is stored in ``carry`` for the next.
+
+    :returns: the new state, the accumulators (B, N, N_ACC) and whether ``carry`` now holds a partial step.
+        The flag, not the carry's contents, says so: a vehicle that enters an empty road has no distance to
+        anyone, so its carried closest distance is inf like an empty carry's."""
+    status_before = state.status.copy()
+    state, acc, _ = advance(params, batch, state, delta_r, n_sub, inplace=True)
+    if carrying:  # rarely: only in the step after an entry
+        add_carry(acc, carry)
+    entered = entered_during(status_before, state.status)
+    now = bool(entered.any())
+    if now or carrying:
+        carry_partial_step(acc, entered, carry)
+    return state, acc, now
 
 
 def empty_carry(shape: tuple[int, int]) -> np.ndarray:

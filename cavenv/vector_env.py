@@ -57,10 +57,8 @@ import numpy as np
 from .config import CAVConfig, check_int, make_config
 from .counter_rng import draw_key
 from .episode import (
-    add_carry,
-    carry_partial_step,
+    advance_env_step,
     empty_carry,
-    entered_during,
     episode_over,
     horizon_reached,
     reset_rows,
@@ -71,11 +69,11 @@ from .episode import (
 from .geometry import C_LTOT
 from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale
 from .schedule import Scenario, build_scenario
-from .simulator import A_MIN_DIST, DRIVING, BatchScenario, SimParams, SimState, advance
+from .simulator import DRIVING, BatchScenario, SimParams, SimState
 
 # the env's own arrays of a get_state() snapshot: name -> attribute
 _STATE_ARRAYS = {"episode": "_episode", "episode_seeds": "episode_seeds", "cycles": "_cycles", "carry": "_carry",
-                 "obs": "_obs"}
+                 "carrying": "_carrying", "obs": "_obs"}
 
 __all__ = ["CAVFTCVectorEnv", "episode_seed"]
 
@@ -124,6 +122,7 @@ class CAVFTCVectorEnv:
         self.episode_seeds = np.zeros(B, dtype=np.int64)
         self._cycles = np.zeros(B, dtype=np.int64)
         self._carry = empty_carry((B, N))
+        self._carrying = np.zeros((), dtype=np.bool_)  # _carry holds a partial step (episode.advance_env_step)
         self._obs = np.zeros((B, N, self.obs_dim), np.float32)
         self._pose = np.zeros((B, N, 3))
         self._all_rows = np.ones(B, dtype=np.bool_)
@@ -145,6 +144,7 @@ class CAVFTCVectorEnv:
         self._state = replace(state, k=np.zeros(B, dtype=np.int64))
         self._cycles[:] = 0
         self._carry = empty_carry((B, self.n_agents))
+        self._carrying[...] = False
         obs = self._observe(self._all_rows)
         alive = self._state.status == DRIVING
         obs[~alive] = 0.0
@@ -157,16 +157,11 @@ class CAVFTCVectorEnv:
         cfg, st = self.config, self._state
         alive = st.status == DRIVING
         dr = self._actions(actions, alive)
-        status_before = st.status.copy()
-        st, acc, _ = advance(self.params, self._batch, st, dr, cfg.substeps, inplace=True)
+        st, acc, carrying = advance_env_step(self.params, self._batch, st, dr, cfg.substeps, self._carry,
+                                             bool(self._carrying))
         self._state = st
+        self._carrying[...] = carrying
         self._cycles += 1
-        carrying = np.isfinite(self._carry[..., A_MIN_DIST]).any()  # (rarely: only after an entry)
-        if carrying:
-            add_carry(acc, self._carry)
-        entered = entered_during(status_before, st.status)
-        if entered.any() or carrying:
-            carry_partial_step(acc, entered, self._carry)
         rewards = np.where(alive, step_rewards(cfg, acc), 0.0).astype(np.float32)
         terminated = alive & step_terminated(acc)
         row_trunc = horizon_reached(cfg, st.k)

@@ -71,6 +71,7 @@ BATCH_NSUB = 100
 BATCH_STEPS = 2000
 KERNEL_STEPS = 10_000
 ENV_TARGET = 20_000.0
+ENV_OVER_NULL_TARGET = 0.15  # the env view against a PettingZoo env that does nothing, in the same run
 SUMO_RAW_REFERENCE = 100_000.0
 BATCHED_TARGET = 20e6
 RATIO_TARGET = 0.5
@@ -82,6 +83,8 @@ SUMO_LAPS = 400  # ~320 km of route: far more than a full bench drives
 
 # keys of the results, in table order
 KEY_ENV = "cavftc_env_steps_per_s"
+KEY_NULL_ENV = "null_pettingzoo_env_steps_per_s"
+KEY_ENV_OVER_NULL = "cavftc_env_over_null_env"
 KEY_ROLLOUT = "cavftc_rollout_physics_steps_per_s"
 KEY_ROLLOUT_PREBUILT = "cavftc_rollout_prebuilt_physics_steps_per_s"
 KEY_KERNEL = "cavftc_kernel_single_physics_steps_per_s"
@@ -112,9 +115,9 @@ PPO_SECONDS_FULL, PPO_SECONDS_QUICK = 10.0, 1.0  # [s] of whole rollouts + updat
 SCALING_CELLS_FULL, SCALING_CELLS_QUICK = 24, 6
 SCALING_HORIZON_FULL, SCALING_HORIZON_QUICK = 100.0, 20.0  # [s]
 SCALING_TARGET = 1.8
-INTERNAL_KEYS = (KEY_ENV, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED, KEY_BATCHED_UNCERTAIN, KEY_NUMPY,
-                 KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE, KEY_SCALING, KEY_PPO,
-                 KEY_PPO_ENV_SHARE)
+INTERNAL_KEYS = (KEY_ENV, KEY_NULL_ENV, KEY_ENV_OVER_NULL, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED,
+                 KEY_BATCHED_UNCERTAIN, KEY_NUMPY, KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE,
+                 KEY_SCALING, KEY_PPO, KEY_PPO_ENV_SHARE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_HIGHWAY_BRIDGE, KEY_SUMO_RAW, KEY_SUMO_SET)
 # the sections of a run, in order ("build" makes the batch of scenarios the batched figures share)
 SECTIONS = ("env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
@@ -291,7 +294,56 @@ def _bench_env(seconds: float, warmup: float) -> dict:
     return _row("cavftc_v0 parallel_env", value, "env steps/s", f">= {ENV_TARGET:,.0f}", note,
                 steps=steps, seconds=elapsed, resets=resets, reset_seconds=reset_time,
                 steps_per_s_without_resets=without, first_reset_seconds=first_reset, n_vehicles=n_vehicles,
-                load=load)
+                obs_dim=int(env.observation_space(env.possible_agents[0]).shape[0]), load=load)
+
+
+def _bench_null_env(seconds: float, warmup: float, n_agents: int, obs_dim: int) -> dict:
+    """A PettingZoo parallel env that does nothing, with the agents and spaces of ``cavftc_v0``: the cost
+    of the dict protocol alone (the reference the env view is measured against, in the same run)."""
+    import gymnasium
+    from pettingzoo import ParallelEnv
+
+    class NullEnv(ParallelEnv):
+        metadata = {"name": "null_v0"}
+
+        def __init__(self) -> None:
+            self.possible_agents = [f"cav_{i}" for i in range(n_agents)]
+            self.obs = np.zeros(obs_dim, np.float32)
+            self.k = 0
+
+        def observation_space(self, agent):
+            return gymnasium.spaces.Box(-1.0, 1.0, (obs_dim,), np.float32)
+
+        def action_space(self, agent):
+            return gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            self.agents, self.k = list(self.possible_agents), 0
+            return {a: self.obs for a in self.agents}, {a: {} for a in self.agents}
+
+        def step(self, actions):
+            self.k += 1
+            over = self.k >= 1000
+            out = ({a: self.obs for a in self.agents}, dict.fromkeys(self.agents, 0.0),
+                   dict.fromkeys(self.agents, False), dict.fromkeys(self.agents, over), {a: {} for a in self.agents})
+            if over:
+                self.agents = []
+            return out
+
+    env = NullEnv()
+    env.reset(seed=0)
+
+    def step() -> int:
+        env.step({a: (0.0, 0.0) for a in env.agents})
+        if not env.agents:
+            env.reset()
+        return 1
+
+    steps, elapsed, load = _measure(step, seconds, warmup)
+    return _row(f"null PettingZoo parallel env ({n_agents} agents)", steps / elapsed, "env steps/s", "— (reference)",
+                "does nothing: the agents and spaces of cavftc_v0, dicts of constant observations, zero rewards, "
+                "empty infos, episodes of 1,000 steps; what the PettingZoo dict protocol alone costs",
+                steps=steps, seconds=elapsed, load=load)
 
 
 # ---------------------------------------------------------------------- 2. rollout and kernel
@@ -856,6 +908,7 @@ def _judge(results: dict) -> None:
     reference = sumo if sumo is not None else SUMO_RAW_REFERENCE
     ratio = value(KEY_RATIO)
     checks = {KEY_ENV: lambda v: v >= ENV_TARGET,
+              KEY_ENV_OVER_NULL: lambda v: v >= ENV_OVER_NULL_TARGET,
               KEY_ROLLOUT: lambda v: v >= reference,
               KEY_ROLLOUT_PREBUILT: lambda v: v >= reference,
               KEY_KERNEL: lambda v: v >= reference,
@@ -950,6 +1003,11 @@ def run_bench(out: Path, quick: bool = False, external: bool = True, only: Seque
         bar.set_postfix_str(name if name != "build" else f"building {n_batch} scenarios")
         if name == "env":
             results[KEY_ENV] = _bench_env(seconds, warmup)
+            details = results[KEY_ENV]["details"]
+            results[KEY_NULL_ENV] = _bench_null_env(seconds, warmup, details["n_vehicles"], details["obs_dim"])
+            results[KEY_ENV_OVER_NULL] = _row(
+                "cavftc_v0 parallel_env / null env", results[KEY_ENV]["value"] / results[KEY_NULL_ENV]["value"],
+                "ratio", f">= {ENV_OVER_NULL_TARGET:g}", "the two figures above, measured in the same run")
         elif name == "rollout":
             results[KEY_ROLLOUT], results[KEY_ROLLOUT_PREBUILT] = _bench_rollout(seconds, warmup)
         elif name == "kernel":

@@ -58,6 +58,9 @@ def test_sections_bring_what_they_need_and_bad_ones_are_refused():
 def test_cli_bench_only(tmp_path, capsys):
     path = tmp_path / "cli.json"
     assert main(["bench", "--quick", "--skip-external", "--only", "env", "--out", str(path)]) == 0
-    _check_schema(json.loads(path.read_text()), {bench.KEY_ENV})
+    data = json.loads(path.read_text())
+    _check_schema(data, {bench.KEY_ENV, bench.KEY_NULL_ENV, bench.KEY_ENV_OVER_NULL})
+    ratio = data["figures"][bench.KEY_ENV_OVER_NULL]
+    assert ratio == data["figures"][bench.KEY_ENV] / data["figures"][bench.KEY_NULL_ENV]
     assert main(["bench", "--quick", "--only", "kernal", "--out", str(path)]) == 2
     assert "only: ['kernal']" in capsys.readouterr().err

@@ -38,14 +38,16 @@ def test_shapes_dtypes_bounds_and_the_alive_mask():
     assert venv.get_state()["episode"].min() >= 1
 
 
-@pytest.mark.parametrize("demand", [{}, {"mode": "poisson", "rate": 0.1, "n_max": 8}])
+@pytest.mark.parametrize("demand", [{}, {"mode": "poisson", "rate": 0.1, "n_max": 8},
+                                    {"mode": "poisson", "rate": 0.01, "n_max": 6}])  # entries on an empty road
 def test_a_batch_of_one_matches_parallel_env_step_for_step(demand):
     """Same scenario (the episode seed), same actions: same observations, rewards, ends.  Where
     the parallel env runs on over steps with nobody on the road, the vector env returns those
     steps with no agent alive."""
-    venv = cavftc_v0.batched_env(num_envs=1, seed=11, demand=demand, horizon=60.0)
+    horizon = 150.0 if demand.get("rate") == 0.01 else 60.0
+    venv = cavftc_v0.batched_env(num_envs=1, seed=11, demand=demand, horizon=horizon)
     vobs, vinfo = venv.reset()
-    env = cavftc_v0.parallel_env(demand=demand, horizon=60.0)
+    env = cavftc_v0.parallel_env(demand=demand, horizon=horizon)
     obs, _ = env.reset(seed=int(vinfo["episode_seed"][0]))
     rng = np.random.default_rng(1)
     zero = np.zeros((1, venv.n_agents, 2), np.float32)
