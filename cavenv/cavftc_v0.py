@@ -135,8 +135,10 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .config import CAVConfig, check_int, make_config
+from .controller import ControllerInput
 from .episode import (
     advance_env_step,
+    controller_input,
     empty_carry,
     episode_over,
     horizon_reached,
@@ -304,6 +306,14 @@ class CAVFTCEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
+
+    def controller_input(self) -> ControllerInput:
+        """What a set-point controller (:class:`cavenv.controller.Controller`) would see now: the states
+        the coordinator has received over V2V, the plan r*, the diagnosis (:func:`cavenv.episode.controller_input`);
+        slots in the order of ``possible_agents``."""
+        if self._state is None:
+            raise RuntimeError("controller_input() before reset()")
+        return controller_input(self.params, self._batch, self._state)
 
     def state(self) -> np.ndarray:
         """Global state: all X (N*4), the driving mask (N) and t [s], float32."""

@@ -42,7 +42,7 @@ def available() -> list[str]:
 
 
 def resolve_config(text: str | Path, kind: str = "plant") -> Path:
-    """A config named on the command line: a path as given (if it exists, or names a folder), else the
+    """A config named on the command line: a path as given (if it exists, or has a folder part), else the
     preset of that bare name (``"quick"`` or ``"quick.yaml"`` of ``kind="eval"`` is ``eval/quick.yaml``).
 
     :raises FileNotFoundError: a bare name that is neither a file nor a preset of ``kind``; the message

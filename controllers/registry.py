@@ -103,9 +103,9 @@ def _nominal() -> None:
     return None
 
 
-# name -> factory taking the controller's keyword parameters.  Workers look controllers up by name in their
-# own import of this module, so a controller registered at run time (a test's stand-in) must be registered
-# before the pool starts, in the parent's module state of a fork, or here.
+# name -> factory taking the controller's keyword parameters.  Sweep workers (spawned) look controllers up by
+# name in their own import of this module: one added at run time (a test's stand-in) is seen only by cells
+# that run in this process (workers=1); register new controllers here.
 FACTORIES: dict[str, Callable[..., Controller | None]] = {
     "nominal": _nominal,
     "ftc": _ftc,

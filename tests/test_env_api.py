@@ -410,3 +410,17 @@ def test_the_centralised_env_is_registered_with_gymnasium():
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert "human" in env.unwrapped.metadata["render_modes"]
+
+
+def test_controller_input_is_what_a_controller_sees_now():
+    env = cavftc_v0.parallel_env()
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.controller_input()
+    env.reset(seed=3)
+    env.step(zeros(env))
+    view = env.controller_input()
+    assert view.t == pytest.approx(float(env.state()[-1]))
+    driving = [a in env.agents for a in env.possible_agents]
+    np.testing.assert_array_equal(view.active, driving)
+    X = env.state()[:4 * len(env.possible_agents)].reshape(-1, 4)
+    np.testing.assert_allclose(view.X[view.active], X[view.active], rtol=1e-6)  # ideal channel: the true states

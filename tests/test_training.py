@@ -118,13 +118,11 @@ def test_learned_policy_loads_without_torch_or_pickle_and_matches_the_env_observ
     env = cavftc_v0.parallel_env(fixed_agents=True, **SMALL_ENV)
     obs, _ = env.reset(seed=5)
     pol.reset(env.config)
-    from cavenv.episode import controller_input
-
     for _ in range(30):
-        view = controller_input(env.params, env._batch, env._state)
+        view = env.controller_input()
         mine = pol.observations(view)
-        for a, o in obs.items():
-            i = env._index[a]
+        for i, a in enumerate(env.possible_agents):
+            o = obs[a]
             if o[-1] == 1.0:
                 np.testing.assert_allclose(mine[i], o, rtol=1e-5, atol=1e-4)
         obs, *_ = env.step({a: np.zeros(2) for a in env.agents})
@@ -193,7 +191,6 @@ def test_the_action_map_brakes_by_a_fraction_of_the_lead_and_hurries_by_at_most_
 
 
 def test_the_policy_maps_its_output_through_the_action_map():
-    from cavenv.episode import controller_input
     from cavenv.geometry import C_LTOT, Intersection
     from cavftc.controllers.learned import AHEAD, hold_margin, observation_scale
 
@@ -201,7 +198,7 @@ def test_the_policy_maps_its_output_through_the_action_map():
     env.reset(seed=2)
     cfg = env.config
     scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
-    view = controller_input(env.params, env._batch, env._state)
+    view = env.controller_input()
     for out, speedup in ((0.5, 4.0), (-0.5, 4.0)):
         pol = LearnedPolicy([(np.zeros((4, len(scale))), np.zeros(4)), (np.zeros((1, 4)), np.array([out]))], scale,
                             {"action_map": {"speedup": speedup, "deadzone": 0.0}})
@@ -251,7 +248,6 @@ def test_the_policy_sees_wrecks_as_the_env_does(tmp_path):
     from pathlib import Path
 
     from cavenv.config import CAVConfig
-    from cavenv.episode import controller_input
     from cavenv.geometry import C_LTOT, Intersection
     from cavftc.controllers.learned import observation_scale
 
@@ -264,12 +260,12 @@ def test_the_policy_sees_wrecks_as_the_env_does(tmp_path):
     pol.reset(env.config)
     compared = 0
     while env.agents:
-        view = controller_input(env.params, env._batch, env._state)
+        view = env.controller_input()
         if view.wrecks is not None and np.isfinite(view.wrecks[:, 0]).any():
             mine = pol.observations(view)
             for a, o in obs.items():
                 if o[-1] == 1.0:
-                    np.testing.assert_allclose(mine[env._index[a]], o, rtol=1e-5, atol=1e-4)
+                    np.testing.assert_allclose(mine[env.possible_agents.index(a)], o, rtol=1e-5, atol=1e-4)
                     compared += 1
         obs, *_ = env.step({a: np.zeros(2) for a in env.agents})
     assert compared > 0  # there were wrecks on the road while others drove
