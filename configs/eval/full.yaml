@@ -1,9 +1,10 @@
-# `cavftc eval` full preset (not run in tests): 43 scenarios x 7 controllers x 200 seeds = 60,200
-# episodes, roughly 8-10 h on 2 cores: meant for a Ray cluster (--backend ray --address ...), and
+# `cavftc eval` full preset (not run in tests): 35 scenarios x 7 controllers x 200 seeds = 49,000
+# episodes, roughly 6.5-8 h on 2 cores: meant for a Ray cluster (--backend ray --address ...), and
 # resumable (rerun the same command after an interruption).  The reproduction plant over the
 # paper's 100 s, every controller, 200 common seeds, and families over fault magnitude, onset,
-# demand rate, packet drop rate, delay and scheduler (FCFS, fixed-time light, all-way stop: the
-# throughput-delay curve), besides single scenarios of every fault kind.
+# demand rate, packet drop rate and delay, besides single scenarios of every fault kind.  Delay and
+# capacity of the schedulers need steady state (a warm-up and ten signal cycles, not 100 s): the
+# `schedulers` preset.
 description: "full eval: reproduction plant, 100 s, 200 seeds"
 base: ../reproduce.yaml
 overrides:
@@ -59,17 +60,3 @@ scenarios:
       channel: {drop_model: bernoulli, drop_rate: 0.1, beacon_period: 0.1}
       noise: {process_accel: 0.02, position: 0.01, speed: 0.01}
       diagnosis: {estimator: kalman, threshold: 0.2}
-  - name: light_fault_free
-    fault: none
-    overrides: {demand: {mode: poisson, n_max: 40, rate: 0.1}, scheduler: {kind: fixed_time}}
-    vary: {parameter: demand.rate, values: [0.05, 0.1, 0.15, 0.2]}
-  - name: stop_sign_fault_free
-    fault: none
-    overrides: {demand: {mode: poisson, n_max: 40, rate: 0.1}, scheduler: {kind: all_way_stop}}
-    vary: {parameter: demand.rate, values: [0.05, 0.1, 0.15, 0.2]}
-curves:
-  - name: throughput_delay
-    x: throughput_veh_per_min
-    y: delay_s_per_veh
-    families: [poisson_fault_free, light_fault_free, stop_sign_fault_free]
-    controllers: [nominal, ftc]
