@@ -27,53 +27,44 @@ name                   controller
 
 from __future__ import annotations
 
+import importlib
 import inspect
 from collections.abc import Callable
 from typing import Any
 
 from cavenv.controller import Controller
 
-
-def _ftc(**params: Any) -> Controller:
-    from .collaborative_ftc import CollaborativeFTC
-
-    return CollaborativeFTC(**params)
-
-
-def _ftc_paper(**params: Any) -> Controller:
-    from .collaborative_ftc import CollaborativeFTC
-
-    return CollaborativeFTC("paper", **params)
-
-
-def _local(**params: Any) -> Controller:
-    from .baselines import LocalAccommodation
-
-    return LocalAccommodation(**params)
+# name -> (module of this package, class, keyword arguments the name fixes): the controllers a class builds
+_CLASSES: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "ftc": ("collaborative_ftc", "CollaborativeFTC", {}),
+    "ftc_paper": ("collaborative_ftc", "CollaborativeFTC", {"variant": "paper"}),
+    "local": ("baselines", "LocalAccommodation", {}),
+    "fixed_theta": ("baselines", "FixedTheta", {}),
+    "oracle_ftc": ("baselines", "OracleFTC", {}),
+    "cbf_qp": ("cbf_qp", "CBFSafetyFilter", {}),
+    "oracle_brake": ("oracle_brake", "OracleBrake", {}),
+    "learned_shielded": ("cbf_qp", "CBFSafetyFilter", {"nominal": None}),  # its nominal: the shipped policy
+}
 
 
-def _fixed_theta(**params: Any) -> Controller:
-    from .baselines import FixedTheta
-
-    return FixedTheta(**params)
-
-
-def _oracle_ftc(**params: Any) -> Controller:
-    from .baselines import OracleFTC
-
-    return OracleFTC(**params)
+def _class(name: str) -> type:
+    module, cls, _ = _CLASSES[name]
+    return getattr(importlib.import_module(f"{__package__}.{module}"), cls)
 
 
-def _cbf_qp(**params: Any) -> Controller:
-    from .cbf_qp import CBFSafetyFilter
+def _built(name: str) -> Callable[..., Controller]:
+    """The factory of a name of :data:`_CLASSES`: its class with the fixed arguments and the caller's."""
+    def factory(**params: Any) -> Controller:
+        return _class(name)(**_CLASSES[name][2], **params)
+    return factory
 
-    return CBFSafetyFilter(**params)
 
+def _learned_shielded(**params: Any) -> Controller:
+    from .learned import LearnedPolicy
 
-def _oracle_brake(**params: Any) -> Controller:
-    from .oracle_brake import OracleBrake
-
-    return OracleBrake(**params)
+    shield = _class("learned_shielded")(nominal=LearnedPolicy.shipped(), **params)
+    shield.name = "learned_shielded"
+    return shield
 
 
 def _learned() -> Controller:
@@ -90,15 +81,6 @@ def _learned_ppo() -> Controller:
     return policy
 
 
-def _learned_shielded(**params: Any) -> Controller:
-    from .cbf_qp import CBFSafetyFilter
-    from .learned import LearnedPolicy
-
-    shield = CBFSafetyFilter(nominal=LearnedPolicy.shipped(), **params)
-    shield.name = "learned_shielded"
-    return shield
-
-
 def _nominal() -> None:
     return None
 
@@ -107,26 +89,8 @@ def _nominal() -> None:
 # name in their own import of this module: one added at run time (a test's stand-in) is seen only by cells
 # that run in this process (workers=1); register new controllers here.
 FACTORIES: dict[str, Callable[..., Controller | None]] = {
-    "nominal": _nominal,
-    "ftc": _ftc,
-    "ftc_paper": _ftc_paper,
-    "local": _local,
-    "fixed_theta": _fixed_theta,
-    "oracle_ftc": _oracle_ftc,
-    "cbf_qp": _cbf_qp,
-    "learned": _learned,
-    "learned_ppo": _learned_ppo,
-    "learned_shielded": _learned_shielded,
-    "oracle_brake": _oracle_brake,
-}
-
-# the classes whose constructor signature a factory forwards to (for the parameter check and its message)
-_SIGNATURES = {"ftc": ("collaborative_ftc", "CollaborativeFTC"), "ftc_paper": ("collaborative_ftc", "CollaborativeFTC"),
-               "local": ("baselines", "LocalAccommodation"), "fixed_theta": ("baselines", "FixedTheta"),
-               "oracle_ftc": ("collaborative_ftc", "CollaborativeFTC"), "cbf_qp": ("cbf_qp", "CBFSafetyFilter"),
-               "oracle_brake": ("oracle_brake", "OracleBrake"), "learned_shielded": ("cbf_qp", "CBFSafetyFilter")}
-# parameters a factory sets itself
-_FIXED = {"ftc_paper": {"variant"}, "learned_shielded": {"nominal"}}
+    "nominal": _nominal, **{name: _built(name) for name in _CLASSES if name != "learned_shielded"},
+    "learned_shielded": _learned_shielded, "learned": _learned, "learned_ppo": _learned_ppo}
 
 
 def controller_names() -> list[str]:
@@ -135,17 +99,21 @@ def controller_names() -> list[str]:
 
 
 def controller_parameters(name: str) -> list[str]:
-    """The keyword parameters ``make_controller(name, ...)`` takes (empty for ``nominal`` and the policies)."""
+    """The keyword parameters ``make_controller(name, ...)`` takes: those of its class's constructor (through
+    the ``**kwargs`` a subclass forwards), less the ones the name fixes; none for ``nominal`` and the policies."""
     _check_name(name)
-    if name not in _SIGNATURES:
+    if name not in _CLASSES:
         return []
-    import importlib
-
-    module, cls = _SIGNATURES[name]
-    init = getattr(importlib.import_module(f"{__package__}.{module}"), cls).__init__
-    params = [p.name for p in inspect.signature(init).parameters.values()
-              if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-    return [p for p in params if p not in _FIXED.get(name, ())]
+    names: list[str] = []
+    for klass in _class(name).__mro__[:-1]:  # the constructors a **kwargs forwards to, up to object's
+        if "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(klass.__init__).parameters.values()
+        names += [p.name for p in params if p.name != "self" and p.name not in names
+                  and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        if not any(p.kind is p.VAR_KEYWORD for p in params):
+            break
+    return [p for p in names if p not in _CLASSES[name][2]]
 
 
 def make_controller(name: str, **params: Any) -> Controller | None:
