@@ -551,6 +551,13 @@ class CBFSafetyFilter:
     def _h_lane(self, uf, ul, vf, vl, G):
         return ul - uf - G - np.maximum(vf * vf / (2.0 * self.b_f) - vl * vl / (2.0 * self.b_l), 0.0)
 
+    def locked_order(self) -> np.ndarray:
+        """(N, N) int8, read-only: the order locked for each engaged slot pair a < b at ``[a, b]``
+        (0 none, 1 the lower slot leads, 2 the higher slot leads; :meth:`ordered_pairs`)."""
+        out = self._lock.view()
+        out.flags.writeable = False
+        return out
+
     def ordered_pairs(self, obs: ControllerInput, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The (follower, leader) pairs (positions in ``idx``) whose row is imposed now; updates the
         locks (module docstring, "Order" and "When a pair engages")."""

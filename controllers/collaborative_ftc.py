@@ -62,16 +62,20 @@ rows on the linear prediction, where they say how far a plan is from the regime 
 linear model is the plant.  (Judged on the linear prediction, a plan whose commands were past
 the actuators' reach was kept while the cars it predicted apart closed in on each other, 0.4 m
 more at every re-optimisation, until they touched: ``sample_draw(4242, 372)`` of the safety sweep.)
-The fallback z_fb is the status quo z_keep (the plan applied now, continued: its blocks still
-ahead, then its last block held; the receding-horizon fallback, predicted feasible when it was
-accepted), unless one of two alternatives brings no pair-sample closer than touching where
-z_keep keeps it apart (nor closer than z_keep where it does not) and ranks better by contact,
-then by shortfall: the nominal set-points z = 0, and the stand-down ramp of the tuned vehicles
-as a plan (:meth:`_release_plan`, each block the ramp's value at its middle: a way back within
-the actuators' reach where z = 0 jumps).  Ranked by the summed contact alone, z = 0 displaced a
-plan whose only contact was one the physics made unavoidable (a car closing on a stopped one)
-by a plan with a shallower such contact and a new one between two healthy cars, which then
-collided (``test_braking_to_a_standstill_is_no_fault``).  Applied is the first of
+The fallback z_fb is the best of three options, ranked by their contact *in excess of the least any
+of them has*: for each vehicle pair its deepest pair-sample closer than touching under each option,
+minus the smallest of those depths over the options, squared and summed (then by shortfall; a tie
+keeps the earlier option).  The options are the status quo z_keep (the plan applied now, continued:
+its blocks still ahead, then its last block held; the receding-horizon fallback, predicted feasible
+when it was accepted), the nominal set-points z = 0, and the stand-down ramp of the tuned vehicles
+as a plan (:meth:`_release_plan`, each block the ramp's value at its middle: a way back within the
+actuators' reach where z = 0 jumps).  A contact every option has (a car closing on a stopped one,
+which the physics makes unavoidable) drops out of the ranking; a contact one option avoids counts
+against the others.  (Ranked by the summed contact, z = 0 displaced a plan whose only contact was
+such an unavoidable one by a plan with a shallower one and a new one between two healthy cars, which
+then collided: ``test_braking_to_a_standstill_is_no_fault``; vetoing every option that brought a
+new pair-sample into contact, as the previous rule did, kept a plan whose contact z = 0 avoided
+until it happened: ``sample_draw(20261218, 212)``, 14 cars.)  Applied is the first of
 
 .. math:: z_{fb} + \alpha\,(z^{opt} - z_{fb}),\qquad \alpha = 1, \tfrac12, \tfrac14,
 
@@ -86,8 +90,12 @@ one tolerance the penalty loop also stops at), or else
   it, nor further past it than z_fb where it does not (each row, within :math:`\epsilon`), and
   has no larger shortfall than z_fb;
 
-and z_fb itself if none is.  The status quo matters: once the FTC has moved cars, z = 0 is a
-jump of the set-point by up to ``max_delta_r`` and not the nominal run any more.  The rule holds
+and z_fb itself if none is.  If the plan so chosen still has a contact, the same search is made from
+each of the other two options as its fallback, and the best of the three results by the ranking
+above is applied (every option predicted a contact, and the optimum from the best-ranked one kept
+one that the optimum from another did not: ``sample_draw(4242, 719)``).  The status quo matters:
+once the FTC has moved cars, z = 0 is a jump of the set-point by up to ``max_delta_r`` and not the
+nominal run any more.  The rule holds
 in the prediction, which is the plant's own model (exact without noise, drag and channel
 effects: :mod:`cavftc.controllers.prediction`) with the fault estimates held over the window; while an
 estimate converges, the 25 % re-optimisation rule (``reopt_change``) replans.
@@ -95,9 +103,21 @@ estimate converges, the 25 % re-optimisation rule (``reopt_change``) replans.
 Several faulty vehicles: all are excluded from tuning (17b) and all their estimates enter the
 prediction; the law uses the estimate of the largest fault as :math:`\hat f_i`.
 
+**What it starts from.**  The received states are carried forward by their age to the decision
+instant (:func:`~cavftc.controllers.prediction.advanced_by_age`): on a lossy channel the newest
+message of a car is often 0.1-0.3 s old, 1-4 m behind where the car is, and a plan made from
+them put a tuned car into a crossing one (``sample_draw(20261218, 280)``, 91 cars).  A declared faulty car that
+stands is predicted to stay there (:mod:`cavftc.controllers.prediction`).
+
 **Scope** (decided at every re-optimisation, :meth:`CollaborativeFTC._scope`).  Only a declared
-faulty vehicle that is on the road counts.  Every driving vehicle's path over the prediction
-window + tail [t, t + T_w + tail] is estimated: a faulty vehicle's by the prediction with its
+faulty vehicle that is on the road counts, and only while its estimate is not *quiet*: once
+:math:`|\hat f_i|` has stayed below the diagnosis threshold for ``quiet_time`` (2 s), the fault
+no longer counts (the increment (17a), :math:`\theta \hat f_i \dot p_j`, vanishes with
+:math:`\hat f_i` too) until the estimate rises again.  (A sensor bias of +4.6 m declared a fault
+by the estimate's transient, which settled at 0 within 0.5 s; the FTC went on moving the cars near
+the car's reported position, 4.6 m from its true one, into it: ``sample_draw(4242, 23)``, 43
+cars.)  Every driving vehicle's path over the prediction window + tail [t, t + T_w + tail] is
+estimated: a faulty vehicle's by the prediction with its
 estimate held (:mod:`cavftc.controllers.prediction`, with its coupled predecessors), every other one's
 as its reserved profile shifted by its present offset from it.  A healthy vehicle is *tuned* when
 
@@ -110,10 +130,13 @@ as its reserved profile shifted by its present offset from it.  A healthy vehicl
   traffic).
 
 *Predicted* (their rows enter J, the constraints and the supervisor; untuned) are the tuned and
-the faulty vehicles, every vehicle whose path comes within ``scope_distance`` + ``bound`` (the
-largest displacement a tuned vehicle's set-point allows) of a tuned one's on a route that can
-meet it, the vehicles still being released, and the coupled predecessors of all of them
-(transitively: a follower's prediction needs its predecessor's).  Only pairs with a vehicle
+the faulty vehicles, the vehicles still being released, the coupled followers of these two
+(transitively: a set-point change reaches them through the coupling however far back they follow;
+left out, a car coupled 100 m behind a tuned one was slowed by it unpredicted and rear-ended by its
+own follower: ``sample_draw(20261218, 366)``), every vehicle whose path comes within
+``scope_distance`` + ``bound`` (the largest displacement a tuned vehicle's set-point allows) of one
+of those on a route that can meet it, and the coupled predecessors of all of them (transitively: a
+follower's prediction needs its predecessor's).  Only pairs with a vehicle
 that z moves (a tuned one or a coupled follower of one) are constrained.  So a decision costs
 with the vehicles near the faulty one, not with the traffic on the road.
 
@@ -126,8 +149,8 @@ staircase changes the vehicle's command :math:`k_p (r_p - p) - k_d \dot p` by at
 ``release_accel`` (0.5 m/s^2: :math:`\rho` = 1.19 m/s for k_p = 1, k_d = 2), on top of its
 planned acceleration (at most ``comfort_accel``).  All released vehicles ramp at the same rate,
 so the offset between two of them, :math:`|\Delta r_a - \Delta r_b|`, never grows.  While a
-faulty vehicle is on the road the optimiser predicts the ramps as known inputs.  Once no
-declared faulty vehicle is on the road (it has left) nothing is optimised any more, and every
+fault counts the optimiser predicts the ramps as known inputs.  Once no fault counts (the
+faulty vehicle has left, or its estimate is quiet) nothing is optimised any more, and every
 ``reopt_interval`` the stand-down checks the vehicles of the accepted plan that the scope's
 second rule still holds (displaced, their path near another's, :meth:`_stand_down`): the ramp of
 all of them, predicted exactly (per decision step) on the limited plant, against the plan
@@ -136,9 +159,9 @@ the plan keeps it, nor below the plan's where the plan does not, or when it has 
 and the plan goes on otherwise.  (Releasing at once, a car the FTC had pushed 21 m ahead of its
 reservation and was about to hold back for a crossing car drove into that car 3 s after the
 faulty one left: ``sample_draw(4242, 686)``.)  The vehicles the scope no longer holds ramp at
-once.  Once every increment is 0 and no declared faulty vehicle is on the road, the FTC returns
-exactly 0 and neither predicts nor optimises; it engages again when a faulty vehicle is
-declared on the road.
+once.  Once every increment is 0 and no fault counts, the FTC returns exactly 0 and neither
+predicts nor optimises; it engages again when a fault counts again (declared on the road, its
+estimate not quiet).
 
 **The plant's limits** (:mod:`cavenv.vehicle_limits`).  The prediction stays linear
 (:mod:`cavftc.controllers.prediction`) and the limits are constraint rows: the command
@@ -153,6 +176,7 @@ jump of Delta r by d changes the command by k_p d at once.
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 from numba import njit
@@ -164,7 +188,7 @@ from cavenv.geometry import C_LTOT, Intersection, route_pose
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import profile_eval
 
-from .prediction import WindowPrediction, predict_window, route_lengths
+from .prediction import WindowPrediction, advanced_by_age, predict_window, route_lengths
 
 VARIANTS = ("paper", "constrained")
 # one tolerance [m, m/s] for "feasible": where the penalty loop stops and what the supervisor accepts
@@ -197,24 +221,26 @@ class CollaborativeFTC:
     :param release_accel: [m/s^2] the most the stand-down ramp may change a vehicle's command
         (:func:`release_rate`).
     :param bound: [m] the FTC's bound on |Delta r_p| (the config's ``max_delta_r`` if smaller).
+    :param quiet_time: [s] a declared fault whose estimate has stayed below the diagnosis
+        threshold this long no longer counts (module docstring, "Scope").
     """
 
     def __init__(self, variant: str = "constrained", window: float = 10.0, n_blocks: int = 5,
                  reopt_interval: float = 2.0, reopt_change: float = 0.25, margin: float = 1.0,
                  speed_stride: int = 1, penalty: float = 1e3, reopt_min_interval: float = 0.5,
                  tail: float = 5.0, scope_distance: float = 20.0, release_accel: float = 0.5,
-                 bound: float = 30.0):
+                 bound: float = 30.0, quiet_time: float = 2.0):
         if variant not in VARIANTS:
             raise ValueError(f"variant: {variant!r} is not one of {list(VARIANTS)}")
         if window <= 0 or n_blocks < 1 or reopt_interval <= 0 or reopt_change <= 0 or margin < 0 \
                 or speed_stride < 1 or reopt_min_interval < 0 or tail < 0 or not scope_distance > 0 \
-                or not release_accel > 0 or not bound > 0:
+                or not release_accel > 0 or not bound > 0 or not quiet_time > 0:
             raise ValueError("window, reopt_interval, reopt_change, scope_distance, release_accel must be > 0, "
                              "n_blocks and speed_stride >= 1, "
                              f"margin >= 0; got window={window}, n_blocks={n_blocks}, "
                              f"reopt_interval={reopt_interval}, reopt_change={reopt_change}, margin={margin}, "
                              f"speed_stride={speed_stride}, tail={tail} (>= 0), scope_distance={scope_distance}, "
-                             f"release_accel={release_accel}, bound={bound} (> 0)")
+                             f"release_accel={release_accel}, bound={bound}, quiet_time={quiet_time} (> 0)")
         self.variant = variant
         self.name = "ftc" if variant == "constrained" else "ftc_paper"
         self.window, self.n_blocks = window, n_blocks
@@ -223,6 +249,7 @@ class CollaborativeFTC:
         self.margin, self.speed_stride = margin, speed_stride
         self.penalty, self.tail = penalty, tail
         self.scope_distance, self.release_accel, self.bound = scope_distance, release_accel, bound
+        self.quiet_time = quiet_time
         self.cfg: CAVConfig | None = None
         self.log: list[dict] = []
 
@@ -244,6 +271,7 @@ class CollaborativeFTC:
         self._block = -1
         self._block_dt = self.window / self.n_blocks
         self._hold = np.zeros(N)                # Delta r_p [m] applied now
+        self._loud = np.full(N, -np.inf)        # when each estimate was last at the threshold or above [s]
         self.log = []
         self.scope_log: list[dict] = []         # every scope decision: t, tuned, predicted (global indices)
 
@@ -253,8 +281,12 @@ class CollaborativeFTC:
         N = obs.X.shape[0]
         dr = np.zeros((N, 2))
         self._hold[~obs.active] = 0.0
-        # only a declared fault on the road counts: once the faulty vehicle has left, the FTC stands down
-        faulty = obs.detected & obs.active
+        # every decision starts from the states now, not as they were sent (a lossy channel's are old)
+        obs = replace(obs, X=advanced_by_age(self.cfg, obs.X, obs.age, obs.r_nominal[:, 0] + self._hold, obs.f_hat))
+        # only a declared fault on the road whose estimate is not quiet counts: once the faulty vehicle has
+        # left, or its estimate has stayed below the threshold for quiet_time, the FTC stands down
+        self._loud[np.abs(obs.f_hat) >= self.cfg.diagnosis.threshold] = obs.t
+        faulty = obs.detected & obs.active & (obs.t - self._loud <= self.quiet_time + 1e-9)
         if not faulty.any():
             self._faulty_opt = ()
             if not self._hold.any():
@@ -417,11 +449,14 @@ class CollaborativeFTC:
             tuned_l[k] = others.any()
         tuned = np.zeros_like(faulty)
         tuned[act[tuned_l]] = True
-        # predicted: the tuned and faulty vehicles, every vehicle a tuned one may meet when moved by up to
-        # max_delta_r, every vehicle still being released, and the predecessors of all of them
-        t_pos = np.flatnonzero(tuned_l)
-        pred_l = tuned_l | ~healthy | near(t_pos, self.scope_distance + self._bound) \
-            | (self._hold[act] != 0.0)
+        # predicted: the vehicles z or the stand-down moves (tuned or being released) with their coupled
+        # followers, transitively (a set-point change reaches them through the coupling however far back
+        # they follow), the faulty ones, every vehicle one of those may meet when moved by up to the bound,
+        # and the predecessors of all of them
+        moved = np.zeros_like(faulty)
+        moved[act[tuned_l | (self._hold[act] != 0.0)]] = True
+        moved_l = _with_followers(moved, obs.pred, obs.active)[act]
+        pred_l = moved_l | ~healthy | near(np.flatnonzero(moved_l), self.scope_distance + self._bound)
         predicted = np.zeros_like(faulty)
         predicted[act[pred_l]] = True
         return tuned, _with_leaders(predicted, obs.pred, obs.active)
@@ -694,10 +729,6 @@ class CollaborativeFTC:
             """Squared depths [m^2] of the pair-samples whose circles come closer than touching."""
             return float(np.sum(np.minimum(r[n_speed:] - touch, 0.0) ** 2))
 
-        def rank(r):
-            """Plans are ranked by contact first, then by the shortfall of every row."""
-            return contact(r), shortfall(r)
-
         def acceptable(r, r_fb):
             """Feasible; or no pair closer than touching where the fallback keeps it apart (nor
             closer than the fallback where it does not), and no larger squared shortfall with no
@@ -719,32 +750,50 @@ class CollaborativeFTC:
                    (z_release, plant_rows(z_release))]
         (_, r_keep), (_, r_zero) = options[:2]
 
-        def no_new_contact(r):
-            return bool(np.all(r[n_speed:] >= np.minimum(r_keep[n_speed:], touch) - ACCEPT_TOL))
+        # the contact of every vehicle pair under a plan: its deepest pair-sample [m]
+        _, pair = np.unique(a_all * len(P.idx) + b_all, return_inverse=True)
+        n_pairs = pair.max(initial=-1) + 1
 
-        fallback, r_fallback = min([options[0]] + [o for o in options[1:] if no_new_contact(o[1])],
-                                   key=lambda o: rank(o[1]))
-        z, status = fallback, 0
-        set_sel(margins(fallback)[1] < 5.0)
-        for _ in range(5):
-            z, status = _levenberg_marquardt(residuals, jacobian, z, -m, m)
-            v_margin, d_margin = margins(z)
-            grown = sel[0] | (d_margin < 5.0)
-            if min(v_margin, d_margin.min(initial=np.inf)) >= -ACCEPT_TOL and (grown == sel[0]).all():
-                break
-            if (grown == sel[0]).all():
-                rho[0] *= 10.0
-            else:
-                set_sel(grown)
-        # the optimum, else the largest step towards it from the fallback that is acceptable
-        for share in (1.0, 0.5, 0.25):
-            candidate = fallback + share * (z - fallback)
-            r_cand = plant_rows(candidate)
-            if acceptable(r_cand, r_fallback):
-                break
-        else:
-            candidate, share, r_cand = fallback, 0.0, r_fallback
+        def ranked(plans):
+            """Positions of ``plans`` [(z, rows)] in order of their contact in excess of the least
+            any of them has, pair by pair (summed squares), then of their shortfall."""
+            depth = np.zeros((len(plans), n_pairs))
+            for o, (_, r) in enumerate(plans):
+                np.maximum.at(depth[o], pair, np.maximum(touch - r[n_speed:], 0.0))
+            excess = np.sum((depth - depth.min(axis=0)) ** 2, axis=1)
+            return sorted(range(len(plans)), key=lambda o: (excess[o], shortfall(plans[o][1])))
+
+        def solve_from(fallback, r_fallback):
+            """The optimum from ``fallback``, else the largest step towards it that is acceptable."""
+            rho[0] = self.penalty
+            z, status = fallback, 0
+            set_sel(margins(fallback)[1] < 5.0)
+            for _ in range(5):
+                z, status = _levenberg_marquardt(residuals, jacobian, z, -m, m)
+                v_margin, d_margin = margins(z)
+                grown = sel[0] | (d_margin < 5.0)
+                if min(v_margin, d_margin.min(initial=np.inf)) >= -ACCEPT_TOL and (grown == sel[0]).all():
+                    break
+                if (grown == sel[0]).all():
+                    rho[0] *= 10.0
+                else:
+                    set_sel(grown)
+            for share in (1.0, 0.5, 0.25):
+                candidate = fallback + share * (z - fallback)
+                r_cand = plant_rows(candidate)
+                if acceptable(r_cand, r_fallback):
+                    return candidate, r_cand, share, status
+            return fallback, r_fallback, 0.0, status
+
+        order = ranked(options)
+        fallback, r_fallback = options[order[0]]
+        candidate, r_cand, share, status = solve_from(fallback, r_fallback)
+        if contact(r_cand) > ACCEPT_TOL ** 2:
+            # still a contact: the optimum from each other option too, and the best of all of them
+            tried = [(candidate, r_cand, share, status)] + [solve_from(*options[o]) for o in order[1:]]
+            candidate, r_cand, share, status = tried[ranked([(c, r) for c, r, *_ in tried])[0]]
         low = {name: float(r.min(initial=np.inf)) for name, r in (("worst_margin", r_cand),
+                                                                  ("worst_speed_room", r_cand[:n_speed_rows]),
                                                                   ("worst_accel_room", r_cand[n_speed_rows:n_speed]),
                                                                   ("worst_accel_room_fallback",
                                                                    r_fallback[n_speed_rows:n_speed]),
@@ -867,6 +916,18 @@ def _with_leaders(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.
         j = pred[out]
         j = j[(j >= 0)]
         j = j[active[j] & ~out[j]]
+        if len(j) == 0:
+            return out
+        out = out.copy()
+        out[j] = True
+
+
+def _with_followers(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``mask`` (N,) bool with the driving vehicles coupled to one of its vehicles as followers,
+    transitively (a predecessor's change reaches them through the coupling)."""
+    out = mask & active
+    while True:
+        j = np.flatnonzero(active & ~out & (pred >= 0) & out[np.maximum(pred, 0)])
         if len(j) == 0:
             return out
         out = out.copy()

@@ -42,6 +42,13 @@ nothing else moves with z.  Vehicles being released (``release``, not tuned) get
 increments :math:`\Delta r_{p,j}(t_0 + s h) = \mathrm{sgn}(d_j)\max(|d_j| - \rho\, s h, 0)`
 [m] of the FTC's stand-down ramp at rate :math:`\rho` = ``release_rate`` [m/s] in their set-points.
 
+**A standing faulty car** (declared faulty, speed at most ``STANDING`` at t0) is predicted to stay
+where it stands, in both predictions below: the observer learns nothing about a car the speed floor
+holds, so its estimate is only what it had converged to when the car stopped, and with it held the
+loop would drive the car off as soon as :math:`k_p (r^*_p - p)` beat :math:`|\hat f|` (a ``stop``
+fault grows to hold it: at 14.5 s of ``sample_draw(4242, 719)`` of the safety sweep the prediction had
+the stopped car drive off at 1.5 m/s within 0.5 s; it stood until the end).
+
 **The plant's limits** (:mod:`cavenv.vehicle_limits`).  The plant applies
 :math:`\mathrm{sat}_{[-b_{max}, a_{max}]}(a)` of the command
 :math:`a = k_p (r_p - p) - k_d \dot p + u^c + \hat f` (with :math:`u^c = k_c(\dot p_{pred} - \dot p)`
@@ -85,6 +92,9 @@ from cavenv.geometry import C_LTOT, Intersection
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import plan_setpoints
 from cavenv.vehicle_limits import HOLD_RELEASE, constant_accel, govern
+
+# [m/s] a received speed at most this is a standing car's (sensor noise of 1 cm/s included)
+STANDING = 0.1
 
 
 @dataclass(frozen=True)
@@ -174,6 +184,8 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
         dr_known = np.sign(d)[None] * np.maximum(np.abs(d)[None] - release_rate * h * np.arange(S)[:, None], 0.0)
     length = route_lengths(cfg.intersection)[route[idx]]
     f_in = np.where(faulty[idx], f_hat[idx], 0.0)
+    # a declared faulty car that stands is predicted to stay there (module docstring)
+    held = faulty[idx] & (X[idx, 2] <= STANDING)
     # affected: the tuned vehicles and, transitively, their coupled followers among the predicted
     aff = np.zeros(n, dtype=bool)
     aff[tuned_pos] = True
@@ -191,7 +203,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     x, G, a_nom, Ga = _window_kernel(np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length,
                                      np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known,
                                      d.Phi, d.Gamma_r, d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64),
-                                     block.astype(np.int64), K, aff_pos, len(affected))
+                                     block.astype(np.int64), K, aff_pos, len(affected), held)
     # on the road while a plan may still hold it there: the lowest position any increments within
     # +-bound give (positions grow with every increment) has not passed the route's end
     lowest = x[:, :, 0] - (cfg.max_delta_r if bound is None else bound) * np.abs(G[:, :, 0, :]).sum(axis=-1)
@@ -204,7 +216,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     plant = (np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length, x[:, :, 0].copy(),
              np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known, d.Phi, d.Gamma_r,
              d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64), cfg.dt, float(a_max), float(b_max),
-             float(v_gov), bool(v.limits))
+             float(v_gov), bool(v.limits), held)
     return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on,
                             plant)
 
@@ -222,11 +234,12 @@ def _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u):
 
 @njit(cache=True)
 def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned, block,
-                   K, aff_pos, n_aff):
+                   K, aff_pos, n_aff, held):
     """x_nom (S+1, n, 4), G (S+1, n, 4, K m), and the commands a_nom (S n_sub, n_aff), Ga
     (S n_sub, n_aff, K m) of the affected vehicles, stepping the group model (module
     docstring) physics step by physics step.  Column k m + j of z is a unit longitudinal
-    increment of tuned vehicle ``tuned[j]`` over block k."""
+    increment of tuned vehicle ``tuned[j]`` over block k.  The ``held`` vehicles stand where they
+    are (their rows of G and their commands are 0)."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
     nz = K * m
@@ -251,6 +264,10 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
         for sub in range(n_sub):
             row = s * n_sub + sub
             for i in range(n):
+                if held[i]:
+                    nxt[i, 0], nxt[i, 1], nxt[i, 2], nxt[i, 3] = cur[i, 0], cur[i, 1], 0.0, 0.0
+                    dnxt[i] = 0.0
+                    continue
                 j = cp[i]
                 rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]
                 rq = rs_on[s, sub, i, 1] if j >= 0 else rs_off[s, sub, i, 1]
@@ -282,10 +299,11 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
 
 @njit(cache=True)
 def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned,
-                    dt, a_max, b_max, v_gov, hold_on, dr_tuned):
+                    dt, a_max, b_max, v_gov, hold_on, held, dr_tuned):
     """States (S+1, n, 4) of the limited plant (module docstring) under the increments
     ``dr_tuned`` (S, m) [m] of the tuned vehicles: the inputs of :func:`_window_kernel`, with the
-    coupling switches of the nominal positions ``p_nom`` (S+1, n)."""
+    coupling switches of the nominal positions ``p_nom`` (S+1, n); the ``held`` vehicles stand
+    where they are."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
     col_of = np.full(n, -1, dtype=np.int64)
@@ -302,6 +320,9 @@ def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known
             cp[i] = j if j >= 0 and p_nom[s, j] < length[j] else -1
         for sub in range(n_sub):
             for i in range(n):
+                if held[i]:
+                    nxt[i, 0], nxt[i, 1], nxt[i, 2], nxt[i, 3] = cur[i, 0], cur[i, 1], 0.0, 0.0
+                    continue
                 j = cp[i]
                 rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]
                 if col_of[i] >= 0:
@@ -336,4 +357,46 @@ def route_lengths(intersection: IntersectionConfig) -> np.ndarray:
     """(R,) total length [m] of every route (approach, box, exit): past it a vehicle has left."""
     out = Intersection(intersection).table[:, C_LTOT].copy()
     out.setflags(write=False)
+    return out
+
+
+def advanced_by_age(cfg: CAVConfig, X: np.ndarray, age: np.ndarray | None, r_p: np.ndarray,
+                    f_hat: np.ndarray) -> np.ndarray:
+    r"""The received states X (N, 4) [m, m, m/s, m/s], each sent ``age`` [s] ago, carried forward to
+    now: at the loop's command at sending, :math:`a = k_p (r_p - p) - k_d \dot p + \hat f` [m/s^2]
+    (``r_p`` [m] the set-point applied now, the coupling term left out), limited to
+    :math:`[-b_{max}, a_{max}]` and held over the age (constant acceleration, exactly; a car that
+    brakes to a standstill stays there, the governor caps the speed at M + tolerance, both as
+    the plant does), and the lateral state at its speed.  Rows with no age, age 0, nothing
+    received (inf) or a standing car (p_dot <= ``STANDING``) are returned as they are.  On a
+    lossy channel the newest message of a car can be 0.1-0.3 s old, 1-4 m behind where it is at
+    M: predicted from the stale state, a plan put a tuned car into a crossing one
+    (``sample_draw(20261218, 280)`` of the safety sweep)."""
+    if age is None:
+        return X
+    # a standing car is left where it stands: its brakes hold it unless the drive asks for more than
+    # HOLD_RELEASE, and a declared faulty one's estimate says nothing about it (the observer learns nothing
+    # from a car the speed floor holds), so its drive would be taken to lift it while the fault holds it
+    # (standing: slower than STANDING, which the sensor noise of a standing car's speed stays below)
+    tau = np.where(np.isfinite(age) & (X[:, 2] > STANDING), np.maximum(age, 0.0), 0.0)
+    if not np.any(tau > 0.0):
+        return X
+    v = cfg.vehicle
+    p, speed = X[:, 0], X[:, 2]
+    a = v.kp * (r_p - p) - v.kd * speed + f_hat
+    v_max = np.inf
+    if v.limits:
+        a = np.clip(a, -v.max_brake, v.max_accel)
+        v_max = cfg.speed_limit + cfg.speed_tolerance
+    v1 = speed + a * tau
+    # a standstill inside the age: stopped at p + v^2 / (2 |a|)
+    t_end = np.where(v1 < 0.0, np.clip(speed / np.maximum(-a, 1e-12), 0.0, tau), tau)
+    # the governor: v_max reached at t_gov, then held
+    t_gov = np.where((v1 > v_max) & (a > 0.0), np.clip((v_max - speed) / np.maximum(a, 1e-12), 0.0, tau), tau)
+    t_acc = np.minimum(t_end, t_gov)
+    p1 = p + speed * t_acc + 0.5 * a * t_acc ** 2 + np.where(t_gov < tau, v_max * (tau - t_gov), 0.0)
+    out = X.copy()
+    out[:, 0] = p1
+    out[:, 2] = np.clip(v1, 0.0, v_max)
+    out[:, 1] = X[:, 1] + X[:, 3] * tau
     return out

@@ -215,13 +215,13 @@ def test_order_follows_the_plan_and_flips_for_a_stopped_leader():
     ref_n, ref_w = LANES.ref[ns, ws], LANES.ref[ws, ns]
     f, l_ = ctrl.ordered_pairs(_crossing_obs(ref_n - 15.0, ref_w - 20.0, 10.0), np.arange(2))
     assert (f.tolist(), l_.tolist()) == ([1], [0]) and ctrl.log["flips"] == 0
-    assert ctrl._lock[0, 1] == 1
+    assert ctrl.locked_order()[0, 1] == 1
     ctrl.reset(cfg)
     f, l_ = ctrl.ordered_pairs(_crossing_obs(ref_n - 150.0, ref_w - 150.0, 10.0), np.arange(2))
-    assert f.size == 0 and ctrl._lock[0, 1] == 0
+    assert f.size == 0 and ctrl.locked_order()[0, 1] == 0
     ctrl.reset(cfg)
     f, l_ = ctrl.ordered_pairs(_crossing_obs(ref_n - 60.0, ref_w - 20.0, 0.0), np.arange(2))
-    assert f.size == 0 and ctrl._lock[0, 1] == 2 and ctrl.log["flips"] == 1
+    assert f.size == 0 and ctrl.locked_order()[0, 1] == 2 and ctrl.log["flips"] == 1
     f, l_ = ctrl.ordered_pairs(_crossing_obs(ref_n - 25.0, ref_w - 10.0, 10.0), np.arange(2))
     assert (f.tolist(), l_.tolist()) == ([0], [1]) and ctrl.log["flips"] == 1
 

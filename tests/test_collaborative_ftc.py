@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis.strategies import floats
 
 from cavenv import CAVConfig, make_config, rollout, summarize
 from cavenv.group_model import group_discrete
@@ -13,7 +15,7 @@ from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advanc
 from cavftc.controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from cavftc.controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
 from cavftc.controllers.nominal import NominalController
-from cavftc.controllers.prediction import predict_window
+from cavftc.controllers.prediction import advanced_by_age, predict_window
 from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
 REPRO = make_config(REPRODUCE_CONFIG)
@@ -282,6 +284,76 @@ def test_limited_prediction_is_the_plant_with_its_limits():
     np.testing.assert_allclose(P.limited_states(0 * z), P.x_nom, atol=1e-9)
 
 
+def test_a_standing_faulty_car_is_predicted_to_stay_where_it_stands():
+    """A declared faulty car at a standstill stays there in the prediction, linear and limited, however
+    far its set-point runs ahead (its estimate says nothing about a car the speed floor holds: with
+    f_hat held, the loop would drive it off as soon as k_p (r - p) beat f_hat, ``sample_draw(4242, 719)``);
+    a healthy standing car, or a faulty one that moves, is the loop's."""
+    cfg = CAVConfig()
+    params, sc, batch, st = _state_at(cfg, 1, 200)
+    active = st.status[0] == DRIVING
+    i = int(np.flatnonzero(active)[0])
+    X = st.X[0].copy()
+    X[i, 2] = 0.0  # standing, its set-point far ahead
+    f_hat = np.where(np.arange(10) == i, -1.0, 0.0)
+    faulty = np.arange(10) == i
+
+    def window(X, faulty):
+        P = predict_window(cfg, st.k * cfg.dt, X, active, sc.pred, sc.phases, f_hat, faulty, 4.0, 4,
+                           route=sc.route)
+        j = int(np.flatnonzero(P.idx == i)[0])
+        return P.x_nom[:, j], P.limited_states(np.zeros(P.G.shape[-1]))[:, j]
+
+    for x in window(X, faulty):
+        np.testing.assert_array_equal(x[:, 0], X[i, 0])
+        np.testing.assert_array_equal(x[:, 2], 0.0)
+    for x in window(X, np.zeros(10, dtype=bool)):  # healthy: it drives off
+        assert x[-1, 0] > X[i, 0] + 1.0
+    moving = X.copy()
+    moving[i, 2] = 1.0
+    for x in window(moving, faulty):
+        assert x[-1, 0] > X[i, 0] + 1.0
+
+
+def test_received_states_are_carried_forward_by_their_age():
+    """advanced_by_age: constant acceleration at the loop's command, within the limits, exactly; a
+    standstill inside the age, the governor; standing cars, age 0 and nothing received as they are."""
+    cfg = CAVConfig()
+    v = cfg.vehicle
+    M = cfg.speed_limit + cfg.speed_tolerance
+    # rows: free, braking to a stop inside the age, at the governor, standing, nothing received, age 0
+    X = np.array([[10.0, 0.1, 8.0, 0.2], [20.0, 0.0, 0.5, 0.0], [30.0, 0.0, M - 0.05, 0.0],
+                  [40.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [50.0, 0.0, 5.0, 0.0]])
+    age = np.array([0.2, 0.3, 0.3, 0.3, np.inf, 0.0])
+    a_free = 0.5
+    r_p = np.array([10.0 + (a_free + v.kd * 8.0) / v.kp, 0.0, 1000.0, 1000.0, 0.0, 50.0])
+    f_hat = np.zeros(6)
+    out = advanced_by_age(cfg, X, age, r_p, f_hat)
+    tau = 0.2
+    np.testing.assert_allclose(out[0], [10.0 + 8.0 * tau + 0.5 * a_free * tau ** 2, 0.1 + 0.2 * tau,
+                                        8.0 + a_free * tau, 0.2], atol=1e-12)
+    # command far below -b_max: brakes at b_max and stops after 0.5 / 9 s
+    np.testing.assert_allclose(out[1, [0, 2]], [20.0 + 0.5 ** 2 / (2 * v.max_brake), 0.0], atol=1e-12)
+    # a_max up to M + tolerance, then M
+    t_gov = 0.05 / v.max_accel
+    np.testing.assert_allclose(out[2, [0, 2]], [30.0 + (M - 0.05) * t_gov + 0.5 * v.max_accel * t_gov ** 2
+                                                + M * (0.3 - t_gov), M], atol=1e-12)
+    np.testing.assert_array_equal(out[3:], X[3:])
+    assert advanced_by_age(cfg, X, None, r_p, f_hat) is X
+
+
+@settings(max_examples=200, deadline=None)
+@given(p=floats(0.0, 300.0), speed=floats(0.0, 13.0), lead=floats(-100.0, 100.0),
+       f=floats(-20.0, 5.0), age=floats(0.0, 1.0))
+def test_carried_forward_states_stay_within_the_plants_limits(p, speed, lead, f, age):
+    cfg = CAVConfig()
+    X = np.array([[p, 0.0, speed, 0.0]])
+    out = advanced_by_age(cfg, X, np.array([age]), np.array([p + lead]), np.array([f]))[0]
+    assert 0.0 <= out[2] <= cfg.speed_limit + cfg.speed_tolerance + 1e-12
+    assert out[0] >= p - 1e-12  # never backwards
+    assert out[0] - p <= max(speed, out[2]) * age + 1e-9  # no faster than its speeds
+
+
 def test_predicted_commands_are_the_loops_acceleration():
     """a_nom and Ga are the commands k_p (r - p) - k_d p_dot + u_c + f of the affected vehicles: on
     the linear plant their sum over a sample is the predicted change of speed (to O(dt))."""
@@ -370,13 +442,13 @@ def test_a_far_vehicle_on_a_path_that_cannot_meet_the_faulty_ones_is_never_tuned
 def test_accepted_plans_keep_the_plant_limits(batch40_runs):
     cfg, c, _, tr = batch40_runs
     tol = ACCEPT_TOL
-    feasible = [e for e in c.log if e["worst_margin"] >= -tol]
+    # plans whose speed and command rows hold (their gap rows may not: a fault ate into a gap)
+    feasible = [e for e in c.log if min(e["worst_speed_room"], e["worst_accel_room"]) >= -tol]
     assert feasible
     for e in feasible:  # the predicted commands within [-b_max, a_max] and the speeds <= M
         lo, hi = e["accel_range"]
         assert -cfg.vehicle.max_brake - tol <= lo and hi <= cfg.vehicle.max_accel + tol, e["t"]
         assert e["speed_max"] <= cfg.speed_limit + tol, e["t"]
-        assert e["worst_accel_room"] >= -tol
     # a plan accepted by the supervisor's second rule (some gap the fault ate into cannot be restored)
     # takes no command past its limit where the fallback keeps it, nor further past than the fallback
     for e in c.log:
@@ -400,21 +472,56 @@ def test_held_out_reproducers_ftc_does_not_collide_where_nominal_does_not(index)
     assert all(on[np.searchsorted(tr.t, e["t"] + 1e-9)] or e["t"] < tr.t[0] for e in c.log)
 
 
-@pytest.mark.parametrize("index", [372, 686])
-def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(index):
-    """Two FTC-only collisions of the safety sweep of root seed 4242 on the limited plant (RESULTS_VERSION
-    8): 372 (lossy, loss of effectiveness) kept a plan whose linear prediction said the cars stayed apart
-    while its commands were past the actuators' reach; 686 (ideal, ramp) released a car it had pushed
-    ahead of its reservation the moment the faulty one left, into a crossing car."""
+# FTC-only collisions of the safety sweep (cavftc.eval.safety_sweep.sample_draw(root, index)) on the limited
+# plant, each with what the FTC got wrong:
+SWEEP_REPRODUCERS = {
+    # lossy, loss of effectiveness: kept a plan whose linear prediction said the cars stayed apart while
+    # its commands were past the actuators' reach (RESULTS_VERSION 8)
+    (4242, 372): "linear prediction past the limits",
+    # ideal, ramp: released a car it had pushed ahead of its reservation the moment the faulty one left,
+    # into a crossing car (RESULTS_VERSION 8)
+    (4242, 686): "released at the exit",
+    # ideal, batch 33 / 35 / 30: kept a plan as fallback whose contact z = 0 avoided, because z = 0
+    # brought another pair-sample into contact (a contact with the faulty car every option had; analysed
+    # on 212, 789 and 842 are cleared by the same change)
+    (20261218, 212): "fallback by summed contact",
+    (4242, 789): "fallback by summed contact",
+    (4242, 842): "fallback by summed contact",
+    # lossy Poisson: a car coupled 100 m behind a tuned one, slowed by it through the coupling, was not
+    # predicted, and its follower 6 m behind rear-ended it (analysed on 366; 84 is cleared by the same change)
+    (20261218, 366): "unpredicted coupled followers",
+    (4242, 84): "unpredicted coupled followers",
+    # lossy Poisson: planned from states 0.1-0.2 s old (1-3 m at M), a tuned car put into a crossing one
+    # (analysed on 280; 271 is cleared by the same change)
+    (20261218, 280): "stale states",
+    (4242, 271): "stale states",
+    # lossy, stop: every option predicted a contact; the optimum from the best-ranked one had one left
+    # where the optimum from another had none
+    (4242, 719): "optimised from one fallback only",
+    # lossy Poisson, sensor bias +4.6 m: the estimate's transient declared a fault and settled at 0
+    # within 0.5 s; the FTC went on moving the cars near the car's reported (not its true) position
+    (4242, 23): "a quiet estimate",
+}
+
+
+@pytest.mark.parametrize("root, index", list(SWEEP_REPRODUCERS), ids=[f"{r}-{i}" for r, i in SWEEP_REPRODUCERS])
+def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(root, index):
+    """The FTC-only collisions of the safety sweeps (SWEEP_REPRODUCERS) are gone, each for its reason."""
     from cavftc.eval.safety_sweep import sample_draw
 
-    d = sample_draw(4242, index)
+    d = sample_draw(root, index)
     cfg = d.config()
     assert summarize(rollout(cfg, NominalController(), d.seed))["collisions"] == 0
     c = CollaborativeFTC()
-    assert summarize(rollout(cfg, c, d.seed))["collisions"] == 0
-    if index == 686:  # the stand-down kept the plan a while after the exit
+    tr = rollout(cfg, c, d.seed)
+    assert summarize(tr)["collisions"] == 0
+    why = SWEEP_REPRODUCERS[root, index]
+    if why == "released at the exit":  # the stand-down kept the plan a while after the exit
         assert any(e.get("stand_down") == "keep" for e in c.scope_log)
+    if why == "a quiet estimate":  # no optimisation once the estimate has been quiet for quiet_time
+        v = d.vehicle
+        loud = tr.t[np.abs(tr.f_hat[:, v]) >= cfg.diagnosis.threshold]
+        assert len(loud) and all(e["t"] <= loud.max() + c.quiet_time + cfg.decision_dt for e in c.log)
 
 
 # ---------------------------------------------------------------------- bad input

@@ -136,7 +136,7 @@ def test_state_matches_state_space():
     s = env.state()
     assert s.shape == env.state_space.shape == (5 * 10 + 1,)
     assert s.dtype == np.float32 and env.state_space.contains(s)
-    X = env._state.X[0]
+    X = env.controller_input().X  # ideal channel, no noise: what V2V delivers is the plant's state
     np.testing.assert_allclose(s[:40], X.ravel().astype(np.float32))
     driving = [1.0 if a in env.agents else 0.0 for a in env.possible_agents]
     np.testing.assert_array_equal(s[40:50], driving)

@@ -9,6 +9,7 @@ import pytest
 from cavenv import CAVConfig, rollout, summarize
 from cavenv.controller import ControllerInput
 from cavenv.geometry import Intersection
+from cavftc.controllers.learned import hold_margin
 from cavftc.controllers.oracle_brake import OracleBrake
 
 PAPER = CAVConfig.from_yaml("configs/paper.yaml").replace(max_delta_r=1000.0, horizon=40.0)
@@ -42,7 +43,7 @@ def test_who_brakes():
     # 3 stops (at 59 m) short of the box, so it makes nobody brake but its follower 4
     assert B[:8].tolist() == [True, True, False, True, True, False, True, True]
     dr = oracle.act(view)
-    np.testing.assert_allclose(dr[B, 0], -(27.0 + oracle._hold))
+    np.testing.assert_allclose(dr[B, 0], -(27.0 + hold_margin(cfg)))
     assert not dr[~B].any()
 
 

@@ -42,7 +42,7 @@ def test_slot_vec_env_contract():
     rng = np.random.default_rng(0)
     seen_trunc = seen_term = 0
     for _ in range(400):
-        alive = vec._alive.reshape(-1).copy()
+        alive = obs[:, -1] == 1.0  # the presence flag: a vehicle drives in the slot
         obs, rew, dones, infos = wrapped.step(rng.uniform(-1, 1, (12, 1)).astype(np.float32))
         assert obs.shape == (12, vec.observation_space.shape[0]) and rew.shape == dones.shape == (12,)
         assert np.all(dones[~alive])  # padding samples end at once
