@@ -109,17 +109,30 @@ message of a car is often 0.1-0.3 s old, 1-4 m behind where the car is, and a pl
 them put a tuned car into a crossing one (``sample_draw(20261218, 280)``, 91 cars).  A declared faulty car that
 stands is predicted to stay there (:mod:`cavftc.controllers.prediction`).
 
+**Sensor faults.**  A position-sensor bias m [m] shifts a car's reported position by m and makes
+its own loop act as an actuator fault :math:`-k_p m` [m/s^2] (:mod:`cavenv.faults`); its observer's
+estimate is a transient that decays to 0 within about 0.5 s.  The FTC finds it in the messages
+instead: a reported position that jumps further than any acceleration within the plant's limits
+can move the car between two messages (:mod:`cavftc.controllers.position_jump`, at the onset on
+the safety sweep's lossy channel to within ~0.2 m).  From then on the car counts as declared
+faulty, its reported position less the identified offset :math:`\hat m` is where it is predicted
+from, and :math:`-k_p \hat m` is its fault estimate (``sensor_log`` lists the identifications).
+Planned from the reported positions, the FTC moved the cars near a biased car into it, twice:
+``sample_draw(4242, 23)`` (+4.6 m, 43 cars) and ``sample_draw(20261218, 324)`` (+3.4 m: a follower
+held 6 m ahead of its plan, 6 cars).  The coupling is on speeds only (:mod:`cavenv.simulator`),
+so a biased leader's followers are not misled by it.  Without the plant's limits no bound exists
+and nothing is identified.
+
 **Scope** (decided at every re-optimisation, :meth:`CollaborativeFTC._scope`).  Only a declared
 faulty vehicle that is on the road counts, and only while its estimate is not *quiet*: once
 :math:`|\hat f_i|` has stayed below the diagnosis threshold for ``quiet_time`` (2 s), the fault
 no longer counts (the increment (17a), :math:`\theta \hat f_i \dot p_j`, vanishes with
-:math:`\hat f_i` too) until the estimate rises again.  (A sensor bias of +4.6 m declared a fault
-by the estimate's transient, which settled at 0 within 0.5 s; the FTC went on moving the cars near
-the car's reported position, 4.6 m from its true one, into it: ``sample_draw(4242, 23)``, 43
-cars.)  Every driving vehicle's path over the prediction window + tail [t, t + T_w + tail] is
-estimated: a faulty vehicle's by the prediction with its
-estimate held (:mod:`cavftc.controllers.prediction`, with its coupled predecessors), every other one's
-as its reserved profile shifted by its present offset from it.  A healthy vehicle is *tuned* when
+:math:`\hat f_i` too) until the estimate rises again (a fault declared by a transient of the
+estimate: the FTC goes on acting on it only while the estimate says there is one).  Every driving
+vehicle's path over the prediction window + tail [t, t + T_w + tail] is estimated: a faulty
+vehicle's by the prediction with its estimate held (:mod:`cavftc.controllers.prediction`, with its
+coupled predecessors), every other one's as its reserved profile shifted by its present offset
+from it.  A healthy vehicle is *tuned* when
 
 * its route can meet a faulty vehicle's (the centre lines come within a car width + 0.5 m:
   shared lanes, merges, crossings; :func:`routes_can_meet`), and at some sample of the window
@@ -150,16 +163,20 @@ staircase changes the vehicle's command :math:`k_p (r_p - p) - k_d \dot p` by at
 planned acceleration (at most ``comfort_accel``).  All released vehicles ramp at the same rate,
 so the offset between two of them, :math:`|\Delta r_a - \Delta r_b|`, never grows.  While a
 fault counts the optimiser predicts the ramps as known inputs.  Once no fault counts (the
-faulty vehicle has left, or its estimate is quiet) nothing is optimised any more, and every
+faulty vehicle has left, or its estimate is quiet) the fault is not optimised for any more, and every
 ``reopt_interval`` the stand-down checks the vehicles of the accepted plan that the scope's
 second rule still holds (displaced, their path near another's, :meth:`_stand_down`): the ramp of
 all of them, predicted exactly (per decision step) on the limited plant, against the plan
 continued; the ramp is taken when no circle pair-sample of it falls below its reference where
 the plan keeps it, nor below the plan's where the plan does not, or when it has less contact,
-and the plan goes on otherwise.  (Releasing at once, a car the FTC had pushed 21 m ahead of its
-reservation and was about to hold back for a crossing car drove into that car 3 s after the
-faulty one left: ``sample_draw(4242, 686)``.)  The vehicles the scope no longer holds ramp at
-once.  Once every increment is 0 and no fault counts, the FTC returns exactly 0 and neither
+and the plan goes on otherwise, unless the plan continued has a contact itself: then those
+vehicles are optimised once more as above, with no fault (J and the constraints alone, from the
+same three fallbacks), and the new plan goes on.  (Releasing at once, a car the FTC had pushed 21 m
+ahead of its reservation and was about to hold back for a crossing car drove into that car 3 s
+after the faulty one left: ``sample_draw(4242, 686)``; keeping a plan that had a contact, because
+the ramp had one where the plan had none, a car held 30 m ahead of its reservation drove into a
+crossing one 14 s after the faulty one left: ``sample_draw(4242, 343)``.)  The vehicles the scope
+no longer holds ramp at once.  Once every increment is 0 and no fault counts, the FTC returns exactly 0 and neither
 predicts nor optimises; it engages again when a fault counts again (declared on the road, its
 estimate not quiet).
 
@@ -188,7 +205,15 @@ from cavenv.geometry import C_LTOT, Intersection, route_pose
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import profile_eval
 
-from .prediction import WindowPrediction, advanced_by_age, predict_window, route_lengths
+from .position_jump import PositionJumpMonitor
+from .prediction import (
+    WindowPrediction,
+    advanced_by_age,
+    predict_window,
+    route_lengths,
+    with_followers,
+    with_predecessors,
+)
 
 VARIANTS = ("paper", "constrained")
 # one tolerance [m, m/s] for "feasible": where the penalty loop stops and what the supervisor accepts
@@ -272,6 +297,7 @@ class CollaborativeFTC:
         self._block_dt = self.window / self.n_blocks
         self._hold = np.zeros(N)                # Delta r_p [m] applied now
         self._loud = np.full(N, -np.inf)        # when each estimate was last at the threshold or above [s]
+        self._jumps = PositionJumpMonitor(config)  # position-sensor faults seen in the messages
         self.log = []
         self.scope_log: list[dict] = []         # every scope decision: t, tuned, predicted (global indices)
 
@@ -281,6 +307,7 @@ class CollaborativeFTC:
         N = obs.X.shape[0]
         dr = np.zeros((N, 2))
         self._hold[~obs.active] = 0.0
+        obs = self._sensor_corrected(obs)
         # every decision starts from the states now, not as they were sent (a lossy channel's are old)
         obs = replace(obs, X=advanced_by_age(self.cfg, obs.X, obs.age, obs.r_nominal[:, 0] + self._hold, obs.f_hat))
         # only a declared fault on the road whose estimate is not quiet counts: once the faulty vehicle has
@@ -325,6 +352,25 @@ class CollaborativeFTC:
         dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
         return np.clip(dr, -self._bound, self._bound)
 
+    @property
+    def sensor_log(self) -> list[dict]:
+        """The position-sensor faults identified from the messages (t [s], vehicle, offset [m];
+        module docstring, "Sensor faults")."""
+        return list(self._jumps.log)
+
+    def _sensor_corrected(self, obs: ControllerInput) -> ControllerInput:
+        """The input with the cars whose messages jumped (:mod:`cavftc.controllers.position_jump`)
+        declared faulty, their reported positions less the identified offset m_hat and their fault
+        estimate the equivalent actuator fault -k_p m_hat [m/s^2] (module docstring, "Sensor faults")."""
+        self._jumps.update(obs.t, obs.X, obs.age, obs.active, obs.route)
+        m = self._jumps.identified & obs.active
+        if not m.any():
+            return obs
+        X, f_hat = obs.X.copy(), obs.f_hat.copy()
+        X[m, 0] -= self._jumps.offset[m]
+        f_hat[m] = -self.cfg.vehicle.kp * self._jumps.offset[m]
+        return replace(obs, X=X, f_hat=f_hat, detected=obs.detected | m)
+
     def _apply_plan(self, t: float) -> None:
         """The accepted plan's increments of its vehicles, block by block."""
         if self._plan is None:
@@ -355,20 +401,24 @@ class CollaborativeFTC:
                                    self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
                                    release=self._hold, release_rate=self.release_rate, bound=self._bound)
                 keep = self._status_quo(obs.t, P)
-                release = self._release_is_safe(P, obs, keep)
+                release, contact = self._release_check(P, obs, keep)
+                if not release and contact:  # the plan continued runs into a contact: optimise, no fault
+                    self._optimise(obs, none, 0.0, tuned, predicted)
+                    self._t_opt, self._block = obs.t, -1
             self.scope_log.append({"t": obs.t, "tuned": np.flatnonzero(tuned), "predicted": np.flatnonzero(predicted),
-                                   "stand_down": "release" if release else "keep"})
+                                   "stand_down": "release" if release else "optimise" if contact else "keep"})
             if not release:
                 return
         self._tuned[:] = False
         self._plan = None
         self._plan_tuned[:] = False
 
-    def _release_is_safe(self, P: WindowPrediction, obs: ControllerInput, keep: np.ndarray) -> bool:
-        """Is the stand-down ramp of the tuned vehicles of P no less safe than the plan ``keep``
-        (stacked like z), both on the limited plant: no circle pair-sample of
+    def _release_check(self, P: WindowPrediction, obs: ControllerInput, keep: np.ndarray) -> tuple[bool, bool]:
+        """(release, contact): is the stand-down ramp of the tuned vehicles of P no less safe than
+        the plan ``keep`` (stacked like z), both on the limited plant: no circle pair-sample of
         :meth:`_pair_references` below its reference where the plan keeps it, nor below the plan's
-        where the plan does not, or less contact than the plan's?"""
+        where the plan does not, or less contact than the plan's; and does the plan have a contact
+        (covers closer than touching + 0.1 m)?"""
         a, b, s, ca, cb, ref = self._pair_references(P, obs)
         route_idx = np.ascontiguousarray(obs.route[P.idx])
         offsets, radius = self._circles()
@@ -381,11 +431,13 @@ class CollaborativeFTC:
         steps = np.arange(len(P.t) - 1)[:, None]
         ramp = self._ramped(d[None], self.release_rate * self.cfg.decision_dt * steps)
         m_rel, m_keep = margins(P.limited_states_of(ramp)), margins(P.limited_states(keep))
-        if np.all(m_rel >= np.minimum(m_keep, 0.0) - ACCEPT_TOL):
-            return True
         touch = 2.0 * radius + 0.1 - ref
         depth = [float(np.sum(np.minimum(m - touch, 0.0) ** 2)) for m in (m_rel, m_keep)]
-        return bool(np.all(m_rel >= np.minimum(m_keep, touch) - ACCEPT_TOL)) and depth[0] < depth[1] - ACCEPT_TOL ** 2
+        contact = depth[1] > ACCEPT_TOL ** 2
+        if np.all(m_rel >= np.minimum(m_keep, 0.0) - ACCEPT_TOL):
+            return True, contact
+        return (bool(np.all(m_rel >= np.minimum(m_keep, touch) - ACCEPT_TOL))
+                and depth[0] < depth[1] - ACCEPT_TOL ** 2), contact
 
     def _release_step(self) -> None:
         """One decision step of the stand-down ramp of every vehicle out of scope:
@@ -417,7 +469,7 @@ class CollaborativeFTC:
         est = plan_p + (obs.X[act, 0] - plan_p[0])[None]
         pos = {int(g): k for k, g in enumerate(act)}
         if faulty.any():  # the faulty vehicles': predicted with their estimates (and the predecessors they follow)
-            core = _with_leaders(faulty, obs.pred, obs.active)
+            core = with_predecessors(faulty, obs.pred, obs.active)
             Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, obs.f_hat, faulty, self.window,
                                 self.n_blocks, route=obs.route, tail=self.tail, tuned=np.zeros_like(faulty),
                                 bound=self._bound)
@@ -455,11 +507,11 @@ class CollaborativeFTC:
         # and the predecessors of all of them
         moved = np.zeros_like(faulty)
         moved[act[tuned_l | (self._hold[act] != 0.0)]] = True
-        moved_l = _with_followers(moved, obs.pred, obs.active)[act]
+        moved_l = with_followers(moved, obs.pred, obs.active)[act]
         pred_l = moved_l | ~healthy | near(np.flatnonzero(moved_l), self.scope_distance + self._bound)
         predicted = np.zeros_like(faulty)
         predicted[act[pred_l]] = True
-        return tuned, _with_leaders(predicted, obs.pred, obs.active)
+        return tuned, with_predecessors(predicted, obs.pred, obs.active)
 
     # ------------------------------------------------------------------ optimisation
     def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float, tuned: np.ndarray,
@@ -483,9 +535,10 @@ class CollaborativeFTC:
         self._plan_tuned[:] = False
         self._plan_tuned[P.idx[P.tuned]] = True
         # the paper's gains of (17a), theta = Delta r / (f_hat p_dot) at each block start (reported;
-        # NaN where the car is nearly stopped and (17a) has no gain: its increment applies as planned)
+        # NaN where the car is nearly stopped or f_hat = 0 and (17a) has no gain: its increment applies as planned)
         speed = P.states(z)[np.arange(self.n_blocks) * P.per][:, P.tuned, 2]
-        theta = np.where(np.abs(speed) > 0.5, Z / np.where(np.abs(speed) > 0.5, f * speed, 1.0), np.nan)
+        gain = (np.abs(speed) > 0.5) & (f != 0.0)
+        theta = np.where(gain, Z / np.where(gain, f * speed, 1.0), np.nan)
         a = P.accel(z)[P.a_on_road]
         self.log.append({"t": obs.t, "f_hat": f, "theta": theta, "J_pred": self._J(P, z),
                          "J_pred_zero": self._J(P, 0 * z), "tuned": P.idx[P.tuned].copy(),
@@ -906,32 +959,6 @@ def release_rate(cfg: CAVConfig, accel: float, horizon: float = 30.0) -> float:
         peak = max(peak, abs(v.kp * (r - x[0]) - v.kd * x[2]))
         x = d.Phi @ x + d.Gamma_r[:, 0] * r
     return accel / peak
-
-
-def _with_leaders(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """``mask`` (N,) bool with the coupled predecessors of its vehicles, transitively (the ones
-    driving): a follower's prediction needs its predecessor's."""
-    out = mask & active
-    while True:
-        j = pred[out]
-        j = j[(j >= 0)]
-        j = j[active[j] & ~out[j]]
-        if len(j) == 0:
-            return out
-        out = out.copy()
-        out[j] = True
-
-
-def _with_followers(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """``mask`` (N,) bool with the driving vehicles coupled to one of its vehicles as followers,
-    transitively (a predecessor's change reaches them through the coupling)."""
-    out = mask & active
-    while True:
-        j = np.flatnonzero(active & ~out & (pred >= 0) & out[np.maximum(pred, 0)])
-        if len(j) == 0:
-            return out
-        out = out.copy()
-        out[j] = True
 
 
 @njit(cache=True)

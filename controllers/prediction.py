@@ -91,7 +91,7 @@ from cavenv.config import CAVConfig, IntersectionConfig
 from cavenv.geometry import C_LTOT, Intersection
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import plan_setpoints
-from cavenv.vehicle_limits import HOLD_RELEASE, constant_accel, govern
+from cavenv.vehicle_limits import HOLD_RELEASE, constant_accel, govern, saturate
 
 # [m/s] a received speed at most this is a standing car's (sensor noise of 1 cm/s included)
 STANDING = 0.1
@@ -189,11 +189,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     # affected: the tuned vehicles and, transitively, their coupled followers among the predicted
     aff = np.zeros(n, dtype=bool)
     aff[tuned_pos] = True
-    for _ in range(n):
-        grown = aff | ((pred_local >= 0) & aff[np.maximum(pred_local, 0)])
-        if (grown == aff).all():
-            break
-        aff = grown
+    aff = with_followers(aff, pred_local, np.ones(n, dtype=bool))
     affected = np.flatnonzero(aff)
     aff_pos = np.full(n, -1, dtype=np.int64)
     aff_pos[affected] = np.arange(len(affected))
@@ -382,21 +378,47 @@ def advanced_by_age(cfg: CAVConfig, X: np.ndarray, age: np.ndarray | None, r_p: 
     if not np.any(tau > 0.0):
         return X
     v = cfg.vehicle
-    p, speed = X[:, 0], X[:, 2]
-    a = v.kp * (r_p - p) - v.kd * speed + f_hat
-    v_max = np.inf
-    if v.limits:
-        a = np.clip(a, -v.max_brake, v.max_accel)
-        v_max = cfg.speed_limit + cfg.speed_tolerance
-    v1 = speed + a * tau
-    # a standstill inside the age: stopped at p + v^2 / (2 |a|)
-    t_end = np.where(v1 < 0.0, np.clip(speed / np.maximum(-a, 1e-12), 0.0, tau), tau)
-    # the governor: v_max reached at t_gov, then held
-    t_gov = np.where((v1 > v_max) & (a > 0.0), np.clip((v_max - speed) / np.maximum(a, 1e-12), 0.0, tau), tau)
-    t_acc = np.minimum(t_end, t_gov)
-    p1 = p + speed * t_acc + 0.5 * a * t_acc ** 2 + np.where(t_gov < tau, v_max * (tau - t_gov), 0.0)
+    a = v.kp * (r_p - X[:, 0]) - v.kd * X[:, 2] + f_hat
     out = X.copy()
-    out[:, 0] = p1
-    out[:, 2] = np.clip(v1, 0.0, v_max)
     out[:, 1] = X[:, 1] + X[:, 3] * tau
+    _carried(out, a, tau, v.max_accel, v.max_brake, cfg.speed_limit + cfg.speed_tolerance, v.limits)
     return out
+
+
+@njit(cache=True)
+def _carried(X, a, tau, a_max, b_max, v_max, limits):
+    """Rows of X (in place) ``tau`` [s] on at the command ``a`` [m/s^2], through the limits
+    (:mod:`cavenv.vehicle_limits`) if ``limits``: saturated, constant acceleration to a
+    standstill, the governor."""
+    for i in range(X.shape[0]):
+        if tau[i] > 0.0:
+            p0, v0 = X[i, 0], X[i, 2]
+            ai = saturate(a[i], a_max, b_max)[0] if limits else a[i]
+            p, v = constant_accel(p0, v0, ai, tau[i])
+            if limits:
+                p, v, _ = govern(p, v, p0, v0, v_max, tau[i])
+            X[i, 0], X[i, 2] = p, v
+
+
+def with_predecessors(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``mask`` (N,) bool with the coupled predecessors (``pred``, -1: none) of its vehicles,
+    transitively, among the ``active`` ones: a follower's prediction needs its predecessor's."""
+    out = mask & active
+    while True:
+        j = pred[out]
+        j = j[j >= 0]
+        j = j[active[j] & ~out[j]]
+        if len(j) == 0:
+            return out
+        out[j] = True
+
+
+def with_followers(mask: np.ndarray, pred: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``mask`` (N,) bool with the ``active`` vehicles coupled to one of its vehicles as followers
+    (``pred``, -1: none), transitively: a predecessor's change reaches them through the coupling."""
+    out = mask & active
+    while True:
+        j = np.flatnonzero(active & ~out & (pred >= 0) & out[np.maximum(pred, 0)])
+        if len(j) == 0:
+            return out
+        out[j] = True

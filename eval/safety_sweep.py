@@ -66,7 +66,9 @@ paired difference FTC - nominal of the collision rate (95 % BCa bootstrap over d
 vehicle-seconds at the speed governor of nominal and FTC (mean with bootstrap interval) and the
 runs with any speeding above M + tolerance (0 by construction); runs with a false alarm for each
 controller (Wilson); and the draws whose fault was declared in the FTC run (Wilson; a
-``sensor_bias`` is not observable by the estimators, :mod:`cavenv.adaptive_observer`).
+``sensor_bias`` is not observable by the estimators, :mod:`cavenv.adaptive_observer`; the FTC
+finds it in the messages instead, :mod:`cavftc.controllers.position_jump`, which this column does
+not count).
 ``safety.png``: the collision rates with their intervals per group and controller.
 """
 

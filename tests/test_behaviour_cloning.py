@@ -119,7 +119,7 @@ def test_demonstrations_of_other_loop_gains_are_recorded_in_the_training_loops_s
         raw: list
 
         def act(self, obs):
-            self.raw.append(self._viewer.observations(obs)[obs.active, AHEAD])
+            self.raw.append(self.viewer.observations(obs)[obs.active, AHEAD])
             return super().act(obs)
 
     cfg = TrainConfig.from_dict(TINY)
@@ -145,7 +145,7 @@ def test_a_share_of_the_demonstration_episodes_has_poisson_arrivals(monkeypatch)
     monkeypatch.setattr(bc, "rollout", spy)
     cfg = TrainConfig.from_dict({**TINY, "cloning": {**TINY["cloning"], "poisson_share": 0.5,
                                                      "loop_gains": [[0.25, 1.0]]}})
-    bc._collect((cfg.to_dict(), None, [bc.episode_seed(1, 0, e) for e in range(12)]))
+    bc.collect_episodes(cfg.to_dict(), None, [bc.episode_seed(1, 0, e) for e in range(12)])
     poisson = [c for c in seen if c.demand.mode == "poisson"]
     assert len(seen) == 12 and 0 < len(poisson) < 12
     assert all(0.1 <= c.demand.rate <= 0.3 and c.demand.n_max == 16 for c in poisson)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advanc
 from cavftc.controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
 from cavftc.controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
 from cavftc.controllers.nominal import NominalController
-from cavftc.controllers.prediction import advanced_by_age, predict_window
+from cavftc.controllers.prediction import advanced_by_age, predict_window, with_followers, with_predecessors
 from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
 
 REPRO = make_config(REPRODUCE_CONFIG)
@@ -315,6 +316,21 @@ def test_a_standing_faulty_car_is_predicted_to_stay_where_it_stands():
         assert x[-1, 0] > X[i, 0] + 1.0
 
 
+def test_the_coupling_closures_follow_the_chain_both_ways_and_stop_at_cars_off_the_road():
+    pred = np.array([-1, 0, 1, -1, 3])  # 0 <- 1 <- 2 and 3 <- 4
+    on = np.ones(5, dtype=bool)
+    one = np.zeros(5, dtype=bool)
+    one[0] = True
+    assert with_followers(one, pred, on).tolist() == [True, True, True, False, False]
+    last = np.zeros(5, dtype=bool)
+    last[2] = True
+    assert with_predecessors(last, pred, on).tolist() == [True, True, True, False, False]
+    on[1] = False  # 1 has left: the chain is cut there
+    assert with_followers(one, pred, on).tolist() == [True, False, False, False, False]
+    assert with_predecessors(last, pred, on).tolist() == [False, False, True, False, False]
+    assert one.sum() == 1 and last.sum() == 1  # the masks given are not changed
+
+
 def test_received_states_are_carried_forward_by_their_age():
     """advanced_by_age: constant acceleration at the loop's command, within the limits, exactly; a
     standstill inside the age, the governor; standing cars, age 0 and nothing received as they are."""
@@ -500,7 +516,15 @@ SWEEP_REPRODUCERS = {
     (4242, 719): "optimised from one fallback only",
     # lossy Poisson, sensor bias +4.6 m: the estimate's transient declared a fault and settled at 0
     # within 0.5 s; the FTC went on moving the cars near the car's reported (not its true) position
-    (4242, 23): "a quiet estimate",
+    (4242, 23): "a sensor bias",
+    # lossy batch 32, sensor bias +3.4 m: the same, and once the estimate was quiet the stand-down kept a
+    # follower 6 m ahead of its plan (the FTC believed its leader 3.4 m further on than it was) until it
+    # drove into it
+    (20261218, 324): "a sensor bias",
+    # lossy Poisson, sensor bias +2.1 m (found by the first run with the sensor fault identified): after
+    # the faulty car had left, the stand-down kept a plan (a car 30 m ahead of its reservation) whose
+    # prediction had a contact, because the ramp had a contact where the plan had none; they collided
+    (4242, 343): "optimised in the stand-down",
 }
 
 
@@ -518,10 +542,48 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(ro
     why = SWEEP_REPRODUCERS[root, index]
     if why == "released at the exit":  # the stand-down kept the plan a while after the exit
         assert any(e.get("stand_down") == "keep" for e in c.scope_log)
-    if why == "a quiet estimate":  # no optimisation once the estimate has been quiet for quiet_time
-        v = d.vehicle
-        loud = tr.t[np.abs(tr.f_hat[:, v]) >= cfg.diagnosis.threshold]
-        assert len(loud) and all(e["t"] <= loud.max() + c.quiet_time + cfg.decision_dt for e in c.log)
+    if why == "optimised in the stand-down":  # once no fault counted, a contact of the plan was optimised away
+        assert any(e.get("stand_down") == "optimise" for e in c.scope_log)
+    if why == "a sensor bias":  # identified from the jump of the reported position, within its bound
+        (found,) = c.sensor_log
+        assert found["vehicle"] == d.vehicle and d.onset <= found["t"] <= d.onset + 0.5
+        assert found["offset"] == pytest.approx(d.magnitude, abs=0.2)
+
+
+def test_a_sensor_bias_found_in_the_messages_is_tolerated():
+    """Issue 16's case: -8 m on vehicle 3 of the paper's example at 5 s.  The observer never declares
+    it; the FTC identifies it from the jump of the reported position, plans from the corrected one,
+    and no car crashes (8 crashed with and without the FTC before; 7 without it here)."""
+    cfg = REPRO.replace(faults=[{"vehicle": 3, "onset": 5.0, "kind": "sensor_bias", "magnitude": -8.0}])
+    nominal = rollout(cfg, NominalController(), 0)
+    assert np.isinf(nominal.detected_at[3]) and summarize(nominal)["collisions"] >= 6
+    c = CollaborativeFTC()
+    assert summarize(rollout(cfg, c, 0))["collisions"] == 0
+    (found,) = c.sensor_log
+    assert found["vehicle"] == 3 and found["t"] == pytest.approx(5.0)
+    assert found["offset"] == pytest.approx(-8.0, abs=0.01)
+
+
+class _DeclaredBriefly(CollaborativeFTC):
+    """The FTC on an input where vehicle 8 has declared a fault from 5 s on, with an estimate of
+    -0.5 m/s^2 over [5, 6) s and 0 after it (a transient)."""
+
+    def act(self, obs):
+        if obs.t >= 5.0 - 1e-9:
+            detected, f_hat = obs.detected.copy(), obs.f_hat.copy()
+            detected[8], f_hat[8] = True, -0.5 if obs.t < 6.0 - 1e-9 else 0.0
+            obs = replace(obs, detected=detected, f_hat=f_hat)
+        return super().act(obs)
+
+
+def test_a_fault_whose_estimate_has_been_quiet_for_quiet_time_no_longer_counts():
+    cfg = REPRO.replace(horizon=20.0)
+    quiet = _DeclaredBriefly()
+    rollout(cfg, quiet, REPRODUCE_SEED)
+    assert quiet.log and max(e["t"] for e in quiet.log) <= 6.0 + quiet.quiet_time + cfg.decision_dt
+    never = _DeclaredBriefly(quiet_time=1e9)  # the control: the fault counts while it is declared
+    rollout(cfg, never, REPRODUCE_SEED)
+    assert max(e["t"] for e in never.log) > 6.0 + quiet.quiet_time + 2 * cfg.decision_dt
 
 
 # ---------------------------------------------------------------------- bad input

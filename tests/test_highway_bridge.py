@@ -244,10 +244,10 @@ def test_highway_frames_are_north_up_with_our_colours():
         render_highway_frame(inter, poses, status, size=4)
 
 
-def test_the_bench_measures_the_bridge_beside_highway_env():
+def test_the_bench_measures_the_bridge_beside_highway_env(tmp_path, capsys):
     from cavftc.eval import bench
 
-    reference = bench._bench_highway(0.1, 0.0)
-    row = bench._bench_highway_bridge(0.1, 0.0, reference)
+    data = bench.run_bench(tmp_path / "bench.json", quick=True, only=["highway-env", "highway-bridge"])
+    row = data["results"][bench.KEY_HIGHWAY_BRIDGE]
     assert row["status"] == "ok" and row["value"] > 0
     assert row["details"]["over_highway_env"] > 0 and "highway-env's own env" in row["note"]

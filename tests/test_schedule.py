@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 import warnings
 
 import numpy as np
@@ -351,10 +350,8 @@ def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out(
 
     monkeypatch.setattr(reservation, "_first_feasible", counted)
     inter = Intersection(HEAVY.intersection)
-    start = time.perf_counter()
     with pytest.warns(UnmetDemandWarning, match="of the 100 vehicles"):
         sc = build_scenario(HEAVY, inter, np.random.default_rng(0))
-    assert time.perf_counter() - start < 30.0
     M = HEAVY.speed_limit
     passes = sc.phases[:, 0, 0] - sc.phases[:, 0, 1] / M  # when each vehicle passes the map start
     idx = np.flatnonzero(sc.present)

@@ -95,7 +95,9 @@ def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
 
 class Demonstrations:
     """A controller that drives with the teacher (through the action map) or with a student and records,
-    for every driving vehicle at every decision, the student's observation and the teacher's label."""
+    for every driving vehicle at every decision, the student's observation and the teacher's label.
+    ``viewer`` (set by ``reset``) is the student's observation builder: a :class:`LearnedPolicy`
+    without weights whose ``observations`` are what the student reads."""
 
     name = "demonstrations"
 
@@ -114,14 +116,14 @@ class Demonstrations:
         d = obs_dim(config) + 1 + N_FEATURES
         meta = {"action_map": {"speedup": self.action_map.speedup, "deadzone": self.action_map.deadzone,
                                "brake_decel": self.action_map.brake_decel}, "route_features": True}
-        self._viewer = LearnedPolicy([(np.zeros((1, d)), np.zeros(1))], np.ones(d), meta)
-        self._viewer.reset(config, seed)
+        self.viewer = LearnedPolicy([(np.zeros((1, d)), np.zeros(1))], np.ones(d), meta)
+        self.viewer.reset(config, seed)
         self._hold = hold_margin(config)
         if self.student is not None:
             self.student.reset(config, seed)
 
     def act(self, obs: ControllerInput) -> np.ndarray:
-        o = self._viewer.observations(obs)
+        o = self.viewer.observations(obs)
         dr = self.teacher.act(obs)
         on = obs.active
         if not on.any():
@@ -144,9 +146,10 @@ def episode_seed(root: int, round_: int, episode: int) -> int:
     return int(np.random.SeedSequence((root, round_, episode)).generate_state(1, np.uint32)[0])
 
 
-def _collect(args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
-    """Worker: the demonstrations of the episodes ``seeds`` (a process of its own)."""
-    cfg_dict, student_path, seeds = args
+def collect_episodes(cfg_dict: dict, student_path: str | None, seeds: list[int]) -> tuple[np.ndarray, np.ndarray, int]:
+    """The demonstrations (observations, labels, episodes with a crash) of the episodes ``seeds``
+    under the training config ``cfg_dict`` (a worker's job: its arguments pickle), driven by the
+    teacher or, given ``student_path``, by that student."""
     cfg = TrainConfig.from_dict(cfg_dict)
     cav = cfg.cav_config
     student = None if student_path is None else LearnedPolicy.load(student_path)
@@ -185,10 +188,10 @@ def collect(cfg: TrainConfig, round_: int, student_path: Path | None) -> tuple[n
     chunks = [seeds[k::c.workers] for k in range(c.workers)]
     jobs = [(cfg.to_dict(), None if student_path is None else str(student_path), ch) for ch in chunks if ch]
     if len(jobs) == 1:
-        parts = [_collect(jobs[0])]
+        parts = [collect_episodes(*jobs[0])]
     else:
         with mp.get_context("spawn").Pool(len(jobs)) as pool:
-            parts = pool.map(_collect, jobs)
+            parts = pool.starmap(collect_episodes, jobs)
     # joined in worker order (chunk k holds episodes k, k + w, ...): the fit's minibatches depend on it
     return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
             sum(p[2] for p in parts))
