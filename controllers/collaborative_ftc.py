@@ -113,10 +113,12 @@ stands is predicted to stay there (:mod:`cavftc.controllers.prediction`).
 its own loop act as an actuator fault :math:`-k_p m` [m/s^2] (:mod:`cavenv.faults`); its observer's
 estimate is a transient that decays to 0 within about 0.5 s.  The FTC finds it in the messages
 instead: a reported position that jumps further than any acceleration within the plant's limits
-can move the car between two messages (:mod:`cavftc.controllers.position_jump`, at the onset on
-the safety sweep's lossy channel to within ~0.2 m).  From then on the car counts as declared
-faulty, its reported position less the identified offset :math:`\hat m` is where it is predicted
-from, and :math:`-k_p \hat m` is its fault estimate (``sensor_log`` lists the identifications).
+can move the car between two messages (:mod:`cavftc.controllers.position_jump`; on the 147
+sensor-bias draws of the safety sweep's root 4242 whose onset fell inside the run, every bias was
+found within 0.47 s of its onset and to within 0.31 m, none elsewhere in the tests).  From then
+on the car counts as declared faulty, its reported position less the identified offset
+:math:`\hat m` is where it is predicted from, and :math:`-k_p \hat m` is its fault estimate
+(``sensor_log`` lists the identifications).
 Planned from the reported positions, the FTC moved the cars near a biased car into it, twice:
 ``sample_draw(4242, 23)`` (+4.6 m, 43 cars) and ``sample_draw(20261218, 324)`` (+3.4 m: a follower
 held 6 m ahead of its plan, 6 cars).  The coupling is on speeds only (:mod:`cavenv.simulator`),

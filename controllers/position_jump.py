@@ -20,10 +20,11 @@ floor and the governor only shorten the excursion; :math:`a^d_{max}` the air dra
 governor's speed, :math:`\sigma_p, \sigma_v` the sensor noise, :math:`\sigma_w` the process
 noise intensity, :math:`n_\sigma` = ``N_SIGMA``).  A residual beyond :math:`\beta` is a sensor
 fault, and the residual is its estimate :math:`\hat m` (within :math:`\beta`): at 10 Hz on the
-sweep's lossy channel :math:`\beta(0.1) \approx` 0.15 m, so the sweep's biases
-(:math:`|m| \ge` 0.5 m) are found at their onset unless the messages around it are more than
-~0.25 s apart.  Without the plant's limits (``vehicle.limits: false``) no acceleration bound
-exists and nothing is identified.
+sweep's lossy channel :math:`\beta(0.1) \approx` 0.17 m (0.57 m over 0.3 s), so the sweep's
+biases (:math:`|m| \ge` 0.5 m) are found at their onset unless the messages around it are more
+than ~0.25 s apart; the larger ones even then (147 of 147 on root 4242, within 0.47 s and
+0.31 m).  Without the plant's limits (``vehicle.limits: false``) no acceleration bound exists and
+nothing is identified.
 
 :class:`PositionJumpMonitor` keeps, per car, the newest message and its sending time (batched
 arrays), and the identified offsets; a car that leaves the road, or a slot taken by a new car,

@@ -128,12 +128,13 @@ def test_the_optimiser_runs_with_one_blas_thread(monkeypatch):
     from threadpoolctl import threadpool_info
 
     seen = []
-    original = CollaborativeFTC._constrained
+    solve = np.linalg.solve
 
-    def spy(self, *args):
-        seen.extend(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas")
-        return original(self, *args)
+    def spy(*args, **kwargs):  # the optimiser's dense solves (the first 50 of them)
+        if len(seen) < 50:
+            seen.extend(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas")
+        return solve(*args, **kwargs)
 
-    monkeypatch.setattr(CollaborativeFTC, "_constrained", spy)
+    monkeypatch.setattr(np.linalg, "solve", spy)
     rollout(REPRO.replace(horizon=8.0), CollaborativeFTC(), 688)
     assert seen and set(seen) == {1}

@@ -226,7 +226,7 @@ def test_bad_input(cfg, scenario, tmp_path):
 def test_missing_sumo_names_the_install_command(monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "libsumo", None)
     with pytest.raises(ImportError, match=r'pip install -c constraints.txt -e "\.\[sumo\]"'):
-        sr._libsumo()
+        sr.require_sumo()
     monkeypatch.setattr(sr, "_sumo_home", lambda: None)
     monkeypatch.setattr(sr.shutil, "which", lambda name: None)
     with pytest.raises(ImportError, match=r'netconvert was not found .*pip install -c constraints.txt -e "\.\[sumo\]"'):
