@@ -413,9 +413,10 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
     """Run ``todo`` over a spawn process pool, calling ``finished`` as each result arrives.  On Ctrl-C the
     queued cells are cancelled and the workers (which ignore it) terminated."""
     before = set(multiprocessing.active_children())
-    with _single_threaded_children(), ProcessPoolExecutor(
-            max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker) as pool:
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_init_worker)
+        interrupted = False
         try:
             with _ctrl_c_ignored():  # the workers start during the submits
                 futures = {pool.submit(simulate_cell, cell): cell for cell in todo}
@@ -429,12 +430,16 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
                         raise fut.exception()
                     finished(futures[fut], fut.result())
         except KeyboardInterrupt:
-            # stop the workers first: the pool then fails what is left and cleans up as for a lost worker
-            for child in set(multiprocessing.active_children()) - before:
+            interrupted = True
+            for child in set(multiprocessing.active_children()) - before:  # stop the workers
                 child.terminate()
                 child.join()
-            pool.shutdown(wait=True)
             raise
+        finally:
+            # after an interrupt the pool's manager thread may wait forever for a result a worker was sending
+            # when it was stopped (seen on clean clones: the sweep hung after Ctrl-C): it is not waited for, and
+            # the CLI leaves without joining it (cli.main)
+            pool.shutdown(wait=not interrupted, cancel_futures=interrupted)
 
 
 def _import_ray():
