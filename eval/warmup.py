@@ -22,6 +22,7 @@ import numpy as np
 
 from cavenv import cavftc_v0, make_config, rollout
 from cavenv.schedule import UnmetDemandWarning
+from cavftc.controllers.prediction import advanced_by_age
 from cavftc.controllers.registry import make_controller
 from cavftc.presets import preset_path
 
@@ -36,6 +37,9 @@ def _rollouts() -> None:
     cfg = make_config(preset_path("reproduce.yaml"), horizon=6.0, max_delta_r=1000.0)  # its fault is at 5 s
     for name in ("nominal", "ftc", "cbf_qp"):
         rollout(cfg, make_controller(name), seed=688)
+    # the FTC's carrying forward of old messages, which the ideal channel above never takes (a lossy one does:
+    # the safety sweep's workers compiled it on their first cell)
+    advanced_by_age(cfg, np.array([[0.0, 0.0, 10.0, 0.0]]), np.array([0.1]), np.zeros(1), np.zeros(1))
 
 
 def _batched() -> None:
