@@ -436,9 +436,8 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
                 child.join()
             raise
         finally:
-            # after an interrupt the pool's manager thread may wait forever for a result a worker was sending
-            # when it was stopped (seen on clean clones: the sweep hung after Ctrl-C): it is not waited for, and
-            # the CLI leaves without joining it (cli.main)
+            # after an interrupt the stopped workers' futures are cancelled and the pool's manager thread is
+            # not waited for here (it ends when it sees the workers gone)
             pool.shutdown(wait=not interrupted, cancel_futures=interrupted)
 
 
