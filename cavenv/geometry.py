@@ -33,8 +33,8 @@ _HEADING = {"N": (0.0, -1.0), "E": (-1.0, 0.0), "S": (0.0, 1.0), "W": (1.0, 0.0)
 
 # Columns of the route table.
 C_LIN, C_LBOX, C_LOUT, C_X0, C_Y0, C_HX, C_HY, C_KIND, C_CX, C_CY, C_R, C_XE, C_YE, \
-    C_EX, C_EY, C_LTOT, C_BX, C_BY = range(18)
-N_COLS = 18
+    C_EX, C_EY, C_LTOT, C_BX, C_BY, C_HEAD_IN, C_HEAD_OUT = range(20)
+N_COLS = 20
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,8 @@ class Intersection:
                     row[C_XE:C_YE + 1] = exit_pt
                     row[C_EX:C_EY + 1] = exit_h
                     row[C_LTOT] = row[C_LIN] + row[C_LBOX] + row[C_LOUT]
+                    row[C_HEAD_IN] = np.arctan2(row[C_HY], row[C_HX])
+                    row[C_HEAD_OUT] = np.arctan2(row[C_EY], row[C_EX])
                     exit_road = _road_towards(exit_h)
                     routes.append(Route(len(routes), a, k, turn, exit_road, k, a_idx * lanes + k))
                     rows.append(row)
@@ -169,19 +171,19 @@ def _road_towards(heading: np.ndarray) -> str:
 
 @njit(cache=True, inline="always")
 def route_pose(table: np.ndarray, route: int, p: float, q: float) -> tuple:
-    """Plane pose (x [m], y [m], heading [rad]) of route coordinates (p [m], q [m])."""
+    """Plane pose (x [m], y [m], heading [rad]) of route coordinates (p [m], q [m]).  The heading of a
+    straight part is the table's (``C_HEAD_IN``, ``C_HEAD_OUT``: its arctan2, taken once); only a
+    turn computes one."""
     row = table[route]
     l_in = row[C_LIN]
     hx, hy = row[C_HX], row[C_HY]
     if p <= l_in:
-        x = row[C_X0] + p * hx
-        y = row[C_Y0] + p * hy
+        x, y, heading = row[C_X0] + p * hx, row[C_Y0] + p * hy, row[C_HEAD_IN]
     elif p <= l_in + row[C_LBOX]:
         u = p - l_in
         kind = row[C_KIND]
         if kind == 0.0:
-            x = row[C_BX] + u * hx
-            y = row[C_BY] + u * hy
+            x, y, heading = row[C_BX] + u * hx, row[C_BY] + u * hy, row[C_HEAD_IN]
         else:
             phi = kind * u / row[C_R]  # +: counter-clockwise (left), -: clockwise (right)
             c, s = np.cos(phi), np.sin(phi)
@@ -189,13 +191,13 @@ def route_pose(table: np.ndarray, route: int, p: float, q: float) -> tuple:
             x = row[C_CX] + c * rx - s * ry
             y = row[C_CY] + s * rx + c * ry
             hx, hy = c * hx - s * hy, s * hx + c * hy
+            heading = np.arctan2(hy, hx)
     else:
         u = p - l_in - row[C_LBOX]
         hx, hy = row[C_EX], row[C_EY]
-        x = row[C_XE] + u * hx
-        y = row[C_YE] + u * hy
+        x, y, heading = row[C_XE] + u * hx, row[C_YE] + u * hy, row[C_HEAD_OUT]
     # q is to the left of the direction of travel
-    return x - q * hy, y + q * hx, np.arctan2(hy, hx)
+    return x - q * hy, y + q * hx, heading
 
 
 @njit(cache=True, inline="always")

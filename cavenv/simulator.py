@@ -630,11 +630,11 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                 if not on_road(status[b, j]):
                     continue
                 dx, dy = pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]
-                d = np.sqrt(dx * dx + dy * dy)
-                if d < nearest[i]:
-                    nearest[i] = d
-                if d < nearest[j]:
-                    nearest[j] = d
+                d2 = dx * dx + dy * dy  # squared until after the pairs (sqrt is monotone and correctly
+                if d2 < nearest[i]:  # rounded: the root of the smallest square is the smallest root)
+                    nearest[i] = d2
+                if d2 < nearest[j]:
+                    nearest[j] = d2
                 if rectangles_overlap(pose[i, 0], pose[i, 1], pose[i, 2], pose[j, 0], pose[j, 1], pose[j, 2], hl,
                                       hw):
                     hit = True
@@ -646,6 +646,8 @@ def _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, r
                             acc[b, v, A_CRASHED_NOW] = 1.0
                         X[b, v, 2] = 0.0
                         X[b, v, 3] = 0.0
+        for i in range(N):
+            nearest[i] = np.sqrt(nearest[i])
         if hit:  # after every pair: a car in several collisions of the step is judged as driving
             for i in range(N):
                 if status[b, i] == DRIVING and acc[b, i, A_CRASHED_NOW] == 1.0:

@@ -10,6 +10,11 @@ import pytest
 from cavenv.config import IntersectionConfig
 from cavenv.geometry import (
     APPROACHES,
+    C_EX,
+    C_EY,
+    C_HX,
+    C_HY,
+    C_KIND,
     C_LBOX,
     C_LIN,
     C_LOUT,
@@ -107,6 +112,18 @@ def test_headings_at_start_and_end(inter):
         h0 = HEADING[r.approach]
         assert abs(wrap(start[2] - h0)) < 1e-12
         assert abs(wrap(end[2] - (h0 + TURN_ANGLE[r.turn]))) < 1e-12, r
+
+
+def test_straight_parts_have_exactly_the_heading_of_their_direction(inter):
+    """The tabulated headings of the straight parts (read instead of an arctan2 per call) are bit for bit
+    the arctan2 of their direction, the value the pose had when it was computed on every call."""
+    for r in inter.routes:
+        row = inter.table[r.index]
+        straight_box = [row[C_LIN] + 0.5 * row[C_LBOX]] if row[C_KIND] == 0.0 else []
+        for p in [0.0, 0.5 * row[C_LIN], row[C_LIN], *straight_box]:
+            assert route_pose(inter.table, r.index, p, 0.3)[2] == np.arctan2(row[C_HY], row[C_HX]), (r, p)
+        for p in [row[C_LIN] + row[C_LBOX] + 1e-9, row[C_LTOT]]:
+            assert route_pose(inter.table, r.index, p, -0.3)[2] == np.arctan2(row[C_EY], row[C_EX]), (r, p)
 
 
 def test_heading_matches_direction_of_motion(inter):

@@ -64,6 +64,22 @@ def test_contents_are_consistent(traj):
     assert np.all(np.isinf(traj.nearest[alone][traj.active[alone]]))
 
 
+def test_nearest_is_the_smallest_centre_distance_to_another_vehicle_on_the_road():
+    """Recomputed from the recorded centres of the vehicles on the road (driving or a wreck), with the
+    kernel's formula: equal bit for bit (the kernel takes the root of the smallest square, which is the
+    smallest root: sqrt is monotone and correctly rounded)."""
+    cfg = CFG.replace(horizon=30.0, demand={"rate": 0.5, "n_max": 16},
+                      faults=[{"vehicle": 2, "onset": 4.0, "kind": "stop"}])
+    tr = rollout(cfg, None, seed=1, stop_when_done=False)
+    on_road = (tr.status == DRIVING) | (tr.status == CRASHED)
+    assert (tr.status == CRASHED).any() and on_road.sum(axis=1).max() >= 6
+    d = tr.xy[:, :, None, :] - tr.xy[:, None, :, :]
+    dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+    pair = on_road[:, :, None] & on_road[:, None, :] & ~np.eye(cfg.max_vehicles, dtype=bool)
+    expected = np.where(pair, dist, np.inf).min(axis=2)
+    np.testing.assert_array_equal(tr.nearest[on_road], expected[on_road])
+
+
 def _entry_rows(traj):
     """(T, N) True at the row where a vehicle has just entered (waiting before, driving now);
     row 0 is left out (vehicles due at t = 0 are on the road before the first step)."""
