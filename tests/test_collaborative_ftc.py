@@ -550,6 +550,23 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(ro
         assert found["offset"] == pytest.approx(d.magnitude, abs=0.2)
 
 
+# The held-out compare preset's FTC-only collisions (configs/eval/compare.yaml, row loss_of_effectiveness:
+# 0.9 on vehicle 2 at 5 s, 40 s, max_delta_r 1000 m; found on 2026-12-24, not yet fixed, so strict xfail: the
+# test fails, and must be turned into a plain one, once the FTC no longer collides there).  226015437: car 5,
+# moved up to 21 m ahead of its plan earlier, runs into the faulty car on the exit at 19.2 s (3 cars);
+# 511042803: car 3 enters the box while the faulty car is still crossing it, 13.0 s (5 cars).  Both with
+# 40f488e's FTC too; the FTC's prediction carries the loss of effectiveness as a constant f_hat.
+COMPARE_LOE = CAVConfig().replace(horizon=40.0, max_delta_r=1000.0, faults=[
+    {"vehicle": 2, "onset": 5.0, "kind": "loss_of_effectiveness", "magnitude": 0.9}])
+
+
+@pytest.mark.xfail(strict=True, reason="known FTC-only collision of the compare preset, not yet fixed")
+@pytest.mark.parametrize("seed", [226015437, 511042803])
+def test_compare_loss_of_effectiveness_ftc_does_not_collide_where_nominal_does_not(seed):
+    assert summarize(rollout(COMPARE_LOE, NominalController(), seed))["collisions"] == 0
+    assert summarize(rollout(COMPARE_LOE, CollaborativeFTC(), seed))["collisions"] == 0
+
+
 def test_a_sensor_bias_found_in_the_messages_is_tolerated():
     """Issue 16's case: -8 m on vehicle 3 of the paper's example at 5 s.  The observer never declares
     it; the FTC identifies it from the jump of the reported position, plans from the corrected one,
