@@ -134,10 +134,14 @@ def test_ctrl_c_on_a_sweep_says_what_is_kept_and_exits_130(tmp_path):
     import sys
     import time
 
+    def ctrl_c_as_in_a_terminal():  # a job started in the background (CI runners do) inherits SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
     out = tmp_path / "safety"
     proc = subprocess.Popen([sys.executable, "-m", "cavftc.eval.cli", "safety", "--draws", "40", "--workers", "2",
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env={**os.environ, "TQDM_DISABLE": "1"})
+                            start_new_session=True, env={**os.environ, "TQDM_DISABLE": "1"},
+                            preexec_fn=ctrl_c_as_in_a_terminal)
     deadline = time.monotonic() + 300
     while not list((out / "cells").glob("*.json")) and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.2)
