@@ -413,10 +413,9 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
     """Run ``todo`` over a spawn process pool, calling ``finished`` as each result arrives.  On Ctrl-C the
     queued cells are cancelled and the workers (which ignore it) terminated."""
     before = set(multiprocessing.active_children())
-    with _single_threaded_children():
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker)
-        interrupted = False
+    with _single_threaded_children(), ProcessPoolExecutor(
+            max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker) as pool:
         try:
             with _ctrl_c_ignored():  # the workers start during the submits
                 futures = {pool.submit(simulate_cell, cell): cell for cell in todo}
@@ -430,15 +429,12 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
                         raise fut.exception()
                     finished(futures[fut], fut.result())
         except KeyboardInterrupt:
-            interrupted = True
-            for child in set(multiprocessing.active_children()) - before:  # stop the workers
+            # stop the workers first: the pool then fails what is left and cleans up as for a lost worker
+            for child in set(multiprocessing.active_children()) - before:
                 child.terminate()
                 child.join()
+            pool.shutdown(wait=True)
             raise
-        finally:
-            # after an interrupt the stopped workers' futures are cancelled and the pool's manager thread is
-            # not waited for here (it ends when it sees the workers gone)
-            pool.shutdown(wait=not interrupted, cancel_futures=interrupted)
 
 
 def _import_ray():
