@@ -130,6 +130,7 @@ from typing import Any
 
 import gymnasium
 import numpy as np
+from numba import njit
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
@@ -142,8 +143,7 @@ from .episode import (
     empty_carry,
     episode_over,
     horizon_reached,
-    step_rewards,
-    step_terminated,
+    reward_weights,
 )
 from .geometry import C_LTOT
 from .observations import build_observations, obs_bounds, obs_dim, observation_scale
@@ -162,11 +162,41 @@ from .simulator import (
     A_SPEEDING_TIME,
     CRASHED,
     DRIVING,
+    N_ACC,
     WAITING,
     BatchScenario,
     SimParams,
     SimState,
 )
+
+
+@njit(cache=True)
+def _scatter_within(actions, rows, bound, scale, dr):
+    """``dr[rows[j]] = scale * actions[j]`` if every entry is within [-bound, bound] (not NaN);
+    False at the first that is not."""
+    for j in range(actions.shape[0]):
+        for c in range(2):
+            x = actions[j, c]
+            if not abs(x) <= bound:
+                return False
+            dr[rows[j], c] = x * scale
+    return True
+
+
+@njit(cache=True)
+def _info_table(acc, X, status, pose, out):
+    """``out`` (N, 16): per slot the values of the info keys in the order :meth:`CAVFTCEnv._infos` reads
+    them (the accumulators ``acc`` (N, N_ACC), the true speed of ``X`` (N, 4), the measured position of
+    ``pose`` (N, 3); flags as 0 / 1); returns ``out``."""
+    for i in range(acc.shape[0]):
+        a = acc[i]
+        out[i, 0], out[i, 1], out[i, 2] = a[A_NEAREST], a[A_MIN_DIST], a[A_DELTA_TIME]
+        out[i, 3], out[i, 4], out[i, 5] = a[A_SPEEDING_TIME], a[A_LIMIT_TIME], a[A_GOVERNOR_TIME]
+        out[i, 6], out[i, 7], out[i, 8] = a[A_MAX_DECEL], status[i] == CRASHED, a[A_EXITED_NOW] > 0.0
+        out[i, 9], out[i, 10], out[i, 11], out[i, 12] = X[i, 2], a[A_FAULT], a[A_ENERGY], a[A_OBJECTIVE]
+        out[i, 13], out[i, 14], out[i, 15] = pose[i, 0], pose[i, 1], status[i] == DRIVING
+    return out
+
 
 __all__ = ["env", "parallel_env", "raw_env", "vector_env", "batched_env", "CAVFTCEnv"]
 
@@ -192,6 +222,7 @@ class CAVFTCEnv(ParallelEnv):
         self.fixed_agents = bool(fixed_agents)
         self.normalize_actions = bool(normalize_actions)
         self.params = SimParams.from_config(self.config)
+        self._weights = reward_weights(self.config)
         n = self.config.max_vehicles
         self.possible_agents = [f"cav_{i}" for i in range(n)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -211,12 +242,15 @@ class CAVFTCEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(-big, big, (5 * n + 1,), np.float32)
         self.agents: list[str] = []
         self._live: set[str] = set()
+        self._agent_rows = np.zeros(0, dtype=np.int64)  # the slots of ``agents``
         self._rng: np.random.Generator | None = None
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
         self.scenario: Scenario | None = None
         self._obs_buf = np.zeros((n, obs_dim(self.config)))
         self._pose_buf = np.zeros((n, 3))
+        self._info_buf = np.zeros((n, 16))
+        self._no_step = np.zeros((n, N_ACC))  # the accumulators of agents that have not stepped yet
         self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
         self._finished: set[str] = set()
         self._carry = empty_carry((1, n))
@@ -257,13 +291,12 @@ class CAVFTCEnv(ParallelEnv):
         self._carry = empty_carry((1, self.config.max_vehicles))
         self._carrying = False  # whether _carry holds a partial step
         if self.fixed_agents:
-            self.agents = list(self.possible_agents)
+            self._set_agents(list(self.possible_agents), self._driving())
         else:
             self._run_until_someone_drives()
-            self.agents = [a for a, i in self._index.items() if self._state.status[0, i] == DRIVING]
-        self._live = self._driving()
+            self._set_agents([a for a, i in self._index.items() if self._state.status[0, i] == DRIVING])
         obs = self._observations(self.agents)
-        return obs, self._infos(dict.fromkeys(self.agents))
+        return obs, self._infos(self.agents)
 
     def step(self, actions: dict):
         if self._state is None:
@@ -272,37 +305,39 @@ class CAVFTCEnv(ParallelEnv):
             raise RuntimeError("step(): the episode is over (every agent is done); call env.reset() "
                                "to start a new one")
         dr = self._actions_to_array(actions)
-        cfg = self.config
-        acc = self._advance(dr)
+        acc, rew, term, entered = self._advance(dr)
         self._cycles += 1
-        truncate = bool(horizon_reached(cfg, self._state.k)) or (self.max_cycles is not None
-                                                                  and self._cycles >= self.max_cycles)
+        truncate = bool(horizon_reached(self.config, self._state.k)) or (self.max_cycles is not None
+                                                                          and self._cycles >= self.max_cycles)
         if self.fixed_agents:
-            return self._step_fixed(acc, truncate)
-        rew = step_rewards(cfg, acc[None])[0].tolist()
-        term = step_terminated(acc[None])[0].tolist()
-        rows = acc.tolist()
-        rewards, terms, truncs, accs = {}, {}, {}, {}
-        for a in self.agents:
-            i = self._index[a]
-            rewards[a], terms[a], truncs[a], accs[a] = rew[i], term[i], truncate and not term[i], rows[i]
-        leaving = {a for a in self.agents if terms[a] or truncs[a]}
-        self._finished |= leaving
-        staying = [a for a in self.agents if a not in leaving]
-        obs = self._observations(self.agents)  # now, also the last ones of the agents leaving
-        infos = self._infos(accs)
+            return self._step_fixed(acc, rew, truncate)
+        agents = self.agents
+        rewards = dict(zip(agents, rew[self._agent_rows].tolist(), strict=True))
+        ended = term[self._agent_rows].tolist()
+        terms = dict(zip(agents, ended, strict=True))
+        if truncate:
+            truncs = {a: not t for a, t in terms.items()}
+            staying = []
+        else:
+            truncs = dict.fromkeys(agents, False)
+            staying = [a for a, t in zip(agents, ended, strict=True) if not t] if any(ended) else agents
+        obs = self._observations(agents)  # now, also the last ones of the agents leaving
+        infos = self._infos(agents, acc)
+        if len(staying) < len(agents):
+            kept = set(staying)
+            self._finished.update(a for a in agents if a not in kept)
         if not truncate and not staying:
-            self._run_until_someone_drives()
-        status = self._state.status[0]
-        joined = [] if truncate else [a for a, i in self._index.items() if status[i] == DRIVING
-                                      and a not in self._finished and a not in rewards]
+            entered |= self._run_until_someone_drives()
+        # a vehicle can only join when one entered, during this step or the run-on after it
+        joined = self._joined() if entered and not truncate else []
         if joined:  # after a run-on, their first observations are of the later time they enter
             obs.update(self._observations(joined))
-            infos.update(self._infos(dict.fromkeys(joined)))
-        for a in joined:  # their partial first step is carried into their first full one
-            rewards[a], terms[a], truncs[a] = 0.0, False, False
-        self.agents = sorted(staying + joined, key=self._index.__getitem__)
-        self._live = set(self.agents)
+            infos.update(self._infos(joined))
+            for a in joined:  # their partial first step is carried into their first full one
+                rewards[a], terms[a], truncs[a] = 0.0, False, False
+            staying = sorted(staying + joined, key=self._index.__getitem__)
+        if staying is not agents:
+            self._set_agents(staying)
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
@@ -357,6 +392,10 @@ class CAVFTCEnv(ParallelEnv):
     def _actions_to_array(self, actions: dict) -> np.ndarray:
         if not isinstance(actions, dict):
             raise ValueError(f"actions: expected a dict agent -> Box(2,) action, got {type(actions).__name__}")
+        if actions and actions.keys() == self._live:  # the common case: one action per live agent
+            dr = self._actions_fast(actions)
+            if dr is not None:
+                return dr
         extra = [a for a in actions if a not in self._live]
         if extra:
             unknown = [a for a in extra if a not in self._index]
@@ -389,6 +428,23 @@ class CAVFTCEnv(ParallelEnv):
         dr[[self._index[a] for a in actions]] = stacked
         return dr
 
+    def _actions_fast(self, actions: dict) -> np.ndarray | None:
+        """``dr`` for an action per live agent, each a pair of numbers within the bound; None for
+        anything else (the checks of :meth:`_actions_to_array` then clip or name what is wrong)."""
+        try:
+            stacked = np.array(list(actions.values()))
+        except (ValueError, TypeError):
+            return None
+        if stacked.dtype.kind not in "biuf" or stacked.shape != (len(actions), 2):
+            return None
+        # rows[j]: the slot of action j, one per action (_scatter_within does not check indices)
+        rows = (self._agent_rows if list(actions) == self.agents
+                else np.array([self._index[a] for a in actions], dtype=np.int64))
+        dr = np.zeros((self.config.max_vehicles, 2))
+        ok = _scatter_within(stacked.astype(np.float64, copy=False), rows, self._bound,
+                             self.config.max_delta_r if self.normalize_actions else 1.0, dr)
+        return dr if ok else None
+
     def _action_row(self, agent: str, action: Any) -> np.ndarray:
         """``action`` as a float row of shape (2,); ``ValueError`` naming ``agent`` if it is not one."""
         m = float(self._act_space[agent].high[0])
@@ -406,30 +462,41 @@ class CAVFTCEnv(ParallelEnv):
             raise ValueError(f"actions[{agent!r}]: got shape {row.shape}; {expected}")
         return row.astype(np.float64)
 
-    def _advance(self, dr: np.ndarray) -> np.ndarray:
-        """One env step of the kernel with the increments ``dr`` (N, 2) [m]; returns the
-        accumulator (N, N_ACC) with the carried partial step of vehicles that entered during
-        the step before (:mod:`cavenv.episode`) added."""
-        self._state, acc, self._carrying = advance_env_step(self.params, self._batch, self._state, dr[None],
-                                                            self.config.substeps, self._carry, self._carrying)
-        return acc[0]
+    def _advance(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """One env step of the kernel with the increments ``dr`` (N, 2) [m] (:func:`cavenv.episode.advance_env_step`):
+        the accumulators (N, N_ACC) with the carried partial step of vehicles that entered during the step
+        before added, the rewards (N,), the terminated slots (N,) and whether a vehicle entered."""
+        self._state, acc, rew, term, self._carrying = advance_env_step(
+            self.params, self._batch, self._state, dr[None], self.config.substeps, self._carry, self._carrying,
+            self._weights)
+        return acc[0], rew[0], term[0], self._carrying
 
-    def _step_fixed(self, acc: np.ndarray, truncate: bool):
+    def _set_agents(self, agents: list[str], live: set[str] | None = None) -> None:
+        """``agents`` (in the order of ``possible_agents``), their slots, and the agents on the road
+        (``live``; None: ``agents``, as without ``fixed_agents``)."""
+        self.agents = agents
+        self._live = set(agents) if live is None else live
+        self._agent_rows = np.array([self._index[a] for a in agents], dtype=np.int64)
+
+    def _joined(self) -> list[str]:
+        """The agents driving now that are neither live nor finished (they entered since the last step)."""
+        status = self._state.status[0]
+        return [a for a, i in self._index.items() if status[i] == DRIVING
+                and a not in self._finished and a not in self._live]
+
+    def _step_fixed(self, acc: np.ndarray, rew: np.ndarray, truncate: bool):
         """The rest of :meth:`step` with ``fixed_agents``: every agent stays until the episode ends."""
-        cfg = self.config
         finished = bool(episode_over(self._batch, self._state)[0])
         over = truncate or finished
-        rew = step_rewards(cfg, acc[None])[0].tolist()
+        rew = rew.tolist()
         live = self._live
         rewards = {a: rew[i] if a in live else 0.0 for a, i in self._index.items()}
         # all agents end together (RLlib ends an episode only when all terminate or all truncate)
         terms = dict.fromkeys(self.possible_agents, finished)
         truncs = dict.fromkeys(self.possible_agents, truncate and not finished)
-        rows = acc.tolist()
         obs = self._observations(self.possible_agents)
-        infos = self._infos({a: rows[i] if a in live else None for a, i in self._index.items()})
-        self._live = self._driving()
-        self.agents = [] if over else list(self.possible_agents)
+        infos = self._infos(self.possible_agents, acc, live)
+        self._set_agents([] if over else list(self.possible_agents), self._driving())
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
@@ -438,15 +505,18 @@ class CAVFTCEnv(ParallelEnv):
         status = self._state.status[0]
         return {a for a, i in self._index.items() if status[i] == DRIVING}
 
-    def _run_until_someone_drives(self) -> None:
-        """With nobody driving but vehicles still due, advance until one enters (or the horizon)."""
+    def _run_until_someone_drives(self) -> bool:
+        """With nobody driving but vehicles still due, advance until one enters (or the horizon);
+        returns whether a vehicle entered."""
         cfg = self.config
         zero = np.zeros((cfg.max_vehicles, 2))
+        entered = False
         while self._state.k < cfg.n_steps:
             status = self._state.status[0]
             if (status == DRIVING).any() or not ((status == WAITING) & self.scenario.present).any():
-                return
-            self._advance(zero)
+                break
+            entered |= self._advance(zero)[3]
+        return entered
 
     def _observations(self, agents: list[str]) -> dict:
         """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
@@ -465,31 +535,26 @@ class CAVFTCEnv(ParallelEnv):
                                   driving[:, None].astype(np.float32)], axis=1)
         return {a: buf[self._index[a]] for a in agents}
 
-    def _infos(self, accs: dict) -> dict:
-        """Per-agent info dicts; ``accs`` maps agent -> accumulator row as a list (None: joined).
+    def _infos(self, agents: list[str], acc: np.ndarray | None = None, stepped: set[str] | None = None) -> dict:
+        """Per-agent info dicts (module docstring) from the step's accumulators ``acc`` (N, N_ACC) for the
+        agents in ``stepped`` (None: all of them), and of no step (an agent that has just joined: its
+        state, zero integrals) for the others or if ``acc`` is None.
 
         Call after :meth:`_observations`, which fills the pose buffer."""
-        X = self._state.X[0].tolist()
-        status = self._state.status[0].tolist()
-        pose = self._pose_buf.tolist()
+        st = self._state
+        table = _info_table(self._no_step if acc is None else acc, st.X[0], st.status[0], self._pose_buf,
+                            self._info_buf).tolist()
         out = {}
-        for a, acc in accs.items():
-            i = self._index[a]
-            if acc is None:
-                out[a] = {"nearest_distance": float("inf"), "min_distance": float("inf"), "delta_violation_s": 0.0,
-                          "speeding_s": 0.0, "limit_s": 0.0, "governor_s": 0.0, "max_decel": 0.0,
-                          "collided": status[i] == CRASHED, "exited": False, "speed": X[i][2],
-                          "true_fault": 0.0, "energy_J": 0.0, "objective": 0.0, "x": pose[i][0], "y": pose[i][1]}
-            else:
-                out[a] = {"nearest_distance": acc[A_NEAREST], "min_distance": acc[A_MIN_DIST],
-                          "delta_violation_s": acc[A_DELTA_TIME], "speeding_s": acc[A_SPEEDING_TIME],
-                          "limit_s": acc[A_LIMIT_TIME], "governor_s": acc[A_GOVERNOR_TIME],
-                          "max_decel": acc[A_MAX_DECEL], "collided": status[i] == CRASHED,
-                          "exited": acc[A_EXITED_NOW] > 0, "speed": X[i][2],
-                          "true_fault": acc[A_FAULT], "energy_J": acc[A_ENERGY], "objective": acc[A_OBJECTIVE],
-                          "x": pose[i][0], "y": pose[i][1]}
+        for a in agents:
+            near, closest, dv, sp, lim, gov, dec, col, ex, v, f, e, j, x, y, present = table[self._index[a]]
+            if acc is None or (stepped is not None and a not in stepped):
+                near = closest = float("inf")
+                dv = sp = lim = gov = dec = ex = f = e = j = 0.0
+            out[a] = {"nearest_distance": near, "min_distance": closest, "delta_violation_s": dv, "speeding_s": sp,
+                      "limit_s": lim, "governor_s": gov, "max_decel": dec, "collided": col > 0.0, "exited": ex > 0.0,
+                      "speed": v, "true_fault": f, "energy_J": e, "objective": j, "x": x, "y": y}
             if self.fixed_agents:
-                out[a]["present"] = status[i] == DRIVING
+                out[a]["present"] = present > 0.0
         return out
 
     def _poses(self) -> np.ndarray:

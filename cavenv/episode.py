@@ -6,7 +6,9 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
 (:mod:`cavenv.cavftc_v0`, a batch of one), the vectorised training view
 (:mod:`cavenv.vector_env`) and :func:`cavenv.rollout.rollout` share one definition:
 
-* :func:`step_rewards`: the reward of every slot over the step,
+* :func:`advance_env_step`: the kernel call of an env step, then :func:`settle_step`, which makes in
+  one pass over the slots (a compiled loop: the env views' step is otherwise dict and array overhead)
+  the reward of every slot over the step,
 
   .. math::
 
@@ -23,15 +25,14 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
   that runs into its leader, the car that enters a conflict before the car reserved ahead of it
   has cleared it, a car that runs into a wreck; :func:`cavenv.simulator.advance`, phase 3), and
   the battery energy E [kJ] of (23)-(24) weighted by ``reward.energy_weight`` (the objective (26));
-* :func:`step_terminated`: a slot ends when its vehicle passes the end of its route or collides;
+  a slot's end (its vehicle passed the end of its route or collided) and the partial-step carry: a
+  vehicle that enters between two decision instants drives part of the step before it has an
+  observation.  That partial step (its objective, time closer than delta, speeding time, energy and
+  closest distance) is carried into its first full step, so no part of an episode is lost from the
+  rewards and infos (before it, the vector view skipped the carry of a vehicle that entered an empty
+  road);
 * :func:`horizon_reached` and :func:`episode_over`: truncation at the horizon, and the end of
   a scenario once no vehicle is waiting or driving;
-* :func:`entered_during` and :func:`carry_partial_step`: a vehicle that enters between two
-  decision instants drives part of the step before it has an observation.  That partial step
-  (its objective, time closer than delta, speeding time, energy and closest distance) is carried
-  into its first full step (:func:`add_carry`), so no part of an episode is lost from the
-  rewards and infos; :func:`advance_env_step` is the kernel call with this carry, the one both env
-  views make (before it, the vector view skipped the carry of a vehicle that entered an empty road);
 * :func:`step_info_arrays`: the per-slot info of the step as (B, N) arrays;
 * :func:`controller_input`: what a :class:`~cavenv.controller.Controller` sees of one scenario;
 * :func:`reset_rows`: new scenarios in some rows of a batch (per-scenario resets).
@@ -42,6 +43,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from numba import njit
 
 from .config import CAVConfig
 from .controller import ControllerInput
@@ -95,16 +97,6 @@ def reward_weights(cfg: CAVConfig) -> np.ndarray:
     return -weights
 
 
-def step_rewards(cfg: CAVConfig, acc: np.ndarray) -> np.ndarray:
-    """(B, N) rewards of the step from the accumulators ``acc`` (B, N, N_ACC) (module docstring)."""
-    return acc[..., REWARD_COLUMNS] @ reward_weights(cfg)
-
-
-def step_terminated(acc: np.ndarray) -> np.ndarray:
-    """(B, N) bool: the slot's vehicle reached the end of its route or collided during the step."""
-    return (acc[..., A_EXITED_NOW] > 0.0) | (acc[..., A_CRASHED_NOW] > 0.0)
-
-
 def horizon_reached(cfg: CAVConfig, k: int | np.ndarray) -> bool | np.ndarray:
     """Whether the physics step ``k`` (a scalar or per scenario (B,)) is at the horizon."""
     return k >= cfg.n_steps
@@ -115,47 +107,65 @@ def episode_over(batch: BatchScenario, state: SimState) -> np.ndarray:
     return ~np.any((state.status <= DRIVING) & batch.present, axis=1)
 
 
-def entered_during(status_before: np.ndarray, status_after: np.ndarray) -> np.ndarray:
-    """(B, N) bool: slots whose vehicle entered the road during the step (it drove part of it)."""
-    return (status_before == WAITING) & (status_after != WAITING)
-
-
-def carry_partial_step(acc: np.ndarray, entered: np.ndarray, carry: np.ndarray) -> None:
-    """Store in ``carry`` (B, N, N_ACC) the partial step of the slots that ``entered`` during it:
-    their additive columns, their closest distance and their hardest braking; other slots get an
-    empty carry."""
-    carry[..., ADDITIVE] = np.where(entered[..., None], acc[..., ADDITIVE], 0.0)
-    carry[..., A_MIN_DIST] = np.where(entered, acc[..., A_MIN_DIST], np.inf)
-    carry[..., A_MAX_DECEL] = np.where(entered, acc[..., A_MAX_DECEL], 0.0)
-
-
-def add_carry(acc: np.ndarray, carry: np.ndarray) -> None:
-    """Add a carried partial step (:func:`carry_partial_step`) to the step's ``acc``, in place."""
-    acc[..., ADDITIVE] += carry[..., ADDITIVE]
-    np.minimum(acc[..., A_MIN_DIST], carry[..., A_MIN_DIST], out=acc[..., A_MIN_DIST])
-    np.maximum(acc[..., A_MAX_DECEL], carry[..., A_MAX_DECEL], out=acc[..., A_MAX_DECEL])
-
-
 def advance_env_step(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray, n_sub: int,
-                     carry: np.ndarray, carrying: bool) -> tuple[SimState, np.ndarray, bool]:
-    """One env step of the kernel for a batch, the one both env views take: :func:`cavenv.simulator.advance`
+                     carry: np.ndarray, carrying: bool, weights: np.ndarray
+                     ) -> tuple[SimState, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """One env step of the kernel for a batch, the one every env view takes: :func:`cavenv.simulator.advance`
     of ``n_sub`` physics steps with ``delta_r`` (B, N, 2) [m] held (in place: the caller owns ``state``), then
-    the partial-step carry: the partial step held in ``carry`` (B, N, N_ACC; ``carrying``: some slot entered
-    during the step before) is added to this step's accumulators, and the partial step of the slots that
-    enter during this one is stored in ``carry`` for the next.
+    :func:`settle_step`: the partial-step carry and the step's rewards and ends.
 
-    :returns: the new state, the accumulators (B, N, N_ACC) and whether ``carry`` now holds a partial step.
-        The flag, not the carry's contents, says so: a vehicle that enters an empty road has no distance to
-        anyone, so its carried closest distance is inf like an empty carry's."""
+    :param carry: (B, N, N_ACC) the partial step carried from the step before (:func:`empty_carry`),
+        updated in place; ``carrying``: it holds one (some slot entered during the step before).
+    :param weights: the reward weights of :func:`reward_weights`.
+    :returns: the new state, the accumulators (B, N, N_ACC), the rewards (B, N), the terminated slots
+        (B, N) and whether ``carry`` now holds a partial step.  The flag, not the carry's contents, says
+        so: a vehicle that enters an empty road has no distance to anyone, so its carried closest distance
+        is inf like an empty carry's."""
     status_before = state.status.copy()
     state, acc, _ = advance(params, batch, state, delta_r, n_sub, inplace=True)
-    if carrying:  # rarely: only in the step after an entry
-        add_carry(acc, carry)
-    entered = entered_during(status_before, state.status)
-    now = bool(entered.any())
-    if now or carrying:
-        carry_partial_step(acc, entered, carry)
-    return state, acc, now
+    rewards = np.empty(acc.shape[:2])
+    terminated = np.empty(acc.shape[:2], dtype=np.bool_)
+    now = settle_step(acc, status_before, state.status, carry, carrying, weights, rewards, terminated)
+    return state, acc, rewards, terminated, now
+
+
+@njit(cache=True)
+def settle_step(acc, status_before, status, carry, carrying, weights, rewards, terminated):
+    """What a step's accumulators ``acc`` (B, N, N_ACC) make for an env, in one pass, in place.
+
+    1. If ``carrying``, the partial step in ``carry`` is added to ``acc``: its :data:`ADDITIVE`
+       columns summed, the closest distance the smaller, the hardest braking the larger.
+    2. A slot *entered* during the step when its vehicle was waiting before (``status_before``) and is
+       not after (``status``); the partial step of those slots is stored in ``carry`` (their additive
+       columns, closest distance and hardest braking; an empty carry elsewhere: 0, inf, 0).
+    3. ``rewards`` (B, N) = ``acc[..., REWARD_COLUMNS] @ weights`` (summed in the order of the
+       columns), ``terminated`` (B, N): the vehicle passed the end of its route or collided during
+       the step.
+
+    :returns: whether some slot entered (``carry`` holds a partial step)."""
+    B, N = acc.shape[0], acc.shape[1]
+    entered_any = False
+    for b in range(B):
+        for i in range(N):
+            a, c = acc[b, i], carry[b, i]
+            if carrying:
+                for col in ADDITIVE:
+                    a[col] += c[col]
+                a[A_MIN_DIST] = min(a[A_MIN_DIST], c[A_MIN_DIST])
+                a[A_MAX_DECEL] = max(a[A_MAX_DECEL], c[A_MAX_DECEL])
+            entered = status_before[b, i] == WAITING and status[b, i] != WAITING
+            entered_any |= entered
+            if entered or carrying:
+                for col in ADDITIVE:
+                    c[col] = a[col] if entered else 0.0
+                c[A_MIN_DIST] = a[A_MIN_DIST] if entered else np.inf
+                c[A_MAX_DECEL] = a[A_MAX_DECEL] if entered else 0.0
+            r = 0.0
+            for j in range(len(REWARD_COLUMNS)):
+                r += a[REWARD_COLUMNS[j]] * weights[j]
+            rewards[b, i] = r
+            terminated[b, i] = a[A_EXITED_NOW] > 0.0 or a[A_CRASHED_NOW] > 0.0
+    return entered_any
 
 
 def empty_carry(shape: tuple[int, int]) -> np.ndarray:

@@ -52,7 +52,7 @@ Info
     with its ``_key`` mask (the slots that were agents at this step and not at their reset step),
     plus ``alive`` and ``episode_seed``.
 
-Rewards are those of the PettingZoo view (:func:`cavenv.episode.step_rewards`), float64.
+Rewards are those of the PettingZoo view (:func:`cavenv.episode.settle_step`), float64.
 """
 
 from __future__ import annotations

@@ -359,6 +359,15 @@ class SimState:
     def copy(self) -> SimState:
         return SimState(self.k, *(a.copy() for a in self.arrays()))
 
+    def at_step(self, k: int | np.ndarray) -> SimState:
+        """This state's arrays (shared, not copied) at step ``k``: the state :func:`advance` returns.
+        Built without the frozen dataclass's field-by-field ``__init__`` (a quarter of an env step's
+        Python overhead at N = 10)."""
+        new = object.__new__(SimState)
+        new.__dict__.update(self.__dict__)
+        new.__dict__["k"] = k
+        return new
+
 
 # columns of a recording: X (4), the fault f, r*_p, the plane pose (3), status, the nearest
 # distance, f_hat, the battery power and the limit that bound the step (cavenv.vehicle_limits LIMIT_*)
@@ -385,8 +394,11 @@ class Recording:
 
 
 def _kernel_args(params: SimParams, batch: BatchScenario, st: SimState) -> tuple:
-    k0 = (np.full(batch.present.shape[0], st.k, dtype=np.int64) if np.ndim(st.k) == 0
-          else np.ascontiguousarray(st.k, dtype=np.int64))
+    if isinstance(st.k, np.ndarray) and st.k.ndim:
+        k0 = np.ascontiguousarray(st.k, dtype=np.int64)
+    else:  # shared by the batch
+        k0 = np.empty(batch.present.shape[0], dtype=np.int64)
+        k0[:] = st.k
     return (k0, params.scalars, params.channel, params.matrices, params.inter.table, batch.route, batch.phases,
             batch.start_step, batch.pred, batch.fault, batch.present, batch.key, st.X, st.status, st.Y, st.est, st.P,
             st.ring, st.arrivals, st.rx_s, st.rx_y, st.rx_new, st.ge)
@@ -409,7 +421,7 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
     kernel = _advance_parallel if B >= 32 else _advance_serial
     kernel(n_sub, False, np.ascontiguousarray(delta_r, dtype=np.float64), acc,
            rec.data if record else _EMPTY_RECORD, *_kernel_args(params, batch, st))
-    return SimState(st.k + n_sub, *st.arrays()), acc, rec
+    return st.at_step(st.k + n_sub), acc, rec
 
 
 _EMPTY_RECORD = np.zeros((0, 0, 0, N_REC))

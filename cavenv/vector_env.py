@@ -62,9 +62,8 @@ from .episode import (
     episode_over,
     horizon_reached,
     reset_rows,
+    reward_weights,
     step_info_arrays,
-    step_rewards,
-    step_terminated,
 )
 from .geometry import C_LTOT
 from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale
@@ -98,6 +97,7 @@ class CAVFTCVectorEnv:
         self._root = check_int("seed", seed, 0, optional=True)
         self.config = make_config(config, **overrides)
         self.params = SimParams.from_config(self.config)
+        self._weights = reward_weights(self.config)
         self.n_agents = self.config.max_vehicles
         self.obs_dim = obs_dim(self.config)
         longest = float(self.params.inter.table[:, C_LTOT].max())
@@ -157,13 +157,13 @@ class CAVFTCVectorEnv:
         cfg, st = self.config, self._state
         alive = st.status == DRIVING
         dr = self._actions(actions, alive)
-        st, acc, carrying = advance_env_step(self.params, self._batch, st, dr, cfg.substeps, self._carry,
-                                             bool(self._carrying))
+        st, acc, rewards, terminated, carrying = advance_env_step(self.params, self._batch, st, dr, cfg.substeps,
+                                                                  self._carry, bool(self._carrying), self._weights)
         self._state = st
         self._carrying[...] = carrying
         self._cycles += 1
-        rewards = np.where(alive, step_rewards(cfg, acc), 0.0).astype(np.float32)
-        terminated = alive & step_terminated(acc)
+        rewards = np.where(alive, rewards, 0.0).astype(np.float32)
+        terminated &= alive
         row_trunc = horizon_reached(cfg, st.k)
         if self.max_cycles is not None:
             row_trunc |= self._cycles >= self.max_cycles
