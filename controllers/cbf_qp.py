@@ -441,6 +441,11 @@ class CBFSafetyFilter:
     :param tune_faulty: also tune vehicles that have declared a fault (default True, a deviation from (17b);
         False: they are not tuned and carry no rows, as in (17b)).
     :param nominal: a controller whose Delta r is filtered (None: Delta r_nom = 0, the nominal controller).
+
+    After each decision ``last_problem`` holds its QP as OSQP saw it (``A``, ``l``, ``u``; ``m`` tuned
+    vehicles, ``R`` lane rows), OSQP's ``status`` and solution ``x`` (increments, then slacks; a
+    failed solve's increments come from :meth:`solve_separable` instead), and the problem as built
+    (``qp``, what :meth:`solve_separable` takes); None after a decision with no vehicle to tune.  ``log`` counts the episode's solves, failures and active slacks.
     """
 
     def __init__(self, alpha: float = 2.0, k_speed: float = 1.0, margin: float = 0.5,
@@ -799,7 +804,7 @@ class CBFSafetyFilter:
         self.log["solve_time_s"] += time.perf_counter() - start
         A = sp.csc_matrix((qp["vals"][self._order], *self._A_pattern), shape=qp["shape"])
         self.last_problem = {"A": A, "l": qp["l"], "u": qp["u"], "m": m, "R": R, "status": res.info.status_val,
-                             "x": None if res.x is None else res.x.copy()}
+                             "x": None if res.x is None else res.x.copy(), "qp": qp}
         if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or res.x is None or not np.all(np.isfinite(res.x)):
             self.log["failed"] += 1
             self._key = None  # set up afresh next time

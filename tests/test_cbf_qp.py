@@ -495,11 +495,12 @@ def test_the_separable_fallback_is_the_qps_minimiser():
     pairs = []
 
     class Recording(CBFSafetyFilter):
-        def _solve(self, qp, tuned_global):
-            x = super()._solve(qp, tuned_global)
-            if self.last_problem["status"] == osqp.SolverStatus.OSQP_SOLVED and qp["R"]:
-                pairs.append((x, self.solve_separable(qp)))
-            return x
+        def act(self, obs):
+            out = super().act(obs)
+            last = self.last_problem
+            if last is not None and last["status"] == osqp.SolverStatus.OSQP_SOLVED and last["R"]:
+                pairs.append((last["x"][:last["m"]], self.solve_separable(last["qp"])))
+            return out
 
     rollout(*_stop_behind(7)[:1], Recording(), 7)
     assert len(pairs) > 50

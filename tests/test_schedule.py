@@ -337,21 +337,20 @@ def test_unmet_demand_warns_with_the_counts():
         build_scenario(BATCH, Intersection(BATCH.intersection), np.random.default_rng(0))  # met: silent
 
 
-def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out(monkeypatch):
+def test_heavy_demand_builds_in_few_attempts_and_keeps_lanes_first_in_first_out():
     # 100 arrivals in about 12 s, more than the box serves in 60 s: it used to take 2,575 scheduling
     # attempts (40 s); behind a car that cannot enter before the horizon nobody is tried again
-    calls = []
-    inner = reservation._first_feasible
-
-    def counted(*args):
-        calls.append(args[0])
-        assert len(calls) <= 600, "too many scheduling attempts"
-        return inner(*args)
-
-    monkeypatch.setattr(reservation, "_first_feasible", counted)
     inter = Intersection(HEAVY.intersection)
     with pytest.warns(UnmetDemandWarning, match="of the 100 vehicles"):
         sc = build_scenario(HEAVY, inter, np.random.default_rng(0))
+    assert 100 <= sc.attempts.sum() <= 600, sc.attempts.sum()
+    assert (sc.attempts[sc.present] >= 1).all()
+    lanes = np.array([inter.routes[r].entry_lane_id if r >= 0 else -1 for r in sc.demand_route])
+    for lane in np.unique(lanes[lanes >= 0]):  # after a lane's first unscheduled vehicle, no search in it
+        mine = np.flatnonzero(lanes == lane)
+        unmet = mine[~sc.present[mine]]
+        if len(unmet):
+            assert (sc.attempts[mine[mine > unmet[0]]] == 0).all(), lane
     M = HEAVY.speed_limit
     passes = sc.phases[:, 0, 0] - sc.phases[:, 0, 1] / M  # when each vehicle passes the map start
     idx = np.flatnonzero(sc.present)

@@ -101,7 +101,10 @@ class Scenario:
     is when it reaches the start of its route (the map edge) at free flow, t_start - s_start / M
     (batch vehicles standing on their approach at t = 0 arrived in the past, at -s_start / M),
     and ``demand_route`` its route.  Its insertion wait is its entry time minus ``arrival``
-    (``inserted_late`` for a vehicle that entered at the start of its route).
+    (``inserted_late`` for a vehicle that entered at the start of its route).  ``attempts`` counts
+    the reservation searches made for it (one per entry time tried; 0 for a vehicle not tried
+    because the vehicle ahead in its lane could not enter before the horizon): the cost of
+    scheduling it.
     """
 
     present: np.ndarray     # (n,) bool
@@ -115,6 +118,7 @@ class Scenario:
     inserted_late: np.ndarray  # (n,) float64 [s]: insertion wait when no dip fitted
     arrival: np.ndarray     # (n,) float64 [s]: demanded arrival at the map edge (NaN: no demand in the slot)
     demand_route: np.ndarray  # (n,) int64: the demanded vehicle's route, also when it is never scheduled (-1: none)
+    attempts: np.ndarray    # (n,) int64: reservation searches made for the demanded vehicle
     key: np.ndarray         # () uint64: key of the episode's noise and channel draws (counter_rng)
 
     @property
@@ -173,6 +177,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
     late = np.zeros(n_max)
     arrival = np.full(n_max, np.nan)
     demand_route = np.full(n_max, -1, dtype=np.int64)
+    attempts = np.zeros(n_max, dtype=np.int64)
     last_in_lane: dict[int, int] = {}
     lane_entry: dict[int, float] = {}  # entry lane -> time [s] its last reserved vehicle passes s = 0
     backed_up: set[int] = set()  # entry lanes whose backlog cannot enter before the horizon
@@ -200,6 +205,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
             t_try, s_try = round((t0 + s0 / M + wait) / dt) * dt, 0.0
         found = False
         while t_try < cfg.horizon:  # past the horizon the vehicle cannot enter: its slot stays empty
+            attempts[i] += 1
             if signal is None:
                 m, kb = _first_feasible(t_try, s_try, M, vbox, acc, l_in, l_box, l_tot, r, table,
                                         vcs, ths, bs, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin)
@@ -249,7 +255,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
         fault[fc.vehicle] = (FAULT_KINDS.index(fc.kind), fc.onset, fc.magnitude, fc.duration)
     arrays = dict(present=present, route=route, entry_lane=entry_lane, phases=phases,
                   start_step=start_step, pred=pred, fault=fault, delay=delay, inserted_late=late,
-                  arrival=arrival, demand_route=demand_route,
+                  arrival=arrival, demand_route=demand_route, attempts=attempts,
                   key=np.array(draw_key(rng) if rng is not None else 0, dtype=np.uint64))
     for a in arrays.values():
         a.setflags(write=False)
