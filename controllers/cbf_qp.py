@@ -445,7 +445,8 @@ class CBFSafetyFilter:
     After each decision ``last_problem`` holds its QP as OSQP saw it (``A``, ``l``, ``u``; ``m`` tuned
     vehicles, ``R`` lane rows), OSQP's ``status`` and solution ``x`` (increments, then slacks; a
     failed solve's increments come from :meth:`solve_separable` instead), and the problem as built
-    (``qp``, what :meth:`solve_separable` takes); None after a decision with no vehicle to tune.  ``log`` counts the episode's solves, failures and active slacks.
+    (``qp``, what :meth:`solve_separable` takes); None after a decision with no vehicle to tune.
+    ``log`` counts the episode's solves, failures and active slacks.
     """
 
     def __init__(self, alpha: float = 2.0, k_speed: float = 1.0, margin: float = 0.5,
