@@ -125,6 +125,16 @@ held 6 m ahead of its plan, 6 cars).  The coupling is on speeds only (:mod:`cave
 so a biased leader's followers are not misled by it.  Without the plant's limits no bound exists
 and nothing is identified.
 
+**Multiplicative faults** (*deviation*: the paper holds the estimate over the window).  A car whose
+actuator delivers only part of its command has an additive equivalent that changes sign with the
+command; when a declared car's estimate is seen to follow its command
+(:mod:`cavftc.controllers.effectiveness`), it is predicted with the identified loss of its command
+instead of its estimate held (:mod:`cavftc.controllers.prediction`, "Multiplicative faults";
+``effectiveness_log`` lists the identifications).  Held, the estimate had the compare preset's car
+that lost 90 % of its actuator run ahead of its plan while it braked, and the FTC moved the car behind
+it into the space it then failed to clear (seeds 226015437, 511042803: 3 and 5 cars, none without the
+FTC).
+
 **Scope** (decided at every re-optimisation, :meth:`CollaborativeFTC._scope`).  Only a declared
 faulty vehicle that is on the road counts, and only while its estimate is not *quiet*: once
 :math:`|\hat f_i|` has stayed below the diagnosis threshold for ``quiet_time`` (2 s), the fault
@@ -207,6 +217,7 @@ from cavenv.geometry import C_LTOT, Intersection, route_pose
 from cavenv.group_model import DiscreteVehicle
 from cavenv.schedule import profile_eval
 
+from .effectiveness import EffectivenessMonitor, commanded_accel
 from .position_jump import PositionJumpMonitor
 from .prediction import (
     WindowPrediction,
@@ -300,10 +311,17 @@ class CollaborativeFTC:
         self._hold = np.zeros(N)                # Delta r_p [m] applied now
         self._loud = np.full(N, -np.inf)        # when each estimate was last at the threshold or above [s]
         self._jumps = PositionJumpMonitor(config)  # position-sensor faults seen in the messages
+        self._effect = EffectivenessMonitor(config)  # losses of effectiveness seen in the estimates
+        self._applied = np.zeros(N)                  # Delta r_p [m] returned at the last decision
         self.log = []
         self.scope_log: list[dict] = []         # every scope decision: t, tuned, predicted (global indices)
 
     def act(self, obs: ControllerInput) -> np.ndarray:
+        dr = self._decide(obs)
+        self._applied = dr[:, 0].copy()
+        return dr
+
+    def _decide(self, obs: ControllerInput) -> np.ndarray:
         if self.cfg is None:
             raise RuntimeError("CollaborativeFTC.act() before reset()")
         N = obs.X.shape[0]
@@ -316,6 +334,8 @@ class CollaborativeFTC:
         # left, or its estimate has stayed below the threshold for quiet_time, the FTC stands down
         self._loud[np.abs(obs.f_hat) >= self.cfg.diagnosis.threshold] = obs.t
         faulty = obs.detected & obs.active & (obs.t - self._loud <= self.quiet_time + 1e-9)
+        self._effect.update(obs.t, commanded_accel(self.cfg, obs, np.where(obs.active, self._applied, 0.0)),
+                            obs.f_hat, obs.detected, obs.active)
         if not faulty.any():
             self._faulty_opt = ()
             if not self._hold.any():
@@ -353,6 +373,12 @@ class CollaborativeFTC:
         self._apply_plan(obs.t)
         dr[:, 0] = np.where(obs.active & ~faulty, self._hold, 0.0)
         return np.clip(dr, -self._bound, self._bound)
+
+    @property
+    def effectiveness_log(self) -> list[dict]:
+        """The losses of effectiveness identified and dropped (t [s], vehicle, loss;
+        :mod:`cavftc.controllers.effectiveness`)."""
+        return list(self._effect.log)
 
     @property
     def sensor_log(self) -> list[dict]:
@@ -472,9 +498,10 @@ class CollaborativeFTC:
         pos = {int(g): k for k, g in enumerate(act)}
         if faulty.any():  # the faulty vehicles': predicted with their estimates (and the predecessors they follow)
             core = with_predecessors(faulty, obs.pred, obs.active)
-            Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, obs.f_hat, faulty, self.window,
+            f_add, loss = self._fault_model(obs, faulty)
+            Pf = predict_window(cfg, obs.t, obs.X, core, obs.pred, obs.plan, f_add, faulty, self.window,
                                 self.n_blocks, route=obs.route, tail=self.tail, tuned=np.zeros_like(faulty),
-                                bound=self._bound)
+                                bound=self._bound, loss=loss)
             for k, g in enumerate(Pf.idx):
                 if faulty[g]:
                     est[:, pos[int(g)]] = Pf.x_nom[:, k, 0]
@@ -515,13 +542,21 @@ class CollaborativeFTC:
         predicted[act[pred_l]] = True
         return tuned, with_predecessors(predicted, obs.pred, obs.active)
 
+    def _fault_model(self, obs: ControllerInput, faulty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r"""(f_add, loss) (N,): the faulty vehicles' predicted faults :math:`f = f_{add} - loss\, a^{cmd}`
+        [m/s^2]: the estimate held, or where a loss of effectiveness is identified, that loss
+        (:mod:`cavftc.controllers.effectiveness`)."""
+        loss = np.where(faulty, self._effect.loss, 0.0)
+        return np.where(loss > 0.0, 0.0, obs.f_hat), loss
+
     # ------------------------------------------------------------------ optimisation
     def _optimise(self, obs: ControllerInput, faulty: np.ndarray, f: float, tuned: np.ndarray,
                   predicted: np.ndarray) -> None:
         cfg = self.cfg
-        P = predict_window(cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, obs.f_hat, faulty,
+        f_add, loss = self._fault_model(obs, faulty)
+        P = predict_window(cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, f_add, faulty,
                            self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
-                           release=self._hold, release_rate=self.release_rate, bound=self._bound)
+                           release=self._hold, release_rate=self.release_rate, bound=self._bound, loss=loss)
         self._block_dt = P.block_dt
         z_keep = self._status_quo(obs.t, P)
         if self.variant == "paper":

@@ -42,6 +42,18 @@ nothing else moves with z.  Vehicles being released (``release``, not tuned) get
 increments :math:`\Delta r_{p,j}(t_0 + s h) = \mathrm{sgn}(d_j)\max(|d_j| - \rho\, s h, 0)`
 [m] of the FTC's stand-down ramp at rate :math:`\rho` = ``release_rate`` [m/s] in their set-points.
 
+**Multiplicative faults.**  A faulty car given a ``loss`` m (identified by
+:mod:`cavftc.controllers.effectiveness`) is predicted with the fault
+:math:`f = \hat f - m\, a^{cmd}`, :math:`a^{cmd} = k_p (r_p - p) - k_d \dot p + u^c` its loop's
+command at the start of each physics step, held over the step as the plant holds it
+(:func:`cavenv.faults.fault_accel`); ``f_hat`` is then the additive rest.  The loop stays linear in
+the states, so x and G keep their form: the car's input gains the term :math:`-m\, a^{cmd}` and its
+sensitivity :math:`-m\, \partial a^{cmd} / \partial z`.  Exact against the plant with that fault,
+linear and limited (tested).  (Held constant, the estimate of a car that has lost 90 % of its
+actuator is +14 m/s^2 while it brakes and -17 m/s^2 while it accelerates: predicted with the first,
+the car ran ahead of its plan, and the FTC moved the car behind it into the space it then failed to
+clear.)
+
 **A standing faulty car** (declared faulty, speed at most ``STANDING`` at t0) is predicted to stay
 where it stands, in both predictions below: the observer learns nothing about a car the speed floor
 holds, so its estimate is only what it had converged to when the car stopped, and with it held the
@@ -143,7 +155,8 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
                    plan: np.ndarray, f_hat: np.ndarray, faulty: np.ndarray, horizon: float, K: int,
                    present: np.ndarray | None = None, *, route: np.ndarray, tail: float = 0.0,
                    tuned: np.ndarray | None = None, release: np.ndarray | None = None,
-                   release_rate: float = 0.0, bound: float | None = None) -> WindowPrediction:
+                   release_rate: float = 0.0, bound: float | None = None,
+                   loss: np.ndarray | None = None) -> WindowPrediction:
     """Predict the ``active`` vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s].
 
     :param route: (N,) route of each vehicle: a coupling ends when the predecessor leaves its
@@ -156,6 +169,8 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     :param release: (N,) [m] increments now of predicted, untuned vehicles that ramp to 0 at
         ``release_rate`` [m/s] (module docstring); None: none.
     :param bound: [m] the bound on |z| the plans keep (``on_road``); None: ``max_delta_r``.
+    :param loss: (N,) the share of its command a ``faulty`` vehicle's actuator is predicted to lose
+        (module docstring, "Multiplicative faults"); its ``f_hat`` is then the additive rest.  None: 0.
     """
     h = cfg.decision_dt
     S = max(K, int(round(horizon / h)))
@@ -184,6 +199,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
         dr_known = np.sign(d)[None] * np.maximum(np.abs(d)[None] - release_rate * h * np.arange(S)[:, None], 0.0)
     length = route_lengths(cfg.intersection)[route[idx]]
     f_in = np.where(faulty[idx], f_hat[idx], 0.0)
+    loss_in = np.zeros(n) if loss is None else np.where(faulty[idx], loss[idx], 0.0)
     # a declared faulty car that stands is predicted to stay there (module docstring)
     held = faulty[idx] & (X[idx, 2] <= STANDING)
     # affected: the tuned vehicles and, transitively, their coupled followers among the predicted
@@ -199,7 +215,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     x, G, a_nom, Ga = _window_kernel(np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length,
                                      np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known,
                                      d.Phi, d.Gamma_r, d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64),
-                                     block.astype(np.int64), K, aff_pos, len(affected), held)
+                                     block.astype(np.int64), K, aff_pos, len(affected), held, loss_in)
     # on the road while a plan may still hold it there: the lowest position any increments within
     # +-bound give (positions grow with every increment) has not passed the route's end
     lowest = x[:, :, 0] - (cfg.max_delta_r if bound is None else bound) * np.abs(G[:, :, 0, :]).sum(axis=-1)
@@ -212,7 +228,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     plant = (np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length, x[:, :, 0].copy(),
              np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known, d.Phi, d.Gamma_r,
              d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64), cfg.dt, float(a_max), float(b_max),
-             float(v_gov), bool(v.limits), held)
+             float(v_gov), bool(v.limits), held, loss_in)
     return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on,
                             plant)
 
@@ -230,12 +246,13 @@ def _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u):
 
 @njit(cache=True)
 def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned, block,
-                   K, aff_pos, n_aff, held):
+                   K, aff_pos, n_aff, held, loss):
     """x_nom (S+1, n, 4), G (S+1, n, 4, K m), and the commands a_nom (S n_sub, n_aff), Ga
     (S n_sub, n_aff, K m) of the affected vehicles, stepping the group model (module
     docstring) physics step by physics step.  Column k m + j of z is a unit longitudinal
     increment of tuned vehicle ``tuned[j]`` over block k.  The ``held`` vehicles stand where they
-    are (their rows of G and their commands are 0)."""
+    are (their rows of G and their commands are 0).  A vehicle with ``loss[i]`` > 0 loses that share of
+    its command, held over each physics step as the plant does (:func:`cavenv.faults.fault_accel`)."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
     nz = K * m
@@ -268,8 +285,10 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
                 rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]
                 rq = rs_on[s, sub, i, 1] if j >= 0 else rs_off[s, sub, i, 1]
                 u = f_in[i]
-                if j >= 0:
-                    u += kc * (cur[j, 2] - cur[i, 2])
+                uc = kc * (cur[j, 2] - cur[i, 2]) if j >= 0 else 0.0
+                u += uc
+                if loss[i] != 0.0:
+                    u -= loss[i] * (kp * (rp - cur[i, 0]) - kd * cur[i, 2] + uc)
                 _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u)
                 ai = aff_pos[i]
                 if ai >= 0:
@@ -280,6 +299,8 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
                         if j >= 0:
                             du = kc * (dcur[j, 2, col] - dcur[i, 2, col])
                         dr = 1.0 if (jt >= 0 and col == k_blk * m + jt) else 0.0
+                        if loss[i] != 0.0:
+                            du -= loss[i] * (kp * (dr - dcur[i, 0, col]) - kd * dcur[i, 2, col] + du)
                         for c in range(4):
                             acc = Gr[c, 0] * dr + Gu[c] * du
                             for e in range(4):
@@ -295,11 +316,11 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
 
 @njit(cache=True)
 def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned,
-                    dt, a_max, b_max, v_gov, hold_on, held, dr_tuned):
+                    dt, a_max, b_max, v_gov, hold_on, held, loss, dr_tuned):
     """States (S+1, n, 4) of the limited plant (module docstring) under the increments
     ``dr_tuned`` (S, m) [m] of the tuned vehicles: the inputs of :func:`_window_kernel`, with the
     coupling switches of the nominal positions ``p_nom`` (S+1, n); the ``held`` vehicles stand
-    where they are."""
+    where they are; ``loss`` as in :func:`_window_kernel`."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
     col_of = np.full(n, -1, dtype=np.int64)
@@ -325,8 +346,10 @@ def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known
                     rp += dr_tuned[s, col_of[i]]
                 rq = rs_on[s, sub, i, 1] if j >= 0 else rs_off[s, sub, i, 1]
                 u = f_in[i]
-                if j >= 0:
-                    u += kc * (cur[j, 2] - cur[i, 2])
+                uc = kc * (cur[j, 2] - cur[i, 2]) if j >= 0 else 0.0
+                u += uc
+                if loss[i] != 0.0:
+                    u -= loss[i] * (kp * (rp - cur[i, 0]) - kd * cur[i, 2] + uc)
                 _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u)
                 p0, v0 = cur[i, 0], cur[i, 2]
                 a = kp * (rp - p0) - kd * v0 + u

@@ -13,6 +13,9 @@ from cavenv.geometry import Intersection
 from cavenv.schedule import build_scenario
 
 M_PAPER = 30 * 0.44704  # 30 mph in m/s
+#: ``configs/eval/compare.yaml``'s ``loss_of_effectiveness`` row: vehicle 2 loses 90 % of its actuator at 5 s
+COMPARE_LOE = CAVConfig().replace(horizon=40.0, max_delta_r=1000.0, faults=[
+    {"vehicle": 2, "onset": 5.0, "kind": "loss_of_effectiveness", "magnitude": 0.9}])
 
 
 def planned_s(phases: np.ndarray, t: np.ndarray) -> np.ndarray:

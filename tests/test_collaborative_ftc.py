@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import COMPARE_LOE
 from hypothesis import given, settings
 from hypothesis.strategies import floats
 
@@ -255,6 +256,42 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
         for _ in range(cfg.substeps):
             x = Ad @ x + Bd @ u
         np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-10)
+
+
+@pytest.mark.parametrize("limits", [False, True])
+def test_prediction_with_a_loss_of_effectiveness_is_the_plant(limits):
+    """A faulty car predicted with the loss of its actuator (``loss``, f_hat its additive rest 0) is the
+    plant with that fault (cavenv.faults: f = -m a_cmd, the command held over each physics step), the
+    tuned car it follows moved by a plan: on the linear plant states(z), the sensitivity G through the
+    coupling included, and limited_states(z) on the limited one, to the prediction's rounding."""
+    cfg = CAVConfig.from_dict({"faults": [{"vehicle": 4, "onset": 0.0, "kind": "loss_of_effectiveness",
+                                           "magnitude": 0.6}], "vehicle": {"limits": limits}})
+    params, sc, batch, st = _state_at(cfg, 0, 300)
+    active = st.status[0] == DRIVING
+    assert active[4] and sc.pred[4] == 1 and active[1]
+    faulty = np.zeros(10, dtype=bool)
+    faulty[4] = True
+    P = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10), faulty, 6.0, 3,
+                       route=sc.route, loss=np.where(faulty, 0.6, 0.0))
+    m = len(P.tuned)
+    j = list(P.tuned).index(list(P.idx).index(1))
+    z = np.zeros(P.G.shape[-1])
+    z[j], z[m + j] = 2.0, -1.5  # the faulty car's predecessor, blocks 0 and 1
+    Z = z.reshape(P.K, m)
+    X_pred = P.limited_states(z) if limits else P.states(z)
+    sim = st
+    for s in range(len(P.t) - 1):
+        dr = np.zeros((1, 10, 2))
+        dr[0, P.idx[P.tuned], 0] = Z[P.block[s]]
+        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
+        driving = sim.status[0, P.idx] == DRIVING
+        np.testing.assert_allclose(X_pred[s + 1, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
+        np.testing.assert_allclose(X_pred[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
+    k4 = list(P.idx).index(4)
+    assert np.abs(P.G[:, k4, 0, :] @ z).max() > 0.1  # the plan reaches the faulty car through the coupling
+    without = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10), faulty, 6.0, 3,
+                             route=sc.route)
+    assert np.abs(without.x_nom[:, k4, 0] - P.x_nom[:, k4, 0]).max() > 0.5  # the loss matters here
 
 
 def test_limited_prediction_is_the_plant_with_its_limits():
@@ -556,13 +593,10 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(ro
 # moved up to 21 m ahead of its plan earlier, runs into the faulty car on the exit at 19.2 s (3 cars);
 # 511042803: car 3 enters the box while the faulty car is still crossing it, 13.0 s (5 cars).  Both with
 # 40f488e's FTC too; the FTC's prediction carries the loss of effectiveness as a constant f_hat.
-COMPARE_LOE = CAVConfig().replace(horizon=40.0, max_delta_r=1000.0, faults=[
-    {"vehicle": 2, "onset": 5.0, "kind": "loss_of_effectiveness", "magnitude": 0.9}])
-
-
-@pytest.mark.xfail(strict=True, reason="known FTC-only collision of the compare preset, not yet fixed")
 @pytest.mark.parametrize("seed", [226015437, 511042803])
 def test_compare_loss_of_effectiveness_ftc_does_not_collide_where_nominal_does_not(seed):
+    """The compare preset's two FTC-only collisions: predicted with its estimate held, the car that
+    had lost 90 % of its actuator ran ahead while it braked (cavftc.controllers.effectiveness)."""
     assert summarize(rollout(COMPARE_LOE, NominalController(), seed))["collisions"] == 0
     assert summarize(rollout(COMPARE_LOE, CollaborativeFTC(), seed))["collisions"] == 0
 

@@ -1,0 +1,90 @@
+"""Identification of a loss of effectiveness from a declared car's estimate and command
+(cavftc.controllers.effectiveness)."""
+
+import numpy as np
+import pytest
+from conftest import COMPARE_LOE
+
+from cavenv.config import CAVConfig
+from cavenv.rollout import rollout
+from cavftc.controllers.collaborative_ftc import CollaborativeFTC
+from cavftc.controllers.effectiveness import EffectivenessMonitor
+
+CFG = CAVConfig()
+DT = CFG.decision_dt
+
+
+def _feed(monitor, t, cmd, f_hat, declared=None):
+    n = CFG.max_vehicles
+    for k in range(len(t)):
+        c, f, d = np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool)
+        c[3], f[3], d[3] = cmd[k], f_hat[k], True if declared is None else declared[k]
+        monitor.update(t[k], c, f, d, np.ones(n, dtype=bool))
+
+
+def _observed(t, f, delay=0.0):
+    """The adaptive observer's estimate of the fault f(t): a first-order lag of 1 / adaptation_rate
+    (stepped at 0.01 s), seen ``delay`` [s] late."""
+    fine = np.arange(0.0, t[-1] + 1e-9, 0.01)
+    f_fine = np.interp(fine, t, f)
+    y, a = np.zeros_like(fine), 0.01 * CFG.diagnosis.adaptation_rate
+    for k in range(1, len(fine)):
+        y[k] = y[k - 1] + a * (f_fine[k - 1] - y[k - 1])
+    return np.interp(t - delay, fine, y)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.2])
+def test_an_estimate_that_follows_the_command_through_the_observers_lag_is_a_loss(delay):
+    t = DT * np.arange(110)
+    cmd = 8.0 * np.sin(0.8 * t)
+    f_hat = _observed(t, -0.7 * cmd, delay)
+    mon = EffectivenessMonitor(CFG)
+    _feed(mon, t[50:], cmd[50:], f_hat[50:])
+    assert mon.loss[3] == pytest.approx(0.7, abs=0.03)
+    assert mon.loss[np.arange(10) != 3].max() == 0.0
+    (first,) = mon.log
+    assert first["vehicle"] == 3 and first["t"] <= t[50] + 3.0 + 0.6 + 1e-9  # the window and the longest lag
+
+
+@pytest.mark.parametrize("shape", ["bias", "ramp", "bias transient"])
+def test_an_additive_fault_is_not_a_loss_whatever_the_command_does(shape):
+    """The loop moves the command to compensate an additive fault (here the command mirrors it, and
+    swings with the plan on top); the estimate does not follow the swings, so nothing is identified."""
+    rng = np.random.default_rng(0)
+    t = 5.0 + DT * np.arange(100)
+    if shape == "bias":
+        f_hat = np.full(len(t), -4.0)
+    elif shape == "ramp":
+        f_hat = -3.0 * np.minimum((t - 5.0) / 6.0, 1.0)
+    else:  # the observer converging onto a bias just after the onset
+        f_hat = -4.0 * (1.0 - np.exp(-(t - 5.0) / 0.4))
+    cmd = -f_hat + 3.0 * np.sin(0.8 * t)
+    mon = EffectivenessMonitor(CFG)
+    _feed(mon, t, cmd, f_hat + 0.02 * rng.standard_normal(len(t)))
+    assert mon.loss[3] == 0.0 and mon.log == []
+
+
+def test_a_slot_whose_fault_is_no_longer_declared_starts_again():
+    t = DT * np.arange(130)
+    cmd = 8.0 * np.sin(0.8 * t)
+    declared = t < 10.0
+    mon = EffectivenessMonitor(CFG)
+    _feed(mon, t[50:], cmd[50:], _observed(t, -0.9 * cmd)[50:], declared[50:])
+    assert mon.loss[3] == 0.0
+    assert [e["loss"] > 0 for e in mon.log] == [True, False]
+
+
+def test_the_ftc_identifies_the_compare_presets_loss():
+    ftc = CollaborativeFTC()
+    rollout(COMPARE_LOE, ftc, 226015437)
+    found = ftc.effectiveness_log[0]
+    assert found["vehicle"] == 2 and found["t"] < 11.0 and 0.75 <= found["loss"] <= 1.0
+
+
+@pytest.mark.parametrize("kind,magnitude", [("bias", -4.0), ("bias", 3.0), ("ramp", -5.0)])
+def test_the_ftc_identifies_no_loss_on_an_additive_fault(kind, magnitude):
+    cfg = CAVConfig.from_yaml("configs/reproduce.yaml").replace(faults=[
+        {"vehicle": 3, "onset": 5.0, "kind": kind, "magnitude": magnitude, "duration": 5.0}])
+    ftc = CollaborativeFTC()
+    rollout(cfg, ftc, 0)
+    assert ftc.effectiveness_log == []
