@@ -25,9 +25,9 @@ squares:
   :math:`\tau` (0 to ``max_lag`` [s], at the decision step) at which it fits best (a lossy
   channel's age; for the Kalman estimator the whole lag).  It has no
   intercept: a car has one fault (:mod:`cavenv.config`), and with one, over a window in which the
-  command varies little, the fit traded the slope for it (a loss of 0.84 and +1.1 m/s^2 where the
-  car had lost 0.64; predicted slower than it drove, the faulty car then met a crossing one:
-  ``sample_draw(4242, 339)`` of the safety sweep, 23 cars, none before the identification).
+  command varied little, the fit traded the slope for it (a loss of 0.84 and +1.1 m/s^2 where the
+  car had lost 0.64; predicted slower than it drove, the faulty car collided with car 8 at 18.3 s
+  and 23 cars crashed, none with the estimate held: ``sample_draw(4242, 339)`` of the safety sweep).
 
 The fault is taken as multiplicative when the command has varied (its standard deviation over the
 window at least ``min_command_std`` [m/s^2]), the multiplicative model's residual sum of squares is
