@@ -88,3 +88,19 @@ def test_the_ftc_identifies_no_loss_on_an_additive_fault(kind, magnitude):
     ftc = CollaborativeFTC()
     rollout(cfg, ftc, 0)
     assert ftc.effectiveness_log == []
+
+
+@pytest.mark.xfail(strict=True, reason="known false identification: a bias whose estimate was frozen at the "
+                   "governor converges together with the command when the car leaves it")
+def test_a_bias_released_from_the_governor_is_not_a_loss():
+    """``sample_draw(20261218, 7)`` of the safety sweep: +0.79 m/s^2 on car 12 at 9.8 s; the estimate stays
+    at 0.11 while the governor holds the car, then rises to 0.79 over 12.2-14.4 s as the command falls to
+    -2.8 with the plan, both first-order, so the multiplicative fit passes (loss 0.29 at 14.4 s; no
+    collision either way).  A discriminator for the next change: an additive fault keeps its sign, a
+    loss of effectiveness changes sign with the command."""
+    from cavftc.eval.safety_sweep import sample_draw
+
+    draw = sample_draw(20261218, 7)
+    ftc = CollaborativeFTC()
+    rollout(draw.config(), ftc, draw.seed)
+    assert ftc.effectiveness_log == []
