@@ -361,8 +361,8 @@ class SimState:
 
     def at_step(self, k: int | np.ndarray) -> SimState:
         """This state's arrays (shared, not copied) at step ``k``: the state :func:`advance` returns.
-        Built without the frozen dataclass's field-by-field ``__init__`` (a quarter of an env step's
-        Python overhead at N = 10)."""
+        Built without the frozen dataclass's field-by-field ``__init__`` (12 ``object.__setattr__``, 4 µs:
+        the env makes one every step)."""
         new = object.__new__(SimState)
         new.__dict__.update(self.__dict__)
         new.__dict__["k"] = k

@@ -89,10 +89,10 @@ class EffectivenessMonitor:
         self.min_command_std, self.ratio, self.min_loss = min_command_std, ratio, min_loss
         H = self.n_window + self.n_lag
         N = config.max_vehicles
-        self._t = np.full(H, np.nan)
-        self._cmd = np.zeros((H, N))
-        self._f = np.zeros((H, N))
-        self._on = np.zeros((H, N), dtype=bool)
+        self._t = np.full(H, np.nan)               # the last H decision instants [s]
+        self._cmd = np.zeros((H, N))               # the lagged command at each [m/s^2]
+        self._f = np.zeros((H, N))                 # the estimate at each [m/s^2]
+        self._on = np.zeros((H, N), dtype=bool)    # in the car's unbroken declared run
         self._lagged = np.zeros(N)  # the command through the observer's lag [m/s^2]
         self._active = np.zeros(N, dtype=bool)
         self.loss = np.zeros(N)   # identified loss m (0: additive)

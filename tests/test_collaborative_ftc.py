@@ -258,6 +258,19 @@ def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
         np.testing.assert_allclose((P.G[s + 1] @ z).ravel(), x, atol=1e-10)
 
 
+def _assert_the_plant_runs(X_pred, P, Z, cfg, params, batch, st):
+    """The simulator from ``st`` with the tuned vehicles' increments Z (K, m) held over their blocks
+    stays within 1 mm and 1 mm/s of the predicted states ``X_pred`` (S+1, n, 4) of P."""
+    sim = st
+    for s in range(len(P.t) - 1):
+        dr = np.zeros((1, 10, 2))
+        dr[0, P.idx[P.tuned], 0] = Z[P.block[s]]
+        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
+        driving = sim.status[0, P.idx] == DRIVING
+        np.testing.assert_allclose(X_pred[s + 1, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
+        np.testing.assert_allclose(X_pred[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
+
+
 @pytest.mark.parametrize("limits", [False, True])
 def test_prediction_with_a_loss_of_effectiveness_is_the_plant(limits):
     """A faulty car predicted with the loss of its actuator (``loss``, f_hat its additive rest 0) is the
@@ -278,15 +291,7 @@ def test_prediction_with_a_loss_of_effectiveness_is_the_plant(limits):
     z = np.zeros(P.G.shape[-1])
     z[j], z[m + j] = 2.0, -1.5  # the faulty car's predecessor, blocks 0 and 1
     Z = z.reshape(P.K, m)
-    X_pred = P.limited_states(z) if limits else P.states(z)
-    sim = st
-    for s in range(len(P.t) - 1):
-        dr = np.zeros((1, 10, 2))
-        dr[0, P.idx[P.tuned], 0] = Z[P.block[s]]
-        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
-        driving = sim.status[0, P.idx] == DRIVING
-        np.testing.assert_allclose(X_pred[s + 1, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
-        np.testing.assert_allclose(X_pred[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
+    _assert_the_plant_runs(P.limited_states(z) if limits else P.states(z), P, Z, cfg, params, batch, st)
     k4 = list(P.idx).index(4)
     assert np.abs(P.G[:, k4, 0, :] @ z).max() > 0.1  # the plan reaches the faulty car through the coupling
     without = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10), faulty, 6.0, 3,
@@ -309,14 +314,7 @@ def test_limited_prediction_is_the_plant_with_its_limits():
     z[0], z[m] = 15.0, -15.0  # the first tuned vehicle, blocks 0 and 1
     Z = z.reshape(P.K, m)
     X_lim, X_lin = P.limited_states(z), P.states(z)
-    sim = st
-    for s in range(len(P.t) - 1):
-        dr = np.zeros((1, 10, 2))
-        dr[0, P.idx[P.tuned], 0] = Z[P.block[s]]
-        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
-        driving = sim.status[0, P.idx] == DRIVING
-        np.testing.assert_allclose(X_lim[s + 1, driving, 0], sim.X[0, P.idx[driving], 0], atol=1e-3)
-        np.testing.assert_allclose(X_lim[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
+    _assert_the_plant_runs(X_lim, P, Z, cfg, params, batch, st)
     j = P.tuned[0]
     assert np.abs(X_lin[:, j, 0] - X_lim[:, j, 0]).max() > 1.0
     np.testing.assert_allclose(P.limited_states(0 * z), P.x_nom, atol=1e-9)
