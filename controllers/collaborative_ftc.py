@@ -303,11 +303,14 @@ class CollaborativeFTC:
         self._plan_tuned = np.zeros(N, dtype=bool)  # the vehicles that plan tunes
         self._tuned = np.zeros(N, dtype=bool)   # in scope (module docstring): tuned by the optimiser
         self._t_opt = -np.inf
+        self._t_grid = -np.inf  # where the accepted plan's block grid starts [s]
         self._t_check = -np.inf  # the stand-down's last check [s]
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
         self._block = -1
-        self._block_dt = self.window / self.n_blocks
+        h, K = config.decision_dt, self.n_blocks
+        S = max(K, int(round(self.window / h)))
+        self._per = (S - S % K) // K            # samples per block, as predict_window takes them
         self._hold = np.zeros(N)                # Delta r_p [m] applied now
         self._loud = np.full(N, -np.inf)        # when each estimate was last at the threshold or above [s]
         self._jumps = PositionJumpMonitor(config)  # position-sensor faults seen in the messages
@@ -367,7 +370,6 @@ class CollaborativeFTC:
                 self._plan_tuned[:] = False
             self._t_opt, self._f_opt, self._faulty_opt = obs.t, f, key
             self._t_check = obs.t
-            self._block = -1
         else:
             self._release_step()
         self._apply_plan(obs.t)
@@ -399,11 +401,15 @@ class CollaborativeFTC:
         f_hat[m] = -self.cfg.vehicle.kp * self._jumps.offset[m]
         return replace(obs, X=X, f_hat=f_hat, detected=obs.detected | m)
 
+    def _since_grid(self, t: float) -> int:
+        """Decision steps since the accepted plan's block grid started (0 with no plan)."""
+        return 0 if self._plan is None else int(round((t - self._t_grid) / self.cfg.decision_dt))
+
     def _apply_plan(self, t: float) -> None:
         """The accepted plan's increments of its vehicles, block by block."""
         if self._plan is None:
             return
-        k = int((t - self._t_opt + 1e-9) // self._block_dt)
+        k = self._since_grid(t) // self._per
         if k != self._block:  # a new sub-interval: theta f_hat X_j, held over it (Sec. V.C)
             self._block = k
             # the last block goes on after the window, as predicted (the tail)
@@ -427,12 +433,13 @@ class CollaborativeFTC:
             with _blas().limit(limits=1, user_api="blas"):
                 P = predict_window(self.cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, obs.f_hat, none,
                                    self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
-                                   release=self._hold, release_rate=self.release_rate, bound=self._bound)
+                                   release=self._hold, release_rate=self.release_rate, bound=self._bound,
+                                   elapsed=self._since_grid(obs.t) % self._per)
                 keep = self._status_quo(obs.t, P)
                 release, contact = self._release_check(P, obs, keep)
                 if not release and contact:  # the plan continued runs into a contact: optimise, no fault
                     self._optimise(obs, none, 0.0, tuned, predicted)
-                    self._t_opt, self._block = obs.t, -1
+                    self._t_opt = obs.t
             self.scope_log.append({"t": obs.t, "tuned": np.flatnonzero(tuned), "predicted": np.flatnonzero(predicted),
                                    "stand_down": "release" if release else "optimise" if contact else "keep"})
             if not release:
@@ -554,10 +561,12 @@ class CollaborativeFTC:
                   predicted: np.ndarray) -> None:
         cfg = self.cfg
         f_add, loss = self._fault_model(obs, faulty)
+        # the new plan keeps the block grid of the plan under way, so that the status quo is a plan
+        elapsed = self._since_grid(obs.t) % self._per
         P = predict_window(cfg, obs.t, obs.X, predicted, obs.pred, obs.plan, f_add, faulty,
                            self.window, self.n_blocks, route=obs.route, tail=self.tail, tuned=tuned,
-                           release=self._hold, release_rate=self.release_rate, bound=self._bound, loss=loss)
-        self._block_dt = P.block_dt
+                           release=self._hold, release_rate=self.release_rate, bound=self._bound, loss=loss,
+                           elapsed=elapsed)
         z_keep = self._status_quo(obs.t, P)
         if self.variant == "paper":
             z_ls = self._least_squares(P)
@@ -571,9 +580,10 @@ class CollaborativeFTC:
         self._plan[:, P.idx[P.tuned]] = Z
         self._plan_tuned[:] = False
         self._plan_tuned[P.idx[P.tuned]] = True
+        self._t_grid, self._block = obs.t - elapsed * cfg.decision_dt, -1
         # the paper's gains of (17a), theta = Delta r / (f_hat p_dot) at each block start (reported;
         # NaN where the car is nearly stopped or f_hat = 0 and (17a) has no gain: its increment applies as planned)
-        speed = P.states(z)[np.arange(self.n_blocks) * P.per][:, P.tuned, 2]
+        speed = P.states(z)[np.searchsorted(P.block, np.arange(self.n_blocks))][:, P.tuned, 2]
         gain = (np.abs(speed) > 0.5) & (f != 0.0)
         theta = np.where(gain, Z / np.where(gain, f * speed, 1.0), np.nan)
         a = P.accel(z)[P.a_on_road]
@@ -586,14 +596,14 @@ class CollaborativeFTC:
 
     def _status_quo(self, t: float, P: WindowPrediction) -> np.ndarray:
         """The plan applied now, continued: for the vehicles the last accepted plan tuned, its
-        blocks still ahead (shifted to start now) and its last block held after them; for the
-        others their increment now, held; stacked like z.  The receding-horizon fallback: it was
-        predicted feasible when it was accepted."""
+        blocks still ahead and its last block held after them (P keeps the plan's block grid, so
+        this is the plan exactly); for the others their increment now, held; stacked like z.  The
+        receding-horizon fallback: it was predicted feasible when it was accepted."""
         K = self.n_blocks
         g = P.idx[P.tuned]
         out = np.tile(self._hold[g], (K, 1))
         if self._plan is not None:
-            shift = int((t - self._t_opt + 1e-9) // self._block_dt)
+            shift = self._since_grid(t) // self._per
             rows = np.minimum(np.arange(K) + shift, K - 1)
             was = self._plan_tuned[g]
             out[:, was] = self._plan[rows][:, g[was]]
@@ -601,11 +611,12 @@ class CollaborativeFTC:
 
     def _release_plan(self, P: WindowPrediction) -> np.ndarray:
         r"""The stand-down ramp of the tuned vehicles as a plan, stacked like z: each block holds
-        the ramp's increment at its middle, :math:`\mathrm{sgn}(d)\max(|d| - \rho (k + \tfrac12)
-        T_b, 0)` from the increments d applied now (a fallback that returns to the reservations
+        the ramp's increment at its middle :math:`t_k`, :math:`\mathrm{sgn}(d)\max(|d| - \rho t_k,
+        0)` from the increments d applied now (a fallback that returns to the reservations
         within the actuators' reach, where z = 0 jumps)."""
         d = self._hold[P.idx[P.tuned]]
-        mid = (np.arange(self.n_blocks) + 0.5) * P.block_dt
+        start = np.searchsorted(P.block, np.arange(self.n_blocks))  # the first block may be short
+        mid = 0.5 * (start + np.append(start[1:], start[-1] + P.per)) * self.cfg.decision_dt
         return self._ramped(d[None], self.release_rate * mid[:, None]).ravel()
 
     def _weights(self, P: WindowPrediction) -> tuple[float, np.ndarray]:

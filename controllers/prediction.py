@@ -11,23 +11,24 @@ steps per sample) the plant's own group model (4), the exact ZOH at dt of
 stepped at every physics step k (so that :math:`x_{s+1} = A_d^n x_s + \sum_{m<n} A_d^{n-1-m}
 B_d\, r_{s,m} + \dots` per sample), so that :math:`x_s = x^{nom}_s + G_s z`, with
 :math:`\Delta r` piecewise constant over K equal sub-intervals (the paper's zero-order-hold
-approximation of (12), Sec. V.C; they cover ``horizon`` rounded down to a multiple of K
-samples, and an optional ``tail`` after it holds the last one), S placing the longitudinal
-increments of the tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K
-blocks of n_tuned).  r* enters at every physics mid-step, as in the simulator (its planned
-acceleration switches fall between samples), so without noise, drag, channel effects and the
-plant's limits this is the plant exactly: over 10 s windows within 0.3 mm and 0.3 mm/s
-(tested; sampling r* once per 0.1 s sample was 5 cm and 0.1 m/s off after 2 s).  ``x_nom``
-and the sensitivity ``G`` (S+1, n, 4, K n_tuned) are computed by one recursion each over the
-physics steps (:func:`_window_kernel`, per vehicle: the group matrices are block diagonal plus
-the one-way coupling to the predecessor, so a step costs O(n) and the sensitivity O(n_aff K
-n_tuned)): no per-candidate simulation inside the optimiser.  The fault estimates are held
-constant over the window.  The coupling graph changes inside the window as the plant's does:
-a follower's coupling (and its feedforward in r*) switches off at the first sample where its
-predecessor is predicted past the end of its route (it has left), so the model of sample s is
-that of the couplings on at s.  ``on_road`` marks the samples at which a vehicle may still be
-on its route under some plan within the bounds (its lowest reachable position has not passed
-the route's end); after that its rows mean nothing (the plant has removed it).  The coupling
+approximation of (12), Sec. V.C; they cover ``horizon`` rounded down to a multiple of K samples,
+and an optional ``tail`` after it holds the last one), S placing the longitudinal increments of
+the tuned vehicles into :math:`r`, and :math:`z` the stacked increments (K blocks of n_tuned;
+the first may be shorter, ``elapsed`` samples of it having passed: the block grid of a plan
+under way, so that the plan continued is a z).  r* enters at every physics mid-step, as in the
+simulator (its planned acceleration switches fall between samples), so without noise, drag,
+channel effects and the plant's limits this is the plant exactly: over 10 s windows within 0.3
+mm and 0.3 mm/s (tested; sampling r* once per 0.1 s sample was 5 cm and 0.1 m/s off after 2 s).
+``x_nom`` and the sensitivity ``G`` (S+1, n, 4, K n_tuned) are computed by one recursion each
+over the physics steps (:func:`_window_kernel`, per vehicle: the group matrices are block
+diagonal plus the one-way coupling to the predecessor, so a step costs O(n) and the sensitivity
+O(n_aff K n_tuned)): no per-candidate simulation inside the optimiser.  The fault estimates are
+held constant over the window.  The coupling graph changes inside the window as the plant's
+does: a follower's coupling (and its feedforward in r*) switches off at the first sample where
+its predecessor is predicted past the end of its route (it has left), so the model of sample s
+is that of the couplings on at s.  ``on_road`` marks the samples at which a vehicle may still be
+on its route under some plan within the bounds (its lowest reachable position has not passed the
+route's end); after that its rows mean nothing (the plant has removed it).  The coupling
 switches use the nominal prediction.
 
 **Which vehicles.**  ``active`` selects the vehicles predicted, ``tuned`` those whose
@@ -156,7 +157,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
                    present: np.ndarray | None = None, *, route: np.ndarray, tail: float = 0.0,
                    tuned: np.ndarray | None = None, release: np.ndarray | None = None,
                    release_rate: float = 0.0, bound: float | None = None,
-                   loss: np.ndarray | None = None) -> WindowPrediction:
+                   loss: np.ndarray | None = None, elapsed: int = 0) -> WindowPrediction:
     """Predict the ``active`` vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s].
 
     :param route: (N,) route of each vehicle: a coupling ends when the predecessor leaves its
@@ -171,11 +172,15 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     :param bound: [m] the bound on |z| the plans keep (``on_road``); None: ``max_delta_r``.
     :param loss: (N,) the share of its command a ``faulty`` vehicle's actuator is predicted to lose
         (module docstring, "Multiplicative faults"); its ``f_hat`` is then the additive rest.  None: 0.
+    :param elapsed: samples of the first sub-interval that lie before t0 (0 <= elapsed < its
+        samples): blocks keep the grid of a plan made ``elapsed`` samples (plus whole blocks) ago.
     """
     h = cfg.decision_dt
     S = max(K, int(round(horizon / h)))
     S -= S % K
     per = S // K
+    if not 0 <= elapsed < per:
+        raise ValueError(f"elapsed: {elapsed} is not in [0, {per}) (samples of one sub-interval)")
     S += int(round(tail / h))
     idx = np.flatnonzero(active)
     n = len(idx)
@@ -209,7 +214,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     affected = np.flatnonzero(aff)
     aff_pos = np.full(n, -1, dtype=np.int64)
     aff_pos[affected] = np.arange(len(affected))
-    block = np.minimum(np.arange(S + 1) // per, K - 1)  # the last block goes on over the tail
+    block = np.minimum((np.arange(S + 1) + elapsed) // per, K - 1)  # the last block goes on over the tail
     d = DiscreteVehicle.from_config(cfg.vehicle, cfg.dt)
     v = cfg.vehicle
     x, G, a_nom, Ga = _window_kernel(np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length,
