@@ -45,37 +45,40 @@ Variants:
   switch cannot.
 
 **Supervisor** (``constrained``).  Every re-optimisation compares plans on the same prediction,
-which runs ``tail`` seconds past the window with the last block held (so that a plan cannot
-leave a conflict just beyond its window).  A plan's rows are the speed rooms
-:math:`M - \dot p` of the vehicles [m/s] and the gap margins :math:`d - d_{ref}` of the
-footprint covers [m] (every pair that can meet, every sample, :meth:`_pair_references`), and
-the acceleration rooms :math:`a_{max} - a`, :math:`a + b_{max}` [m/s^2] (the plant's limits, below),
-the speeds themselves (:math:`\dot p \ge 0`: the linear prediction holds only while the
-plant's speed floor does not act; a plan that would stop a car and "reverse" it is not
-predicted right, and used to be accepted); its
-*shortfall* is the sum of the squared negative rows (the penalty's measure), its *contact* the
-sum of the squared depths by which footprint covers come closer than touching (+ 0.1 m).  The
-supervisor judges plans on the limited plant: the gap rows of every plan it compares are taken
-on :meth:`~cavftc.controllers.prediction.WindowPrediction.limited_states` (the same inputs stepped
-through the actuator limits, the governor, the floor and the brake hold), the speed and command
-rows on the linear prediction, where they say how far a plan is from the regime in which the
-linear model is the plant.  (Judged on the linear prediction, a plan whose commands were past
-the actuators' reach was kept while the cars it predicted apart closed in on each other, 0.4 m
-more at every re-optimisation, until they touched: ``sample_draw(4242, 372)`` of the safety sweep.)
-The fallback z_fb is the best of three options, ranked by their contact *in excess of the least any
-of them has*: for each vehicle pair its deepest pair-sample closer than touching under each option,
-minus the smallest of those depths over the options, squared and summed (then by shortfall; a tie
-keeps the earlier option).  The options are the status quo z_keep (the plan applied now, continued:
-its blocks still ahead, then its last block held; the receding-horizon fallback, predicted feasible
-when it was accepted), the nominal set-points z = 0, and the stand-down ramp of the tuned vehicles
-as a plan (:meth:`_release_plan`, each block the ramp's value at its middle: a way back within the
-actuators' reach where z = 0 jumps).  A contact every option has (a car closing on a stopped one,
-which the physics makes unavoidable) drops out of the ranking; a contact one option avoids counts
-against the others.  (Ranked by the summed contact, z = 0 displaced a plan whose only contact was
-such an unavoidable one by a plan with a shallower one and a new one between two healthy cars, which
-then collided: ``test_braking_to_a_standstill_is_no_fault``; vetoing every option that brought a
-new pair-sample into contact, as the previous rule did, kept a plan whose contact z = 0 avoided
-until it happened: ``sample_draw(20261218, 212)``, 14 cars.)  Applied is the first of
+which runs ``tail`` seconds past the window with the last block held (so that a plan cannot leave a
+conflict just beyond its window).  A plan's rows are the speed rooms :math:`M - \dot p` of the
+vehicles [m/s] and the gap margins :math:`d - d_{ref}` of the footprint covers [m] (every pair that
+can meet, every sample, :meth:`_pair_references`), and the acceleration rooms :math:`a_{max} - a`,
+:math:`a + b_{max}` [m/s^2] (the plant's limits, below), the speeds themselves
+(:math:`\dot p \ge 0`: the linear prediction holds only while the plant's speed floor does not act; a plan that would
+stop a car and "reverse" it is not predicted right, and used to be accepted); its *shortfall* is the
+sum of the squared negative rows (the penalty's measure), its *contact* the sum of the squared
+depths by which footprint covers come closer than touching (+ 0.1 m).  The supervisor judges plans
+on the limited plant: the gap rows of every plan it compares are taken on
+:meth:`~cavftc.controllers.prediction.WindowPrediction.limited_states` (the same inputs stepped
+through the actuator limits, the governor, the floor and the brake hold), the speed and command rows
+on the linear prediction, where they say how far a plan is from the regime in which the linear model
+is the plant.  (Judged on the linear prediction, a plan whose commands were past the actuators'
+reach was kept while the cars it predicted apart closed in on each other, 0.4 m more at every
+re-optimisation, until they touched: ``sample_draw(4242, 372)`` of the safety sweep.) The fallback
+z_fb is the best of three options, ranked by their contact *in excess of the least any of them has*:
+for each vehicle pair its deepest pair-sample closer than touching under each option, minus the
+smallest of those depths over the options, squared and summed (then by shortfall; a tie keeps the
+earlier option).  The options are the status quo z_keep (the plan applied now, continued: its blocks
+still ahead, then its last block held; the receding-horizon fallback, predicted feasible when it was
+accepted; exactly that plan, because a re-optimisation between two of its block starts keeps its
+block grid, the new plan's first block that much shorter: shifted to start at the re-optimisation,
+each block was held up to a block longer, and a car held 15 m back could no longer be cleared by its
+follower, ``sample_draw(20261224, 362)``), the nominal set-points z = 0, and the stand-down ramp of
+the tuned vehicles as a plan (:meth:`_release_plan`, each block the ramp's value at its middle: a
+way back within the actuators' reach where z = 0 jumps).  A contact every option has (a car closing
+on a stopped one, which the physics makes unavoidable) drops out of the ranking; a contact one
+option avoids counts against the others.  (Ranked by the summed contact, z = 0 displaced a plan
+whose only contact was such an unavoidable one by a plan with a shallower one and a new one between
+two healthy cars, which then collided: ``test_braking_to_a_standstill_is_no_fault``; vetoing every
+option that brought a new pair-sample into contact, as the previous rule did, kept a plan whose
+contact z = 0 avoided until it happened: ``sample_draw(20261218, 212)``, 14 cars.)  Applied is the
+first of
 
 .. math:: z_{fb} + \alpha\,(z^{opt} - z_{fb}),\qquad \alpha = 1, \tfrac12, \tfrac14,
 

@@ -271,6 +271,36 @@ def _assert_the_plant_runs(X_pred, P, Z, cfg, params, batch, st):
         np.testing.assert_allclose(X_pred[s + 1, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
 
 
+def test_a_plan_continued_on_its_block_grid_is_the_same_plan():
+    """A plan made at t0 and predicted again ``elapsed`` samples later with its block grid kept
+    (the first block that much shorter) is the same z: both predictions are the plant's run of the
+    plan (the FTC's status quo at a re-optimisation between two block starts; shifted to start
+    then, each block was held up to a block longer, sample_draw(20261224, 362))."""
+    cfg = CAVConfig()
+    params, sc, batch, st = _state_at(cfg, 1, 200)
+    active = st.status[0] == DRIVING
+    none = np.zeros(10, dtype=bool)
+    P0 = predict_window(cfg, st.k * cfg.dt, st.X[0], active, sc.pred, sc.phases, np.zeros(10), none, 6.0, 3,
+                        route=sc.route)
+    m, e = len(P0.tuned), 7
+    z = np.zeros(P0.G.shape[-1])
+    z[:m], z[m:2 * m], z[2 * m:] = 3.0, -2.0, 1.0
+    sim = st
+    for s in range(e):
+        dr = np.zeros((1, 10, 2))
+        dr[0, P0.idx[P0.tuned], 0] = z.reshape(3, m)[P0.block[s]]
+        sim, _, _ = advance(params, batch, sim, dr, cfg.substeps)
+    P1 = predict_window(cfg, sim.k * cfg.dt, sim.X[0], active, sc.pred, sc.phases, np.zeros(10), none, 6.0, 3,
+                        route=sc.route, elapsed=e)
+    assert (P1.idx == P0.idx).all() and (P1.tuned == P0.tuned).all()
+    np.testing.assert_array_equal(P1.block[:-e], P0.block[e:])
+    np.testing.assert_allclose(P1.limited_states(z)[:-e], P0.limited_states(z)[e:], atol=1e-6)
+    _assert_the_plant_runs(P1.limited_states(z), P1, z.reshape(3, m), cfg, params, batch, sim)
+    with pytest.raises(ValueError, match="elapsed"):
+        predict_window(cfg, sim.k * cfg.dt, sim.X[0], active, sc.pred, sc.phases, np.zeros(10), none, 6.0, 3,
+                       route=sc.route, elapsed=P1.per)
+
+
 @pytest.mark.parametrize("limits", [False, True])
 def test_prediction_with_a_loss_of_effectiveness_is_the_plant(limits):
     """A faulty car predicted with the loss of its actuator (``loss``, f_hat its additive rest 0) is the
@@ -560,6 +590,10 @@ SWEEP_REPRODUCERS = {
     # the faulty car had left, the stand-down kept a plan (a car 30 m ahead of its reservation) whose
     # prediction had a contact, because the ramp had a contact where the plan had none; they collided
     (4242, 343): "optimised in the stand-down",
+    # ideal batch 40, loss 0.57 (the unseen root 20261224, after the roots above were tuned on): the status quo
+    # of a re-optimisation between two block starts was the plan shifted to start then, each block held up
+    # to a block longer; kept from 7.9 s, it held a car 15 m back until its follower could no longer clear it
+    (20261224, 362): "status quo off the plan's grid",
 }
 
 
@@ -586,11 +620,9 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(ro
 
 
 # The held-out compare preset's FTC-only collisions (configs/eval/compare.yaml, row loss_of_effectiveness:
-# 0.9 on vehicle 2 at 5 s, 40 s, max_delta_r 1000 m; found on 2026-12-24, not yet fixed, so strict xfail: the
-# test fails, and must be turned into a plain one, once the FTC no longer collides there).  226015437: car 5,
-# moved up to 21 m ahead of its plan earlier, runs into the faulty car on the exit at 19.2 s (3 cars);
-# 511042803: car 3 enters the box while the faulty car is still crossing it, 13.0 s (5 cars).  Both with
-# 40f488e's FTC too; the FTC's prediction carries the loss of effectiveness as a constant f_hat.
+# 0.9 on vehicle 2 at 5 s, 40 s, max_delta_r 1000 m; found on 2026-12-24).  226015437: car 5, moved up to 21 m
+# ahead of its plan earlier, ran into the faulty car on the exit at 19.2 s (3 cars); 511042803: car 3 entered
+# the box while the faulty car was still crossing it, 13.0 s (5 cars): the loss predicted as a constant f_hat.
 @pytest.mark.parametrize("seed", [226015437, 511042803])
 def test_compare_loss_of_effectiveness_ftc_does_not_collide_where_nominal_does_not(seed):
     """The compare preset's two FTC-only collisions: predicted with its estimate held, the car that
