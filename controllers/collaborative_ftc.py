@@ -10,8 +10,9 @@ and is on the road, the healthy vehicles j in its scope (below) tune their longi
 
 a selector of (17a) that keeps the speed entry of :math:`X_j` (lane changes are not used
 at the intersection, so :math:`\Delta r_q = 0`; docs/design.md, note 6).  :math:`\theta_j` is
-piecewise constant over K sub-intervals of a receding window :math:`[t, t + T_w]` and is chosen
-by minimising the objective (12),
+piecewise constant over K sub-intervals of a receding window :math:`[t, t + T_w]` (*deviation*: the
+first is shorter when the re-optimisation falls between two block starts of the plan under way, whose
+block grid it keeps; "Supervisor" below) and is chosen by minimising the objective (12),
 
 .. math:: J = \int (\tilde x^T\tilde x + \vartheta\,\Delta r^T\Delta r)\,dt,\quad
           \tilde x_j = M - \dot p_j,
