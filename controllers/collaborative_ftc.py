@@ -148,7 +148,8 @@ estimate: the FTC goes on acting on it only while the estimate says there is one
 vehicle's path over the prediction window + tail [t, t + T_w + tail] is estimated: a faulty
 vehicle's by the prediction with its estimate held (:mod:`cavftc.controllers.prediction`, with its
 coupled predecessors), every other one's as its reserved profile shifted by its present offset
-from it.  A healthy vehicle is *tuned* when
+from it, and so is the reserved path of every vehicle due to enter within the window (from its
+start; it is predicted from its entry, never tuned).  A healthy driving vehicle is *tuned* when
 
 * its route can meet a faulty vehicle's (the centre lines come within a car width + 0.5 m:
   shared lanes, merges, crossings; :func:`routes_can_meet`), and at some sample of the window
@@ -228,6 +229,7 @@ from .prediction import (
     advanced_by_age,
     predict_window,
     route_lengths,
+    window_grid,
     with_followers,
     with_predecessors,
 )
@@ -312,9 +314,7 @@ class CollaborativeFTC:
         self._f_opt = 0.0
         self._faulty_opt: tuple = ()
         self._block = -1
-        h, K = config.decision_dt, self.n_blocks
-        S = max(K, int(round(self.window / h)))
-        self._per = (S - S % K) // K            # samples per block, as predict_window takes them
+        self._per = window_grid(config.decision_dt, self.window, self.n_blocks)[1]  # samples per block
         self._hold = np.zeros(N)                # Delta r_p [m] applied now
         self._loud = np.full(N, -np.inf)        # when each estimate was last at the threshold or above [s]
         self._jumps = PositionJumpMonitor(config)  # position-sensor faults seen in the messages
@@ -493,19 +493,21 @@ class CollaborativeFTC:
     # ------------------------------------------------------------------ scope
     def _samples(self) -> int:
         """Samples of the window + tail, as :func:`predict_window` takes them."""
-        h, K = self.cfg.decision_dt, self.n_blocks
-        S = max(K, int(round(self.window / h)))
-        return S - S % K + int(round(self.tail / h))
+        return window_grid(self.cfg.decision_dt, self.window, self.n_blocks, self.tail)[0]
 
     def _scope(self, obs: ControllerInput, faulty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tuned, predicted) (N,) bool: the scope rule of the module docstring."""
         cfg = self.cfg
         t = obs.t + cfg.decision_dt * np.arange(self._samples() + 1)
-        act = np.flatnonzero(obs.active)
+        # the vehicles on the road and those reserved to enter within the window (predicted from their entry)
+        start = obs.plan[:, 0, 0]
+        road = obs.active | ((start > obs.t + 0.5 * cfg.dt) & (start <= t[-1]))
+        act = np.flatnonzero(road)
+        driving = obs.active[act]
         length = route_lengths(cfg.intersection)[obs.route[act]]
-        # every driving vehicle's path over the window: its reserved profile shifted by its present offset
+        # every vehicle's path over the window: its reserved profile, a driving one's shifted by its present offset
         plan_p = _plan_positions(obs.plan, act, t)
-        est = plan_p + (obs.X[act, 0] - plan_p[0])[None]
+        est = plan_p + np.where(driving, obs.X[act, 0] - plan_p[0], 0.0)[None]
         pos = {int(g): k for k, g in enumerate(act)}
         if faulty.any():  # the faulty vehicles': predicted with their estimates (and the predecessors they follow)
             core = with_predecessors(faulty, obs.pred, obs.active)
@@ -516,7 +518,7 @@ class CollaborativeFTC:
             for k, g in enumerate(Pf.idx):
                 if faulty[g]:
                     est[:, pos[int(g)]] = Pf.x_nom[:, k, 0]
-        on = est < length[None]
+        on = (est < length[None]) & (t[:, None] >= start[act][None])
         xy = self.inter.poses(np.broadcast_to(obs.route[act], est.shape), est)[..., :2]
 
         def near(a: np.ndarray, reach: float) -> np.ndarray:
@@ -531,7 +533,7 @@ class CollaborativeFTC:
 
         f_pos = np.array([pos[int(g)] for g in np.flatnonzero(faulty)], dtype=np.int64)
         healthy = ~faulty[act]
-        tuned_l = near(f_pos, self.scope_distance) & healthy
+        tuned_l = near(f_pos, self.scope_distance) & healthy & driving
         # a vehicle the FTC has displaced (Delta r != 0) stays tuned while its path comes near another's:
         # it is off its reservation, so the reservation no longer keeps it clear of its neighbours (its
         # neighbours are predicted, not tuned: the scope does not spread along the traffic)
@@ -547,11 +549,11 @@ class CollaborativeFTC:
         # and the predecessors of all of them
         moved = np.zeros_like(faulty)
         moved[act[tuned_l | (self._hold[act] != 0.0)]] = True
-        moved_l = with_followers(moved, obs.pred, obs.active)[act]
+        moved_l = with_followers(moved, obs.pred, road)[act]
         pred_l = moved_l | ~healthy | near(np.flatnonzero(moved_l), self.scope_distance + self._bound)
         predicted = np.zeros_like(faulty)
         predicted[act[pred_l]] = True
-        return tuned, with_predecessors(predicted, obs.pred, obs.active)
+        return tuned, with_predecessors(predicted, obs.pred, road)
 
     def _fault_model(self, obs: ControllerInput, faulty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r"""(f_add, loss) (N,): the faulty vehicles' predicted faults :math:`f = f_{add} - loss\, a^{cmd}`
@@ -648,7 +650,7 @@ class CollaborativeFTC:
         return self.inter.poses(np.broadcast_to(route[P.idx], X.shape[:2]), X[..., 0], X[..., 1])
 
     def _constraints_hold(self, P: WindowPrediction, z: np.ndarray, route: np.ndarray) -> bool:
-        """The paper's check: (6) distance > delta for every pair, (8) speed < M (+ tolerance)."""
+        """The paper's check: (6) distance > delta for every pair on the road, (8) speed < M (+ tolerance)."""
         cfg = self.cfg
         X = P.states(z)
         if np.any(X[1:, P.tuned, 2] > cfg.speed_limit + cfg.speed_tolerance):
@@ -661,7 +663,8 @@ class CollaborativeFTC:
         d = np.linalg.norm(xy[:, :, None] - xy[:, None, :], axis=-1)
         n = len(P.idx)
         d[:, np.arange(n), np.arange(n)] = np.inf
-        return bool(np.all(d > cfg.delta))
+        both = P.on_road[:, :, None] & P.on_road[:, None, :]  # a car that left or has not entered is no pair
+        return bool(np.all((d > cfg.delta) | ~both))
 
     def _accel_limits(self) -> tuple[float, float]:
         """(a_max, b_max) [m/s^2] of the plant's actuators; infinite with ``vehicle.limits`` off."""

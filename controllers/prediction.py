@@ -43,6 +43,17 @@ nothing else moves with z.  Vehicles being released (``release``, not tuned) get
 increments :math:`\Delta r_{p,j}(t_0 + s h) = \mathrm{sgn}(d_j)\max(|d_j| - \rho\, s h, 0)`
 [m] of the FTC's stand-down ramp at rate :math:`\rho` = ``release_rate`` [m/s] in their set-points.
 
+**Vehicles that enter inside the window.**  A predicted vehicle whose reserved start lies after t0
+(it waits off the map) enters as the plant lets it (:mod:`cavenv.simulator`): at its start step,
+at its entry state :math:`(s_0, 0, v_0, 0)` of the reservation, and from then on it is stepped as
+any other; until then it stands off the road (``on_road`` False, its rows of G and commands 0) and
+no coupling to it is on.  It is never tuned (a set-point change reaches it only through the
+coupling once it follows a tuned car).  The plant lets it in only if the entry is clear, so the
+prediction is the plant's while no plan holds a car on the entry (a prediction that puts it onto a
+car is a contact that plan would cause).  Without them a plan that held a car back near its entry
+did not see the follower reserved to enter behind it at the approach speed
+(``sample_draw(20261224, 567)`` of the safety sweep).
+
 **Multiplicative faults.**  A faulty car given a ``loss`` m (identified by
 :mod:`cavftc.controllers.effectiveness`) is predicted with the fault
 :math:`f = \hat f - m\, a^{cmd}`, :math:`a^{cmd} = k_p (r_p - p) - k_d \dot p + u^c` its loop's
@@ -158,7 +169,8 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
                    tuned: np.ndarray | None = None, release: np.ndarray | None = None,
                    release_rate: float = 0.0, bound: float | None = None,
                    loss: np.ndarray | None = None, elapsed: int = 0) -> WindowPrediction:
-    """Predict the ``active`` vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s].
+    """Predict the ``active`` vehicles over ``horizon`` [s] from states X (N, 4) at t0 [s]; those
+    reserved to start after t0 from their entry (module docstring; their rows of X are not read).
 
     :param route: (N,) route of each vehicle: a coupling ends when the predecessor leaves its
         route (module docstring).
@@ -176,18 +188,24 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
         samples): blocks keep the grid of a plan made ``elapsed`` samples (plus whole blocks) ago.
     """
     h = cfg.decision_dt
-    S = max(K, int(round(horizon / h)))
-    S -= S % K
-    per = S // K
+    S, per = window_grid(h, horizon, K, tail)
     if not 0 <= elapsed < per:
         raise ValueError(f"elapsed: {elapsed} is not in [0, {per}) (samples of one sub-interval)")
-    S += int(round(tail / h))
     idx = np.flatnonzero(active)
     n = len(idx)
     local = np.full(len(active), -1, dtype=np.int64)
     local[idx] = np.arange(n)
     pred_local = np.where(pred[idx] >= 0, local[np.maximum(pred[idx], 0)], -1)
+    # a vehicle reserved to start after t0 enters at its start step, at its entry state (module docstring)
+    start = plan[idx, 0, 0]
+    later = np.isfinite(start) & (start > t0 + 0.5 * cfg.dt)
+    enter_row = np.zeros(n, dtype=np.int64)
+    enter_row[later] = np.round(start[later] / cfg.dt).astype(np.int64) - int(round(t0 / cfg.dt))
+    X0 = np.array(X[idx], dtype=np.float64)
+    X0[later] = 0.0
+    X0[later, 0], X0[later, 2] = plan[idx[later], 0, 1], plan[idx[later], 0, 2]
     want = active & ~faulty if tuned is None else (tuned & active & ~faulty)
+    want[idx[later]] = False
     tuned_pos = np.flatnonzero(want[idx])
     t = t0 + h * np.arange(S + 1)
     # r* at the middle of every physics step, as the simulator does (no ramp lag), with the
@@ -217,25 +235,34 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     block = np.minimum((np.arange(S + 1) + elapsed) // per, K - 1)  # the last block goes on over the tail
     d = DiscreteVehicle.from_config(cfg.vehicle, cfg.dt)
     v = cfg.vehicle
-    x, G, a_nom, Ga = _window_kernel(np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length,
-                                     np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known,
-                                     d.Phi, d.Gamma_r, d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64),
-                                     block.astype(np.int64), K, aff_pos, len(affected), held, loss_in)
-    # on the road while a plan may still hold it there: the lowest position any increments within
-    # +-bound give (positions grow with every increment) has not passed the route's end
+    x, G, a_nom, Ga = _window_kernel(X0, pred_local, length, np.ascontiguousarray(rs_on),
+                                     np.ascontiguousarray(rs_off), f_in, dr_known, d.Phi, d.Gamma_r, d.Gamma_u,
+                                     v.kp, v.kd, v.kc, tuned_pos.astype(np.int64), block.astype(np.int64), K,
+                                     aff_pos, len(affected), held, loss_in, enter_row)
+    # on the road while a plan may still hold it there: it has entered, and the lowest position any
+    # increments within +-bound give (positions grow with every increment) has not passed the route's end
     lowest = x[:, :, 0] - (cfg.max_delta_r if bound is None else bound) * np.abs(G[:, :, 0, :]).sum(axis=-1)
-    on_road = lowest < length
+    on_road = (lowest < length) & (n_sub * np.arange(S + 1)[:, None] >= enter_row[None])
     a_on = np.repeat(on_road[:-1][:, affected], n_sub, axis=0)
     if v.limits:
         a_max, b_max, v_gov = v.max_accel, v.max_brake, cfg.speed_limit + cfg.speed_tolerance
     else:
         a_max = b_max = v_gov = np.inf
-    plant = (np.ascontiguousarray(X[idx], dtype=np.float64), pred_local, length, x[:, :, 0].copy(),
+    plant = (X0, pred_local, length, x[:, :, 0].copy(),
              np.ascontiguousarray(rs_on), np.ascontiguousarray(rs_off), f_in, dr_known, d.Phi, d.Gamma_r,
              d.Gamma_u, v.kp, v.kd, v.kc, tuned_pos.astype(np.int64), cfg.dt, float(a_max), float(b_max),
-             float(v_gov), bool(v.limits), held, loss_in)
+             float(v_gov), bool(v.limits), held, loss_in, enter_row)
     return WindowPrediction(idx, tuned_pos, t, x, G, block, K, per * h, per, on_road, affected, a_nom, Ga, a_on,
                             plant)
+
+
+def window_grid(h: float, horizon: float, K: int, tail: float = 0.0) -> tuple[int, int]:
+    """(S, per): the samples of the window + tail and the samples of one of its K sub-intervals,
+    for samples every h [s]: ``horizon`` [s] rounded down to a multiple of K samples (at least K),
+    then ``tail`` [s]."""
+    S = max(K, int(round(horizon / h)))
+    S -= S % K
+    return S + int(round(tail / h)), S // K
 
 
 @njit(cache=True, inline="always")
@@ -251,12 +278,13 @@ def _zoh_step(Phi, Gr, Gu, cur, nxt, i, rp, rq, u):
 
 @njit(cache=True)
 def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned, block,
-                   K, aff_pos, n_aff, held, loss):
+                   K, aff_pos, n_aff, held, loss, enter_row):
     """x_nom (S+1, n, 4), G (S+1, n, 4, K m), and the commands a_nom (S n_sub, n_aff), Ga
     (S n_sub, n_aff, K m) of the affected vehicles, stepping the group model (module
     docstring) physics step by physics step.  Column k m + j of z is a unit longitudinal
     increment of tuned vehicle ``tuned[j]`` over block k.  The ``held`` vehicles stand where they
-    are (their rows of G and their commands are 0).  A vehicle with ``loss[i]`` > 0 loses that share of
+    are (their rows of G and their commands are 0), and so does a vehicle until its ``enter_row``
+    (the physics step from t0 at which it enters).  A vehicle with ``loss[i]`` > 0 loses that share of
     its command, held over each physics step as the plant does (:func:`cavenv.faults.fault_accel`)."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
@@ -277,13 +305,14 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
     for s in range(S):
         for i in range(n):  # the nominal prediction decides the coupling switches
             j = pred_local[i]
-            cp[i] = j if j >= 0 and x[s, j, 0] < length[j] else -1
+            cp[i] = j if j >= 0 and x[s, j, 0] < length[j] and s * n_sub >= enter_row[j] else -1
         k_blk = block[s]
         for sub in range(n_sub):
             row = s * n_sub + sub
             for i in range(n):
-                if held[i]:
-                    nxt[i, 0], nxt[i, 1], nxt[i, 2], nxt[i, 3] = cur[i, 0], cur[i, 1], 0.0, 0.0
+                if held[i] or row < enter_row[i]:  # standing, or waiting at its entry state
+                    nxt[i, 0], nxt[i, 1] = cur[i, 0], cur[i, 1]
+                    nxt[i, 2], nxt[i, 3] = (0.0, 0.0) if held[i] else (cur[i, 2], cur[i, 3])
                     dnxt[i] = 0.0
                     continue
                 j = cp[i]
@@ -321,11 +350,11 @@ def _window_kernel(x0, pred_local, length, rs_on, rs_off, f_in, dr_known, Phi, G
 
 @njit(cache=True)
 def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known, Phi, Gr, Gu, kp, kd, kc, tuned,
-                    dt, a_max, b_max, v_gov, hold_on, held, loss, dr_tuned):
+                    dt, a_max, b_max, v_gov, hold_on, held, loss, enter_row, dr_tuned):
     """States (S+1, n, 4) of the limited plant (module docstring) under the increments
     ``dr_tuned`` (S, m) [m] of the tuned vehicles: the inputs of :func:`_window_kernel`, with the
-    coupling switches of the nominal positions ``p_nom`` (S+1, n); the ``held`` vehicles stand
-    where they are; ``loss`` as in :func:`_window_kernel`."""
+    coupling switches of the nominal positions ``p_nom`` (S+1, n); the ``held`` vehicles, and the
+    others until their ``enter_row``, stand where they are; ``loss`` as in :func:`_window_kernel`."""
     S, n_sub, n, _ = rs_on.shape
     m = tuned.shape[0]
     col_of = np.full(n, -1, dtype=np.int64)
@@ -339,11 +368,12 @@ def _limited_kernel(x0, pred_local, length, p_nom, rs_on, rs_off, f_in, dr_known
     for s in range(S):
         for i in range(n):
             j = pred_local[i]
-            cp[i] = j if j >= 0 and p_nom[s, j] < length[j] else -1
+            cp[i] = j if j >= 0 and p_nom[s, j] < length[j] and s * n_sub >= enter_row[j] else -1
         for sub in range(n_sub):
             for i in range(n):
-                if held[i]:
-                    nxt[i, 0], nxt[i, 1], nxt[i, 2], nxt[i, 3] = cur[i, 0], cur[i, 1], 0.0, 0.0
+                if held[i] or s * n_sub + sub < enter_row[i]:
+                    nxt[i, 0], nxt[i, 1] = cur[i, 0], cur[i, 1]
+                    nxt[i, 2], nxt[i, 3] = (0.0, 0.0) if held[i] else (cur[i, 2], cur[i, 3])
                     continue
                 j = cp[i]
                 rp = (rs_on[s, sub, i, 0] if j >= 0 else rs_off[s, sub, i, 0]) + dr_known[s, i]

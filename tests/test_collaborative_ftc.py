@@ -235,6 +235,33 @@ def test_prediction_matches_the_simulator_over_the_window():
         np.testing.assert_allclose(P.x_nom[s, driving, 2], sim.X[0, P.idx[driving], 2], atol=1e-3)
 
 
+def test_vehicles_that_enter_inside_the_window_are_predicted_from_their_entry():
+    """Seed 0 at 0.5 s: vehicles 8 and 9 (9 coupled to 8) start at 1.27 s and 3.41 s.  Predicted with
+    the driving ones, each stands off the road until its start step and then runs as the plant runs it
+    (the linear plant: its exact model), its coupling included; its rows of X are not read."""
+    cfg = CAVConfig.from_dict({"vehicle": {"limits": False}})
+    params, sc, batch, st = _state_at(cfg, 0, 50)
+    t0 = st.k * cfg.dt
+    later = sc.present & (sc.phases[:, 0, 0] > t0)
+    assert list(np.flatnonzero(later)) == [8, 9] and sc.pred[9] == 8
+    active = (st.status[0] == DRIVING) | later
+    X = st.X[0].copy()
+    X[later] = 123.0  # not read
+    P = predict_window(cfg, t0, X, active, sc.pred, sc.phases, np.zeros(10), np.zeros(10, dtype=bool), 10.0, 5,
+                       route=sc.route, tuned=st.status[0] == DRIVING)
+    assert not np.isin(P.idx[P.tuned], [8, 9]).any()
+    assert np.isin([8, 9], P.idx[P.affected]).all()  # followers of tuned vehicles: z moves them
+    sim = st
+    for s in range(1, len(P.t)):
+        sim, _, _ = advance(params, batch, sim, np.zeros((1, 10, 2)), cfg.substeps)
+        driving = sim.status[0, P.idx] == DRIVING
+        assert (P.on_road[s] == driving)[np.isin(P.idx, [8, 9])].all()
+        np.testing.assert_allclose(P.x_nom[s, driving], sim.X[0, P.idx[driving]], atol=1e-3)
+    np.testing.assert_allclose(P.limited_states(np.zeros(P.G.shape[-1])), P.x_nom, atol=1e-9)
+    G9 = P.G[:, list(P.idx).index(9)]
+    assert np.all(G9[P.t < sc.phases[9, 0, 0] - 0.05] == 0.0) and np.abs(G9).max() > 0.0
+
+
 def test_prediction_sensitivity_is_the_exact_response_to_an_increment():
     cfg = CAVConfig()
     params, sc, batch, st = _state_at(cfg, 1, 200)
@@ -483,11 +510,13 @@ def test_ftc_stands_down_once_the_faulty_vehicle_has_left(batch40_runs):
     i = 5
     left = tr.t[np.flatnonzero(tr.active[:, i])[-1]]  # the faulty vehicle's last step on the road
     assert left < tr.t[-1] - 10.0  # the run goes on without it
-    assert c.log and max(e["t"] for e in c.log) <= left  # no optimisation after it has left
-    # after it: only the stand-down's checks, which keep the accepted plan while its ramp is less safe,
-    # and end in releasing every vehicle
+    # no optimisation for the fault after it has left: after it only the stand-down's checks, which keep
+    # the accepted plan while its ramp is less safe (and optimise it once more, with no fault, where the plan
+    # continued has a contact), and end in releasing every vehicle
+    assert c.log and all(e["f_hat"] == 0.0 for e in c.log if e["t"] > left)
     checks = [e for e in c.scope_log if e["t"] > left]
     assert all("stand_down" in e for e in checks)
+    assert len([e for e in c.log if e["t"] > left]) == sum(e["stand_down"] == "optimise" for e in checks)
     assert checks and checks[-1]["stand_down"] == "release"
     released = checks[-1]["t"]
     dr = np.where(tr.active, tr.r[..., 0] - tr.r_nominal[..., 0], 0.0)
@@ -594,6 +623,10 @@ SWEEP_REPRODUCERS = {
     # of a re-optimisation between two block starts was the plan shifted to start then, each block held up
     # to a block longer; kept from 7.9 s, it held a car 15 m back until its follower could no longer clear it
     (20261224, 362): "status quo off the plan's grid",
+    # lossy batch 30, bias -1.5 (the fresh quarter 500-749 of root 20261224, after the change above): a plan held
+    # car 16 30 m back near its entry, not seeing car 19, reserved to enter 0.7 s later behind it at the approach
+    # speed; 19 entered 13 m behind 16 and ran into it
+    (20261224, 567): "an entrant unpredicted",
 }
 
 
@@ -609,10 +642,14 @@ def test_safety_sweep_reproducers_ftc_does_not_collide_where_nominal_does_not(ro
     tr = rollout(cfg, c, d.seed)
     assert summarize(tr)["collisions"] == 0
     why = SWEEP_REPRODUCERS[root, index]
-    if why == "released at the exit":  # the stand-down kept the plan a while after the exit
-        assert any(e.get("stand_down") == "keep" for e in c.scope_log)
+    if why == "released at the exit":  # released by the stand-down's check on the limited plant, not at the exit
+        checks = [e for e in c.scope_log if "stand_down" in e]
+        assert checks and checks[-1]["stand_down"] == "release"
     if why == "optimised in the stand-down":  # once no fault counted, a contact of the plan was optimised away
         assert any(e.get("stand_down") == "optimise" for e in c.scope_log)
+    if why == "an entrant unpredicted":  # predicted before it entered
+        k = np.searchsorted(tr.t, [e["t"] - 1e-9 for e in c.scope_log])
+        assert any((~tr.active[ki, e["predicted"]]).any() for ki, e in zip(k, c.scope_log, strict=True))
     if why == "a sensor bias":  # identified from the jump of the reported position, within its bound
         (found,) = c.sensor_log
         assert found["vehicle"] == d.vehicle and d.onset <= found["t"] <= d.onset + 0.5
