@@ -134,7 +134,7 @@ class WindowPrediction:
     K: int
     block_dt: float      # length of one sub-interval [s]
     per: int             # samples per sub-interval
-    on_road: np.ndarray  # (S+1, n) bool: may still be on its route at the sample (see predict_window)
+    on_road: np.ndarray  # (S+1, n) bool: has entered and may still be on its route at the sample (predict_window)
     affected: np.ndarray  # (n_aff,) positions in ``idx`` of the vehicles z moves (tuned and their followers)
     a_nom: np.ndarray    # (S*n_sub, n_aff) their commands a [m/s^2] at every physics step for z = 0
     Ga: np.ndarray       # (S*n_sub, n_aff, K*m) sensitivity of the commands to z [1/s^2]
