@@ -27,7 +27,14 @@ One call of :func:`run_bench` measures, each for a fixed wall time after a warm-
 7. The reproduce computation: the paper's example (``cavftc reproduce``) with the nominal
    controller and with the collaborative FTC, 10,000 physics steps each, without imports and
    plotting (best of 3 after a warm-up run).
-8. Sweep scaling: one sweep of N identical-cost cells (:mod:`cavftc.eval.sweep_engine`: the
+8. The FTC's cost near capacity: the wall time of a whole episode with the collaborative FTC over the
+   same episode with the nominal controller, on the near-capacity case of the physical-limits issue
+   (``configs/paper.yaml`` over 300 s, Poisson demand of 0.3 veh/s per approach, up to 256 vehicles,
+   a -1 m/s^2 bias on vehicle 20 at 19.36 s, seed 0), the two alternating, the median ratio of 2
+   rounds (1 with ``quick``, on the same case: a shorter episode is mostly the FTC at work). Target
+   <= 3: the FTC's cost per decision grows with the vehicles whose plans can meet the faulty one's,
+   not with the road.
+9. Sweep scaling: one sweep of N identical-cost cells (:mod:`cavftc.eval.sweep_engine`: the
    collaborative FTC on the reproduction scenario, the same traffic and the ideal channel, so
    only the cell key differs; N = 24 over 100 s, 6 over 20 s with ``quick``) run with 1 local
    worker (in this process, warmed up) and with 2 (the spawn pool), each into its own folder.
@@ -106,6 +113,10 @@ VECTOR_BATCH = 1024
 VECTOR_POOL = 1024
 VECTOR_TARGET = 1e6
 REPRODUCE_TARGET = 2.0
+KEY_FTC_COST = "ftc_over_nominal_wall_time_near_capacity"
+FTC_COST_TARGET = 3.0
+FTC_COST_ROUNDS_FULL, FTC_COST_ROUNDS_QUICK = 2, 1
+FTC_COST_HORIZON = 300.0  # [s]
 KEY_SCALING = "sweep_speedup_2_over_1_workers"
 KEY_PPO = "ppo_training_samples_per_s"
 KEY_PPO_ENV_SHARE = "ppo_env_share_of_wall_time"
@@ -117,11 +128,11 @@ SCALING_HORIZON_FULL, SCALING_HORIZON_QUICK = 100.0, 20.0  # [s]
 SCALING_TARGET = 1.8
 INTERNAL_KEYS = (KEY_ENV, KEY_NULL_ENV, KEY_ENV_OVER_NULL, KEY_ROLLOUT, KEY_ROLLOUT_PREBUILT, KEY_KERNEL, KEY_BATCHED,
                  KEY_BATCHED_UNCERTAIN, KEY_NUMPY, KEY_RATIO, KEY_LIMITS, KEY_VECTOR, KEY_VECTOR_FRESH, KEY_REPRODUCE,
-                 KEY_SCALING, KEY_PPO, KEY_PPO_ENV_SHARE)
+                 KEY_FTC_COST, KEY_SCALING, KEY_PPO, KEY_PPO_ENV_SHARE)
 EXTERNAL_KEYS = (KEY_HIGHWAY, KEY_HIGHWAY_BRIDGE, KEY_SUMO_RAW, KEY_SUMO_SET)
 # the sections of a run, in order ("build" makes the batch of scenarios the batched figures share)
 SECTIONS = ("env", "rollout", "kernel", "build", "numpy", "batched", "limits", "uncertain", "vector", "ppo",
-            "reproduce", "scaling")
+            "reproduce", "ftc-cost", "scaling")
 EXTERNAL_SECTIONS = ("highway-env", "highway-bridge", "sumo")
 # what a section needs measured or built before it
 NEEDS = {"numpy": ("build",), "batched": ("build", "numpy"), "limits": ("build",), "uncertain": ("build",),
@@ -848,6 +859,39 @@ def _bench_reproduce(repeats: int) -> dict:
                 seconds=sum(runs), runs=runs)
 
 
+def _bench_ftc_cost(horizon: float, rounds: int) -> dict:
+    """Wall time of an episode with the collaborative FTC over the same episode with the nominal controller,
+    near capacity (module docstring, item 8): the two alternating for ``rounds`` rounds, after a warm-up episode."""
+    from cavenv import make_config, rollout
+    from cavftc.controllers.collaborative_ftc import CollaborativeFTC
+    from cavftc.controllers.nominal import NominalController
+
+    cfg = make_config(preset_path("paper.yaml")).replace(
+        horizon=horizon, demand={"mode": "poisson", "rate": 0.3, "n_max": 256},
+        faults=[{"vehicle": 20, "onset": 19.36, "kind": "bias", "magnitude": -1.0}])
+
+    def seconds(controller) -> float:
+        t0 = time.perf_counter()
+        rollout(cfg, controller, 0)
+        return time.perf_counter() - t0
+
+    rollout(cfg.replace(horizon=min(horizon, 25.0)), CollaborativeFTC(), 0)  # compiles, reaches the fault
+    c0, s0 = time.process_time(), _system_busy_seconds()
+    t0 = time.perf_counter()
+    pairs = [(seconds(NominalController()), seconds(CollaborativeFTC())) for _ in range(rounds)]
+    elapsed = time.perf_counter() - t0
+    cpu, s1 = time.process_time() - c0, _system_busy_seconds()
+    others = None if s0 is None or s1 is None else max(0.0, (s1 - s0 - cpu) / elapsed)
+    ratios = [ftc / nominal for nominal, ftc in pairs]
+    every = "; ".join(f"{ftc:.1f} s / {nominal:.1f} s" for nominal, ftc in pairs)
+    note = (f"configs/paper.yaml, {horizon:g} s, Poisson 0.3 veh/s per approach (up to 256 vehicles), bias -1 m/s^2 "
+            f"on vehicle 20 at 19.36 s, seed 0; whole episodes (rollout), FTC / nominal controller alternating, "
+            f"median of {rounds} round(s) ({every})")
+    return _row("collaborative FTC / nominal wall time, near capacity", float(np.median(ratios)), "ratio",
+                f"<= {FTC_COST_TARGET:g}", note, seconds=elapsed, pairs=pairs,
+                load={"cpu_seconds": cpu, "other_processes_cpus": others})
+
+
 def _children_cpu_seconds() -> float:
     """CPU seconds of this process's reaped children (the pool's workers once it has shut down)."""
     t = os.times()
@@ -856,7 +900,7 @@ def _children_cpu_seconds() -> float:
 
 def _bench_scaling(n_cells: int, horizon: float) -> dict:
     """Steady-state and end-to-end speed-up of a sweep of ``n_cells`` identical-cost cells, 2 local
-    workers against 1 (module docstring, item 8)."""
+    workers against 1 (module docstring, item 9)."""
     from cavenv import make_config
 
     from .reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
@@ -916,6 +960,7 @@ def _judge(results: dict) -> None:
               KEY_RATIO: lambda v: v >= RATIO_TARGET,
               KEY_LIMITS: lambda v: v >= LIMITS_TARGET,
               KEY_REPRODUCE: lambda v: v <= REPRODUCE_TARGET,
+              KEY_FTC_COST: lambda v: v <= FTC_COST_TARGET,
               KEY_SCALING: lambda v: v >= SCALING_TARGET,
               KEY_PPO_ENV_SHARE: lambda v: v <= PPO_ENV_SHARE_TARGET,
               KEY_VECTOR: lambda v: v >= VECTOR_TARGET}
@@ -1044,6 +1089,9 @@ def run_bench(out: Path, quick: bool = False, external: bool = True, only: Seque
             results[KEY_PPO], results[KEY_PPO_ENV_SHARE] = _bench_ppo(PPO_SECONDS_QUICK if quick else PPO_SECONDS_FULL)
         elif name == "reproduce":
             results[KEY_REPRODUCE] = _bench_reproduce(1 if quick else 3)
+        elif name == "ftc-cost":
+            results[KEY_FTC_COST] = _bench_ftc_cost(FTC_COST_HORIZON,
+                                                    FTC_COST_ROUNDS_QUICK if quick else FTC_COST_ROUNDS_FULL)
         elif name == "scaling":
             results[KEY_SCALING] = _bench_scaling(SCALING_CELLS_QUICK if quick else SCALING_CELLS_FULL,
                                                   SCALING_HORIZON_QUICK if quick else SCALING_HORIZON_FULL)

@@ -167,7 +167,7 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--skip-external", action="store_true", help="do not measure highway-env and SUMO")
     bench.add_argument("--only", type=lambda text: text.split(","), default=None, metavar="SECTION[,SECTION...]",
                        help="measure only these sections: env, rollout, kernel, numpy, batched, limits, uncertain, "
-                            "vector, ppo, reproduce, scaling, highway-env, highway-bridge, sumo")
+                            "vector, ppo, reproduce, ftc-cost, scaling, highway-env, highway-bridge, sumo")
     return p
 
 

@@ -42,6 +42,16 @@ def test_a_tiny_run_writes_its_json_with_the_schema(tmp_path, capsys):
     assert capsys.readouterr().out.startswith("| system | figure | unit | target | note |")
 
 
+def test_the_ftc_cost_row_times_both_controllers_on_the_same_episode(tmp_path):
+    """One quick round: a nominal and an FTC episode of the near-capacity case, their ratio the figure."""
+    data = bench.run_bench(tmp_path / "b.json", quick=True, external=False, only=["ftc-cost"])
+    _check_schema(data, {bench.KEY_FTC_COST})
+    row = data["results"][bench.KEY_FTC_COST]
+    ((nominal, ftc),) = row["details"]["pairs"]
+    assert row["value"] == pytest.approx(ftc / nominal) and row["target"].startswith("<= 3")
+    assert row["target_met"] == (row["value"] <= 3.0)
+
+
 def test_sections_bring_what_they_need_and_bad_ones_are_refused():
     assert bench.bench_sections(["batched"]) == ["build", "numpy", "batched"]
     assert bench.bench_sections(["highway-bridge"]) == ["highway-env", "highway-bridge"]
