@@ -4,13 +4,20 @@
 environment; :func:`rollout` runs one closed-loop episode for research code.
 """
 
-import gymnasium
+from pathlib import Path
 
-from . import cavftc_v0
-from .config import CAVConfig, FaultConfig, make_config
-from .controller import Controller, ControllerInput
-from .metrics import per_vehicle_objective, summarize
-from .rollout import Trajectory, rollout
+from .numba_cache import drop_stale_caches
+
+# before any kernel loads: numba's caches of this package go when any of its sources changed (numba_cache)
+drop_stale_caches(Path(__file__).resolve().parent)
+
+import gymnasium  # noqa: E402
+
+from . import cavftc_v0  # noqa: E402
+from .config import CAVConfig, FaultConfig, make_config  # noqa: E402
+from .controller import Controller, ControllerInput  # noqa: E402
+from .metrics import per_vehicle_objective, summarize  # noqa: E402
+from .rollout import Trajectory, rollout  # noqa: E402
 
 __all__ = ["cavftc_v0", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
            "Trajectory", "rollout", "summarize", "per_vehicle_objective"]

@@ -243,7 +243,7 @@ class SchedulerConfig(_Validated):
     amber: float = _f(3.0, 0.0, 10.0, "s", "fixed_time: amber after each green")
     all_red: float = _f(2.0, 0.0, 20.0, "s", "fixed_time: all-red after each amber")
     saturation_flow: float = _f(0.5, 0.0, 5.0, "veh/s", "fixed_time: saturation flow s of one lane (Webster's "
-                                "y = q / s)", lo_open=True)
+                                "y = q / s); a lane's vehicles enter the box at least 1 / s apart", lo_open=True)
     stop_time: float = _f(1.0, 0.0, 30.0, "s", "all_way_stop: shortest standstill at the stop line")
 
     def __post_init__(self) -> None:

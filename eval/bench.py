@@ -141,7 +141,7 @@ NEEDS = {"numpy": ("build",), "batched": ("build", "numpy"), "limits": ("build",
 
 # ---------------------------------------------------------------------- helpers
 def _measure(step: Callable[[], int], seconds: float, warmup: float,
-             on_start: Callable[[], None] | None = None) -> tuple[int, float]:
+             on_start: Callable[[], None] | None = None) -> tuple[int, float, dict]:
     """Call ``step`` (it returns the units it did) for ``warmup`` s, then for ``seconds`` s.
 
     :returns: (units done, elapsed wall seconds, load) of the timed part, at least one call
@@ -161,9 +161,15 @@ def _measure(step: Callable[[], int], seconds: float, warmup: float,
         elapsed = time.perf_counter() - t0
         if elapsed >= seconds:
             break
-    cpu, s1 = time.process_time() - c0, _system_busy_seconds()
-    others = None if s0 is None or s1 is None else max(0.0, (s1 - s0 - cpu) / elapsed)
-    return units, elapsed, {"cpu_seconds": cpu, "other_processes_cpus": others}
+    return units, elapsed, _load(time.process_time() - c0, s0, elapsed)
+
+
+def _load(cpu: float, busy0: float | None, elapsed: float) -> dict:
+    """The load of a timed part that ends now: ``cpu``, this process's CPU seconds in it, and the CPUs other
+    processes kept busy meanwhile (``busy0``: `_system_busy_seconds` at its start; None where unknown)."""
+    busy1 = _system_busy_seconds()
+    others = None if busy0 is None or busy1 is None else max(0.0, (busy1 - busy0 - cpu) / elapsed)
+    return {"cpu_seconds": cpu, "other_processes_cpus": others}
 
 
 def _system_busy_seconds() -> float | None:
@@ -880,8 +886,7 @@ def _bench_ftc_cost(horizon: float, rounds: int) -> dict:
     t0 = time.perf_counter()
     pairs = [(seconds(NominalController()), seconds(CollaborativeFTC())) for _ in range(rounds)]
     elapsed = time.perf_counter() - t0
-    cpu, s1 = time.process_time() - c0, _system_busy_seconds()
-    others = None if s0 is None or s1 is None else max(0.0, (s1 - s0 - cpu) / elapsed)
+    load = _load(time.process_time() - c0, s0, elapsed)
     ratios = [ftc / nominal for nominal, ftc in pairs]
     every = "; ".join(f"{ftc:.1f} s / {nominal:.1f} s" for nominal, ftc in pairs)
     note = (f"configs/paper.yaml, {horizon:g} s, Poisson 0.3 veh/s per approach (up to 256 vehicles), bias -1 m/s^2 "
@@ -889,7 +894,7 @@ def _bench_ftc_cost(horizon: float, rounds: int) -> dict:
             f"median of {rounds} round(s) ({every})")
     return _row("collaborative FTC / nominal wall time, near capacity", float(np.median(ratios)), "ratio",
                 f"<= {FTC_COST_TARGET:g}", note, seconds=elapsed, pairs=pairs,
-                load={"cpu_seconds": cpu, "other_processes_cpus": others})
+                load=load)
 
 
 def _children_cpu_seconds() -> float:
@@ -919,15 +924,13 @@ def _bench_scaling(n_cells: int, horizon: float) -> dict:
             t0 = time.perf_counter()
             run_cells(cells, out, workers=workers, desc=f"scaling, {workers} worker(s)")
             elapsed = time.perf_counter() - t0
-            cpu = time.process_time() - c0 + _children_cpu_seconds() - k0
-            s1 = _system_busy_seconds()
-            others = None if s0 is None or s1 is None else max(0.0, (s1 - s0 - cpu) / elapsed)
+            load = _load(time.process_time() - c0 + _children_cpu_seconds() - k0, s0, elapsed)
             done = sorted(p.stat().st_mtime_ns for p in (out / "cells").glob("*.json"))
             window = (done[-1] - done[workers - 1]) / 1e9
             runs[workers] = {"seconds": elapsed, "cells_per_s": n_cells / elapsed,
                              "steady_cells_per_s": (n_cells - workers) / window if window > 0 else math.nan,
                              "first_result_s": (done[workers - 1] - done[0]) / 1e9,
-                             "load": {"cpu_seconds": cpu, "other_processes_cpus": others}}
+                             "load": load}
     one, two = runs[1], runs[2]
     steady = two["steady_cells_per_s"] / one["steady_cells_per_s"]
     end_to_end = one["seconds"] / two["seconds"]

@@ -84,6 +84,7 @@ import multiprocessing
 import os
 import signal
 import threading
+import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -281,14 +282,28 @@ class SweepInterrupted(KeyboardInterrupt):
 
 def _init_worker() -> None:
     """Pool initializer: one BLAS and one numba thread in the worker, Ctrl-C left to the parent (which stops
-    the pool), and a thread lock for tqdm's bars (its default is a multiprocessing lock, which a stopped
-    worker would leave registered: "leaked semaphore objects" at exit)."""
+    the pool), a thread lock for tqdm's bars (its default is a multiprocessing lock, which a stopped
+    worker would leave registered: "leaked semaphore objects" at exit), and a watch on the parent: a
+    worker whose sweep was killed (``kill``, the OOM killer), so that nobody stops the pool, exits within
+    ORPHAN_POLL seconds instead of waiting for work forever."""
     import numba
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     tqdm.set_lock(threading.RLock())
     numba.set_num_threads(1)
     threadpool_limits(1)
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True, name="orphan-watch").start()
+
+
+ORPHAN_POLL = 1.0  # [s] between a pool worker's checks that its sweep is alive
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    """Exit this process (code 1, nothing to clean up: a cell is stored only by the parent) once its parent
+    is gone: a killed process's children are handed to another, so the parent id changes."""
+    while os.getppid() == parent:
+        time.sleep(ORPHAN_POLL)
+    os._exit(1)
 
 
 @contextmanager

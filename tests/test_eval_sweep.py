@@ -196,6 +196,59 @@ def test_a_killed_sweep_resumes_without_recomputing_finished_cells(tmp_path, mon
     assert len(read_episodes(tmp_path / "episodes.parquet")) == n
 
 
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process parents from Linux's /proc")
+def test_the_workers_of_a_killed_sweep_exit(tmp_path):
+    # only the sweep's own process is killed (as `kill PID` or the OOM killer does), not its process group: nobody
+    # stops the pool, and the workers must see it and go instead of waiting for work forever
+    n = 40
+    folder = tmp_path / "cells"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_SWEEP, REPRODUCE, str(tmp_path), str(n)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if folder.exists() and list(folder.glob("*.json")):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+        workers += [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) == 2
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 10 * sweep_engine.ORPHAN_POLL + 5
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "a worker outlived its sweep"
+    finally:
+        proc.kill()
+        proc.wait()
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+    assert len(list(folder.glob("*.json"))) < n  # caught mid-way
+
+
 def test_a_controller_that_raises_stops_the_sweep_and_the_rerun_finishes_it(tmp_path, monkeypatch):
     k = 3
 

@@ -42,10 +42,11 @@ def test_make_phases_known_dip():
     assert ok
     # cruise to s = 61 (100 - b 5 - d1 21 - hold 8 - d3 5), decelerate 3 s, hold 2 s, accelerate 1 s,
     # cross 25 m at 6 m/s, accelerate 2 s back to 10 m/s
-    np.testing.assert_allclose(ph[:, 0], [1.0, 7.1, 10.1, 12.1, 13.1, 13.1 + 25 / 6, 15.1 + 25 / 6])
-    np.testing.assert_allclose(ph[:, 1], [0.0, 61.0, 82.0, 90.0, 95.0, 120.0, 136.0])
-    np.testing.assert_allclose(ph[:, 2], [10.0, 10.0, 4.0, 4.0, 6.0, 6.0, 10.0])
-    np.testing.assert_allclose(ph[:, 3], [0.0, -2.0, 0.0, 2.0, 0.0, 2.0, 0.0])
+    np.testing.assert_allclose(ph[:7, 0], [1.0, 7.1, 10.1, 12.1, 13.1, 13.1 + 25 / 6, 15.1 + 25 / 6])
+    np.testing.assert_allclose(ph[:7, 1], [0.0, 61.0, 82.0, 90.0, 95.0, 120.0, 136.0])
+    np.testing.assert_allclose(ph[:7, 2], [10.0, 10.0, 4.0, 4.0, 6.0, 6.0, 10.0])
+    np.testing.assert_allclose(ph[:7, 3], [0.0, -2.0, 0.0, 2.0, 0.0, 2.0, 0.0])
+    np.testing.assert_array_equal(ph[7:], ph[[6, 6]])  # the stop profile's two extra phases: the final cruise again
 
 
 def test_make_phases_rejects_a_dip_that_does_not_fit():

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from cavenv import rollout
 from cavenv.config import CAVConfig
-from cavenv.geometry import C_LBOX, C_LIN, Intersection
+from cavenv.geometry import C_LBOX, C_LIN, C_R, Intersection
 from cavenv.safety import rectangles_overlap
 from cavenv.schedule import N_PHASES, build_scenario, make_stop_phases, profile_eval, time_to_reach
 from cavenv.signal_plan import (
@@ -207,16 +207,33 @@ def test_fcfs_ignores_the_signal_settings():
 
 
 # ---------------------------------------------------------------------- profiles
-def test_make_stop_phases_known_answer():
+@pytest.mark.parametrize("s_stop, vbox, t_k, s_k, v_k", [
+    # 8 m before the box, less than vbox^2 / (2 acc) = 9 m: one climb to vbox = 6 m/s (3 s, 9 m), held to the box
+    # exit at 130 m (19 m), 2 s back to 10 m/s; phases 5 and 6 last 0 s
+    (102.0, 6.0, [0.0, 7.7, 12.7, 15.7, 18.7, 18.7 + 19 / 6, 18.7 + 19 / 6, 18.7 + 19 / 6, 20.7 + 19 / 6],
+     [0.0, 77.0, 102.0, 102.0, 111.0, 130.0, 130.0, 130.0, 146.0], [10.0, 10.0, 0.0, 0.0, 6.0, 6.0, 6.0, 6.0, 10.0]),
+    # 70 m before the box: up to M = 10 m/s (5 s, 25 m), cruise 29 m (2.9 s), brake 2 s (16 m) to vbox = 6 m/s at the
+    # box entry 110 m, 20 m through the box at 6 m/s, 2 s back to 10 m/s
+    (40.0, 6.0, [0.0, 1.5, 6.5, 9.5, 14.5, 17.4, 19.4, 19.4 + 20 / 6, 21.4 + 20 / 6],
+     [0.0, 15.0, 40.0, 40.0, 65.0, 94.0, 110.0, 130.0, 146.0], [10.0, 10.0, 0.0, 0.0, 10.0, 10.0, 6.0, 6.0, 10.0]),
+    # 28 m before the box, vbox = 4 m/s: peak v_p = sqrt(2 * 28 + 16 / 2) = 8 m/s below M (4 s, 16 m), no cruise, brake
+    # 2 s (12 m) to 4 m/s at the box entry, 5 s through the box, 3 s (21 m) back to 10 m/s
+    (82.0, 4.0, [0.0, 5.7, 10.7, 13.7, 17.7, 17.7, 19.7, 24.7, 27.7],
+     [0.0, 57.0, 82.0, 82.0, 98.0, 98.0, 110.0, 130.0, 151.0], [10.0, 10.0, 0.0, 0.0, 8.0, 8.0, 4.0, 4.0, 10.0]),
+])
+def test_make_stop_phases_known_answer(s_stop, vbox, t_k, s_k, v_k):
+    # from 0 m at 10 m/s, braking at 2 m/s^2 (25 m, 5 s) to rest at s_stop, holding 3 s; acc 2 m/s^2; box 110-130 m
     out = np.zeros((N_PHASES, 4))
-    # cruise 75 m at 10 m/s, brake 5 s at 2 m/s^2 to rest at 100 m, hold 3 s, accelerate 3 s to
-    # v_x = min(6, sqrt(2 * 2 * 30)) = 6 m/s at 109 m, 21 m at 6 m/s to the box exit 130 m, 2 s back to 10 m/s
-    assert make_stop_phases(out, 0.0, 0.0, 10.0, 2.0, 3.0, 100.0, 6.0, 2.0, 110.0, 20.0)
-    np.testing.assert_allclose(out[:, 0], [0.0, 7.5, 12.5, 15.5, 18.5, 22.0, 24.0])
-    np.testing.assert_allclose(out[:, 1], [0.0, 75.0, 100.0, 100.0, 109.0, 130.0, 146.0])
-    np.testing.assert_allclose(out[:, 2], [10.0, 10.0, 0.0, 0.0, 6.0, 6.0, 10.0])
-    np.testing.assert_allclose(out[:, 3], [0.0, -2.0, 0.0, 2.0, 0.0, 2.0, 0.0])
-    assert not make_stop_phases(out, 0.0, 80.0, 10.0, 2.0, 3.0, 100.0, 6.0, 2.0, 110.0, 20.0)  # 25 m to brake
+    assert make_stop_phases(out, 0.0, 0.0, 10.0, 2.0, 3.0, s_stop, vbox, 2.0, 110.0, 20.0)
+    np.testing.assert_allclose(out[:, 0], t_k, atol=1e-12)
+    np.testing.assert_allclose(out[:, 1], s_k, atol=1e-12)
+    np.testing.assert_allclose(out[:, 2], v_k, atol=1e-12)
+    np.testing.assert_allclose(out[:, 3], [0.0, -2.0, 0.0, 2.0, 0.0, -2.0, 0.0, 2.0, 0.0])
+
+
+def test_make_stop_phases_refuses_a_stop_it_cannot_brake_for():
+    out = np.zeros((N_PHASES, 4))
+    assert not make_stop_phases(out, 0.0, 80.0, 10.0, 2.0, 3.0, 100.0, 6.0, 2.0, 110.0, 20.0)  # 25 m to brake, 20 left
 
 
 @settings(max_examples=60, deadline=None)
@@ -234,6 +251,10 @@ def test_time_to_reach_inverts_the_profile(dec, th, s_stop, vbox, frac):
     assert profile_eval(out, t - 1e-3)[0] < target or t == out[0, 0]  # the first time, also at a standstill
     v_box = [profile_eval(out, x)[1] for x in np.linspace(time_to_reach(out, 110.0), time_to_reach(out, 130.0), 20)]
     assert max(v_box) <= vbox + 1e-9  # never faster than the box speed in the box
+    v_all = [profile_eval(out, x)[1] for x in np.linspace(out[0, 0], out[-1, 0] + 5.0, 400)]
+    assert min(v_all) >= -1e-9 and max(v_all) <= 10.0 + 1e-9  # never backwards, never past M
+    if vbox * vbox <= 2 * 2.0 * (110.0 - s_stop):  # room to reach vbox before the box: it enters at vbox
+        assert profile_eval(out, time_to_reach(out, 110.0))[1] == pytest.approx(vbox, abs=1e-7)
 
 
 # ---------------------------------------------------------------------- safety from the trajectory
@@ -308,6 +329,42 @@ def test_fixed_time_light_keeps_conflicting_movements_apart(demand, seed, plan):
             p, v = traj.X[m, i, 0], traj.X[m, i, 2]
             edge = inter.table[traj.route[i], C_LIN] - 0.5 * cfg.vehicle.length
             assert v * v / (2 * acc) > edge - p - 0.05, f"vehicle {i} entered on amber but could stop"
+
+
+@pytest.mark.parametrize("saturation_flow", [0.5, 0.4])
+def test_fixed_time_light_discharges_a_queue_at_its_saturation_flow(saturation_flow):
+    # a queue on every approach (0.12 veh/s per approach against Webster's capacity of 0.5 / 4 per lane): judged from
+    # the recorded trajectory, the vehicles of a lane enter the box at least 1 / s apart, and in the queues they enter
+    # close to that; cars that stood far back on a turn drive up faster than the turn's box speed
+    cfg = CAVConfig.from_dict({"horizon": 150.0, "demand": {"mode": "poisson", "rate": 0.12, "n_max": 80},
+                               "scheduler": {"kind": "fixed_time", "saturation_flow": saturation_flow}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traj = rollout(cfg, None, 4)
+    inter = Intersection(cfg.intersection)
+    box = _in_box(traj, cfg, inter)
+    entered = np.flatnonzero(box.any(axis=0))
+    t_in = traj.t[np.argmax(box, axis=0)]
+    lane = np.array([inter.routes[r].entry_lane_id for r in traj.route])
+    gaps = []
+    for ln in np.unique(lane[entered]):
+        order = entered[lane[entered] == ln]  # slots are in FCFS order, which a lane keeps
+        gaps.extend(np.diff(t_in[order]))
+    headway = 1.0 / saturation_flow
+    assert len(gaps) >= 20
+    assert min(gaps) >= headway - 2 * cfg.dt  # recorded at dt: the box entry is known to a step
+    assert np.mean(np.abs(np.array(gaps) - headway) < 0.3) >= 0.3  # the rule binds in the queues
+    fast = 0
+    for i in entered:
+        r = traj.route[i]
+        vbox = min(cfg.speed_limit, math.sqrt(cfg.vehicle.lateral_accel * inter.table[r, C_R])) \
+            if inter.table[r, C_R] > 0 else cfg.speed_limit
+        stood = np.flatnonzero(traj.active[:, i] & (traj.X[:, i, 2] < 0.05))
+        if vbox < cfg.speed_limit and len(stood) and inter.table[r, C_LIN] - traj.X[stood[-1], i, 0] > 40.0:
+            k0, k1 = stood[-1], int(np.argmax(box[:, i]))
+            fast += traj.X[k0:k1, i, 2].max() > vbox + 1.0
+    assert fast >= 1  # a turning car stopped 40 m or more back does not crawl to the box at its turn speed
+    assert not (traj.status == CRASHED).any()
 
 
 def _check_footprints_apart_in_box(cfg, inter, traj):

@@ -27,13 +27,20 @@ box occupancy and the movement conflicts).  The same reservation, demand, insert
 footprint check (among all vehicles, so lanes still queue and same-phase vehicles stay apart),
 with one more constraint on each candidate and a candidate set that can stop at the stop line
 (:func:`make_stop_phases`: brake to rest at the stop line or a queue place, hold, accelerate
-through the box no faster than v_box; the same seven phases ``(t_k, s_k, v_k, a_k)``):
+towards M and brake back to v_box at the box entry, cross the box no faster than v_box; nine
+phases ``(t_k, s_k, v_k, a_k)``, the dip's seven padded with copies of its final cruise).  A car
+that stops far back thus drives up at the speed a queue discharges with, not at the turn speed
+(an earlier profile held v_box from the stop to the box exit: turning cars stopped 100 m back
+crawled there at 5-6 m/s and the light served 22 veh/min against SUMO's 27):
 
 - ``fixed_time``: the FCFS dips that do not stand still, then stops, nearest place first, each with
   standstills growing in STANDSTILL_STEP.  A vehicle enters the box (front past its edge) only in a
   green of its phase, or in the amber after it when at the amber's onset it could not have stopped
-  before the box at ``comfort_accel``; its rear leaves the box BOX_TIME_MARGIN before the next green
-  of any phase serving a conflicting movement (amber + all-red are the clearance).
+  before the box at ``comfort_accel``; at least one saturation headway 1 / ``saturation_flow`` after the
+  vehicle ahead in its lane entered (the lane discharges at the flow Webster's timing assumes, 2 s by
+  default, as SUMO's drivers with tau = 1 s do: 2.0-2.3 s); its rear leaves the box BOX_TIME_MARGIN
+  before the next green of any phase serving a conflicting movement (amber + all-red are the clearance;
+  docs/design.md, note 14).
 - ``all_way_stop``: stops at the stop line only, holding at least ``stop_time``, leaving as early as
   possible (arriving braking at ``comfort_accel`` and holding, or braking gently to arrive late and
   holding ``stop_time``).  First stopped, first to go: no vehicle leaves the stop line before one

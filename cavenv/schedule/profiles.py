@@ -11,7 +11,7 @@ from numba import njit
 
 from ..config import CAVConfig
 
-N_PHASES = 7
+N_PHASES = 9  # the stop profile's; a dip fills the last two with copies of its final cruise
 DIP_SPEED_STEP = 0.2    # [m/s] between candidate dip speeds v_c
 STANDSTILL_STEP = 0.1   # [s] between candidate standstill times T_h
 MAX_STANDSTILL = 60.0   # [s] longest standstill tried before the entry waits
@@ -55,8 +55,8 @@ def make_phases(out: np.ndarray, t0: float, s0: float, vmax: float, vc: float, t
     if s_ds < s0 - 1e-9:
         return False
     durations = ((s_ds - s0) / vmax, (vmax - vc) / acc, th, (vbox - vc) / acc,
-                 (b + l_box) / vbox, (vmax - vbox) / acc, 0.0)
-    accels = (0.0, -acc, 0.0, acc, 0.0, acc, 0.0)
+                 (b + l_box) / vbox, (vmax - vbox) / acc, 0.0, 0.0, 0.0)
+    accels = (0.0, -acc, 0.0, acc, 0.0, acc, 0.0, 0.0, 0.0)
     _integrate_phases(out, t0, s0, vmax, durations, accels, -1, 0.0)
     return True
 
@@ -67,21 +67,35 @@ def make_stop_phases(out: np.ndarray, t0: float, s0: float, vmax: float, dec: fl
     """Fill ``out`` (P, 4) with a stop profile; False if braking from vmax does not fit before s_stop.
 
     Cruise at vmax [m/s] from (t0 [s], s0 [m]), brake at ``dec`` [m/s^2] to a standstill at
-    ``s_stop`` [m] (arriving at t_a), hold ``th`` [s], accelerate at ``acc`` to
-    v_x = min(vbox, sqrt(2 acc (l_in + l_box - s_stop))) (so the box is never crossed faster than
-    vbox), hold v_x to the box exit l_in + l_box, accelerate back to vmax.  The same seven phases
-    as :func:`make_phases`; the standstill is the hold phase 2, from ``out[2, 0]`` = t_a to
-    ``out[3, 0]`` = t_a + th.
+    ``s_stop`` [m] (arriving at t_a), hold ``th`` [s], then drive on to the box entry ``l_in`` [m]
+    as fast as the box speed allows, with ``acc`` [m/s^2] both ways, and cross the box at vbox:
+
+    - from a stop at least vbox^2 / (2 acc) before the box: accelerate to the peak speed
+      v_p = min(vmax, sqrt(acc (l_in - s_stop) + vbox^2 / 2)), cruise at v_p (when v_p = vmax), brake
+      to vbox at the box entry, hold vbox to the box exit l_in + l_box, accelerate back to vmax;
+    - from nearer the box: accelerate to v_x = min(vbox, sqrt(2 acc (l_in + l_box - s_stop))), hold
+      v_x to the box exit, accelerate back to vmax (phases 5 and 6 then last 0 s).
+
+    Either way the box is never crossed faster than vbox.  Nine phases (:data:`N_PHASES`); the
+    standstill is the hold phase 2, from ``out[2, 0]`` = t_a to ``out[3, 0]`` = t_a + th.
     """
     s_ds = s_stop - vmax * vmax / (2.0 * dec)
     if s_ds < s0 - 1e-9:
         return False
     s_exit = l_in + l_box
-    vx = min(vbox, math.sqrt(2.0 * acc * (s_exit - s_stop)))
-    d3 = vx * vx / (2.0 * acc)
-    durations = (max(s_ds - s0, 0.0) / vmax, vmax / dec, th, vx / acc, max(s_exit - s_stop - d3, 0.0) / vx,
-                 (vmax - vx) / acc, 0.0)
-    accels = (0.0, -dec, 0.0, acc, 0.0, acc, 0.0)
+    d_in = l_in - s_stop
+    if vbox * vbox >= 2.0 * acc * d_in:  # vbox is not reached before the box: the old single climb
+        vx = min(vbox, math.sqrt(2.0 * acc * (s_exit - s_stop)))
+        vp, down, through = vx, 0.0, 0.0
+        cruise = max(s_exit - s_stop - vx * vx / (2.0 * acc), 0.0) / vx
+    else:
+        vx = vbox
+        vp = min(vmax, math.sqrt(acc * d_in + 0.5 * vbox * vbox))
+        d_up, d_down = vp * vp / (2.0 * acc), (vp * vp - vx * vx) / (2.0 * acc)
+        cruise = max(d_in - d_up - d_down, 0.0) / vp
+        down, through = (vp - vx) / acc, l_box / vx
+    durations = (max(s_ds - s0, 0.0) / vmax, vmax / dec, th, vp / acc, cruise, down, through, (vmax - vx) / acc, 0.0)
+    accels = (0.0, -dec, 0.0, acc, 0.0, -acc, 0.0, acc, 0.0)
     _integrate_phases(out, t0, s0, vmax, durations, accels, 1, s_stop)  # exactly at rest at the stop
     return True
 

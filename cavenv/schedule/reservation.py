@@ -222,7 +222,7 @@ def build_scenario(cfg: CAVConfig, inter: Intersection, rng: np.random.Generator
             backed_up.add(lane)
             continue
         if signal is not None:
-            signal.reserve(ph)
+            signal.reserve(ph, r)
         g0, g1 = _fill_track(ph, r, table, l_tot, grid_dt, n_grid, track)
         if n_rows + g1 - g0 > comm.shape[0]:
             comm = np.concatenate([comm, np.empty((max(comm.shape[0], g1 - g0), 3))])

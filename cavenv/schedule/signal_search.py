@@ -20,18 +20,22 @@ RULE_FIXED_TIME, RULE_ALL_WAY_STOP = 1, 2  # the constraint a signalized schedul
 
 @njit(cache=True)
 def _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g_len, amber, route_phase,
-                    conflicting, res, n_res, margin):
+                    conflicting, res, n_res, margin, t_in_min):
     """Does the candidate ``ph`` (entering the box at t_in, leaving at t_out [s]) keep the rule?
 
     RULE_FIXED_TIME: entry in a green of its phase p, or in the amber after it if at the amber's
-    onset it cannot stop before the box edge ``s_edge`` (v^2 / (2 acc) > s_edge - s); out of the
-    box ``margin`` before the next green of any phase serving a conflicting route.
+    onset it cannot stop before the box edge ``s_edge`` (v^2 / (2 acc) > s_edge - s); not before
+    ``t_in_min``, one saturation headway 1 / s after the vehicle ahead in its lane entered (a lane
+    discharges at the saturation flow its timing is set for); out of the box ``margin`` before the
+    next green of any phase serving a conflicting route.
     RULE_ALL_WAY_STOP (``res`` rows of the reserved vehicles' standstills, t_a and t_go): first
     stopped, first to go: never stopped after and gone before a reserved vehicle, nor stopped before
     and gone after one (standstill from t_a = ph[2, 0] to t_go = ph[3, 0]).  Conflicting movements
     are kept apart where their paths cross, by the footprint check of the reservation, not here.
     """
     if rule == RULE_FIXED_TIME:
+        if t_in < t_in_min:
+            return False
         p = route_phase[route]
         n_cycle = math.floor((t_in - g_start[p]) / cycle)
         green_at = g_start[p] + n_cycle * cycle
@@ -61,7 +65,7 @@ def _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g
 def _first_feasible_signal(out, rule, t0, s0, vmax, vbox, acc, l_in, l_box, l_tot, route, table, vcs, bs,
                            n_hold, s_line, s_edge, s_leave, grid_dt, n_grid, comm, comm_on, n_comm, hl, hw, dmin,
                            cycle, g_start, g_len, amber, route_phase, conflicting, stop_time, res, n_res,
-                           margin):
+                           margin, t_in_min):
     """Fill ``out`` with the first candidate that keeps ``rule`` and meets no reserved vehicle; False if none.
 
     Candidates, in order (``bs`` the stopping offsets b of the FCFS search, multiples of b_step):
@@ -129,7 +133,7 @@ def _first_feasible_signal(out, rule, t0, s0, vmax, vbox, acc, l_in, l_box, l_to
             continue
         t_in, t_out = time_to_reach(ph, s_edge), time_to_reach(ph, s_leave)
         if not _signal_rule_ok(ph, rule, route, s_edge, t_in, t_out, acc, cycle, g_start, g_len, amber, route_phase,
-                               conflicting, res, n_res, margin):
+                               conflicting, res, n_res, margin, t_in_min):
             continue
         bad = _grid_conflict(ph, g_first, hint, grid_dt, n_grid, l_tot, route, table, comm, comm_on, live, n_live,
                              hl, hw, dmin2)
@@ -172,6 +176,8 @@ class _SignalSearch:
                            np.zeros((n_routes, 1), dtype=np.bool_))
         self.res = np.zeros((max(len(routes), 1), 2))  # per reserved vehicle: standstill t_a, t_go [s]
         self.n_res = 0
+        self.headway = 1.0 / sch.saturation_flow if self.rule == RULE_FIXED_TIME else 0.0  # [s]
+        self.lane_box_entry: dict[int, float] = {}  # entry lane -> when its last reserved vehicle enters the box [s]
         self.hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
         self.hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
         self.dmin = cfg.delta + cfg.schedule_margin
@@ -187,13 +193,16 @@ class _SignalSearch:
         cfg, row = self.cfg, self.inter.table[r]
         s_line, s_edge, s_leave = self._spans(r)
         cycle, g_start, g_len, amber, route_phase, conflicting = self.timing
+        t_in_min = self.lane_box_entry.get(self.inter.routes[r].entry_lane_id, -math.inf) + self.headway
         return _first_feasible_signal(
             ph, self.rule, t0, s0, cfg.speed_limit, vbox, cfg.vehicle.comfort_accel, row[C_LIN], row[C_LBOX],
             row[C_LTOT], r, self.inter.table, dips, bs, self.n_hold, s_line, s_edge, s_leave, cfg.schedule_dt,
             n_grid, comm, comm_on, n_comm, self.hl, self.hw, self.dmin, cycle, g_start, g_len, amber, route_phase,
-            conflicting, cfg.scheduler.stop_time, self.res, self.n_res, BOX_TIME_MARGIN)
+            conflicting, cfg.scheduler.stop_time, self.res, self.n_res, BOX_TIME_MARGIN, t_in_min)
 
-    def reserve(self, ph: np.ndarray) -> None:
-        """Record the standstill of the profile ``ph`` just reserved (first stopped, first to go)."""
+    def reserve(self, ph: np.ndarray, r: int) -> None:
+        """Record the profile ``ph`` just reserved on route r: its standstill (first stopped, first to go) and
+        its box entry (the next vehicle of its lane enters one saturation headway later)."""
         self.res[self.n_res] = ph[2, 0], ph[3, 0]
         self.n_res += 1
+        self.lane_box_entry[self.inter.routes[r].entry_lane_id] = time_to_reach(ph, self._spans(r)[1])
