@@ -138,29 +138,20 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 from .config import CAVConfig, check_int, make_config
 from .controller import ControllerInput
 from .episode import (
-    advance_env_step,
+    SingleScenarioStep,
     controller_input,
     empty_carry,
     episode_over,
     horizon_reached,
+    info_table,
     reward_weights,
 )
 from .geometry import C_LTOT
-from .observations import build_observations, obs_bounds, obs_dim, observation_scale
+from .observations import obs_bounds, observation_scale
 from .schedule import Scenario, build_scenario
 from .simulator import (
-    A_DELTA_TIME,
-    A_ENERGY,
-    A_EXITED_NOW,
-    A_FAULT,
-    A_GOVERNOR_TIME,
-    A_LIMIT_TIME,
-    A_MAX_DECEL,
     A_MIN_DIST,
     A_NEAREST,
-    A_OBJECTIVE,
-    A_SPEEDING_TIME,
-    CRASHED,
     DRIVING,
     N_ACC,
     WAITING,
@@ -181,21 +172,6 @@ def _scatter_within(actions, rows, bound, scale, dr):
                 return False
             dr[rows[j], c] = x * scale
     return True
-
-
-@njit(cache=True)
-def _info_table(acc, X, status, pose, out):
-    """``out`` (N, 16): per slot the values of the info keys in the order :meth:`CAVFTCEnv._infos` reads
-    them (the accumulators ``acc`` (N, N_ACC), the true speed of ``X`` (N, 4), the measured position of
-    ``pose`` (N, 3); flags as 0 / 1); returns ``out``."""
-    for i in range(acc.shape[0]):
-        a = acc[i]
-        out[i, 0], out[i, 1], out[i, 2] = a[A_NEAREST], a[A_MIN_DIST], a[A_DELTA_TIME]
-        out[i, 3], out[i, 4], out[i, 5] = a[A_SPEEDING_TIME], a[A_LIMIT_TIME], a[A_GOVERNOR_TIME]
-        out[i, 6], out[i, 7], out[i, 8] = a[A_MAX_DECEL], status[i] == CRASHED, a[A_EXITED_NOW] > 0.0
-        out[i, 9], out[i, 10], out[i, 11], out[i, 12] = X[i, 2], a[A_FAULT], a[A_ENERGY], a[A_OBJECTIVE]
-        out[i, 13], out[i, 14], out[i, 15] = pose[i, 0], pose[i, 1], status[i] == DRIVING
-    return out
 
 
 __all__ = ["env", "parallel_env", "raw_env", "vector_env", "batched_env", "CAVFTCEnv"]
@@ -243,15 +219,15 @@ class CAVFTCEnv(ParallelEnv):
         self.agents: list[str] = []
         self._live: set[str] = set()
         self._agent_rows = np.zeros(0, dtype=np.int64)  # the slots of ``agents``
+        self._agent_slots: list[int] = []  # the same, as a list
         self._rng: np.random.Generator | None = None
         self._state: SimState | None = None
         self._batch: BatchScenario | None = None
         self.scenario: Scenario | None = None
-        self._obs_buf = np.zeros((n, obs_dim(self.config)))
-        self._pose_buf = np.zeros((n, 3))
-        self._info_buf = np.zeros((n, 16))
-        self._no_step = np.zeros((n, N_ACC))  # the accumulators of agents that have not stepped yet
-        self._no_channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))  # the ideal channel
+        self._step_core: SingleScenarioStep | None = None  # the compiled env step, one per episode
+        self._no_step = np.zeros((n, N_ACC))  # the accumulators of agents that have not stepped yet:
+        self._no_step[:, [A_NEAREST, A_MIN_DIST]] = np.inf  # nobody near, zero integrals
+        self._no_step_info = np.zeros((n, 16))
         self._finished: set[str] = set()
         self._carry = empty_carry((1, n))
         self._carrying = False
@@ -286,6 +262,8 @@ class CAVFTCEnv(ParallelEnv):
         self.scenario = scenario
         self._batch = BatchScenario.stack([scenario])
         self._state = SimState.initial(self.params, self._batch)
+        self._step_core = SingleScenarioStep(self.params, self._batch, self._state, self.config.substeps,
+                                             self._weights, self._obs_scale, self.fixed_agents)
         self._finished = set()
         self._cycles = 0
         self._carry = empty_carry((1, self.config.max_vehicles))
@@ -296,7 +274,7 @@ class CAVFTCEnv(ParallelEnv):
             self._run_until_someone_drives()
             self._set_agents([a for a, i in self._index.items() if self._state.status[0, i] == DRIVING])
         obs = self._observations(self.agents)
-        return obs, self._infos(self.agents)
+        return obs, self._infos(self.agents, self._no_step_table())
 
     def step(self, actions: dict):
         if self._state is None:
@@ -305,15 +283,17 @@ class CAVFTCEnv(ParallelEnv):
             raise RuntimeError("step(): the episode is over (every agent is done); call env.reset() "
                                "to start a new one")
         dr = self._actions_to_array(actions)
-        acc, rew, term, entered = self._advance(dr)
+        rew, term, entered, step_obs = self._advance(dr)
         self._cycles += 1
         truncate = bool(horizon_reached(self.config, self._state.k)) or (self.max_cycles is not None
                                                                           and self._cycles >= self.max_cycles)
         if self.fixed_agents:
-            return self._step_fixed(acc, rew, truncate)
+            return self._step_fixed(rew, step_obs, truncate)
         agents = self.agents
-        rewards = dict(zip(agents, rew[self._agent_rows].tolist(), strict=True))
-        ended = term[self._agent_rows].tolist()
+        slots = self._agent_slots
+        rew, term = rew.tolist(), term.tolist()
+        rewards = {a: rew[i] for a, i in zip(agents, slots, strict=True)}
+        ended = [term[i] for i in slots]
         terms = dict(zip(agents, ended, strict=True))
         if truncate:
             truncs = {a: not t for a, t in terms.items()}
@@ -321,8 +301,8 @@ class CAVFTCEnv(ParallelEnv):
         else:
             truncs = dict.fromkeys(agents, False)
             staying = [a for a, t in zip(agents, ended, strict=True) if not t] if any(ended) else agents
-        obs = self._observations(agents)  # now, also the last ones of the agents leaving
-        infos = self._infos(agents, acc)
+        obs = {a: step_obs[i] for a, i in zip(agents, slots, strict=True)}  # now, also of those leaving
+        infos = self._infos(agents, self._step_core.info.tolist())
         if len(staying) < len(agents):
             kept = set(staying)
             self._finished.update(a for a in agents if a not in kept)
@@ -332,7 +312,7 @@ class CAVFTCEnv(ParallelEnv):
         joined = self._joined() if entered and not truncate else []
         if joined:  # after a run-on, their first observations are of the later time they enter
             obs.update(self._observations(joined))
-            infos.update(self._infos(joined))
+            infos.update(self._infos(joined, self._no_step_table()))
             for a in joined:  # their partial first step is carried into their first full one
                 rewards[a], terms[a], truncs[a] = 0.0, False, False
             staying = sorted(staying + joined, key=self._index.__getitem__)
@@ -462,21 +442,22 @@ class CAVFTCEnv(ParallelEnv):
             raise ValueError(f"actions[{agent!r}]: got shape {row.shape}; {expected}")
         return row.astype(np.float64)
 
-    def _advance(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """One env step of the kernel with the increments ``dr`` (N, 2) [m] (:func:`cavenv.episode.advance_env_step`):
-        the accumulators (N, N_ACC) with the carried partial step of vehicles that entered during the step
-        before added, the rewards (N,), the terminated slots (N,) and whether a vehicle entered."""
-        self._state, acc, rew, term, self._carrying = advance_env_step(
-            self.params, self._batch, self._state, dr[None], self.config.substeps, self._carry, self._carrying,
-            self._weights)
-        return acc[0], rew[0], term[0], self._carrying
+    def _advance(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray]:
+        """One env step with the increments ``dr`` (N, 2) [m] (:class:`cavenv.episode.SingleScenarioStep`,
+        which also fills its info table): the rewards (N,) and terminated slots (N,) (with the carried partial
+        step of vehicles that entered during the step before), whether a vehicle entered, and the new
+        observations (N, D) float32."""
+        core = self._step_core
+        self._state, self._carrying, obs = core.step(self._state, dr[None], self._carry, self._carrying)
+        return core.rewards[0], core.terminated[0], self._carrying, obs
 
     def _set_agents(self, agents: list[str], live: set[str] | None = None) -> None:
         """``agents`` (in the order of ``possible_agents``), their slots, and the agents on the road
         (``live``; None: ``agents``, as without ``fixed_agents``)."""
         self.agents = agents
         self._live = set(agents) if live is None else live
-        self._agent_rows = np.array([self._index[a] for a in agents], dtype=np.int64)
+        self._agent_slots = [self._index[a] for a in agents]
+        self._agent_rows = np.array(self._agent_slots, dtype=np.int64)
 
     def _joined(self) -> list[str]:
         """The agents driving now that are neither live nor finished (they entered since the last step)."""
@@ -484,7 +465,7 @@ class CAVFTCEnv(ParallelEnv):
         return [a for a, i in self._index.items() if status[i] == DRIVING
                 and a not in self._finished and a not in self._live]
 
-    def _step_fixed(self, acc: np.ndarray, rew: np.ndarray, truncate: bool):
+    def _step_fixed(self, rew: np.ndarray, step_obs: np.ndarray, truncate: bool):
         """The rest of :meth:`step` with ``fixed_agents``: every agent stays until the episode ends."""
         finished = bool(episode_over(self._batch, self._state)[0])
         over = truncate or finished
@@ -494,8 +475,8 @@ class CAVFTCEnv(ParallelEnv):
         # all agents end together (RLlib ends an episode only when all terminate or all truncate)
         terms = dict.fromkeys(self.possible_agents, finished)
         truncs = dict.fromkeys(self.possible_agents, truncate and not finished)
-        obs = self._observations(self.possible_agents)
-        infos = self._infos(self.possible_agents, acc, live)
+        obs = dict(zip(self.possible_agents, step_obs, strict=True))
+        infos = self._infos(self.possible_agents, self._step_core.info.tolist(), live)
         self._set_agents([] if over else list(self.possible_agents), self._driving())
         if self.render_mode == "human":
             self.render()
@@ -515,39 +496,29 @@ class CAVFTCEnv(ParallelEnv):
             status = self._state.status[0]
             if (status == DRIVING).any() or not ((status == WAITING) & self.scenario.present).any():
                 break
-            entered |= self._advance(zero)[3]
+            entered |= self._advance(zero)[2]
         return entered
 
     def _observations(self, agents: list[str]) -> dict:
         """Observations of ``agents`` at the current state (fills the pose buffer for infos)."""
-        cfg, st, sc = self.config, self._state, self.scenario
-        v = cfg.vehicle
-        rx_s, rx_y = (st.rx_s[0, :-1], st.rx_y[0, :-1]) if st.rx_s.shape[1] else self._no_channel
-        build_observations(st.Y[0], st.status[0], sc.route, self.params.inter.table, sc.phases, sc.pred,
-                           st.f_hat[0], st.detected[0], st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
-                           rx_s, rx_y, cfg.channel.max_age, self._obs_buf, self._pose_buf)
-        buf = self._obs_buf.astype(np.float32)
-        if self._obs_scale is not None:
-            buf /= self._obs_scale
-        if self.fixed_agents:  # absent agents: zeros and the presence flag 0
-            driving = st.status[0] == DRIVING
-            buf = np.concatenate([np.where(driving[:, None], buf, np.float32(0.0)),
-                                  driving[:, None].astype(np.float32)], axis=1)
+        buf = self._step_core.observe(self._state)
         return {a: buf[self._index[a]] for a in agents}
 
-    def _infos(self, agents: list[str], acc: np.ndarray | None = None, stepped: set[str] | None = None) -> dict:
-        """Per-agent info dicts (module docstring) from the step's accumulators ``acc`` (N, N_ACC) for the
-        agents in ``stepped`` (None: all of them), and of no step (an agent that has just joined: its
-        state, zero integrals) for the others or if ``acc`` is None.
-
-        Call after :meth:`_observations`, which fills the pose buffer."""
+    def _no_step_table(self) -> list:
+        """The info table (:func:`cavenv.episode.info_table`) of agents that have not stepped: their state,
+        zero integrals.  Call after :meth:`_observations`, which fills the pose buffer."""
         st = self._state
-        table = _info_table(self._no_step if acc is None else acc, st.X[0], st.status[0], self._pose_buf,
-                            self._info_buf).tolist()
+        return info_table(self._no_step, st.X[0], st.status[0], self._step_core.pose, self._no_step_info).tolist()
+
+    def _infos(self, agents: list[str], table: list, stepped: set[str] | None = None) -> dict:
+        """Per-agent info dicts (module docstring) from an info ``table`` (:func:`cavenv.episode.info_table`,
+        as lists) for the agents in ``stepped`` (None: all of them); the others have not stepped (with
+        ``fixed_agents``, an agent not on the road): inf distances, zero integrals."""
         out = {}
+        index = self._index
         for a in agents:
-            near, closest, dv, sp, lim, gov, dec, col, ex, v, f, e, j, x, y, present = table[self._index[a]]
-            if acc is None or (stepped is not None and a not in stepped):
+            near, closest, dv, sp, lim, gov, dec, col, ex, v, f, e, j, x, y, present = table[index[a]]
+            if stepped is not None and a not in stepped:
                 near = closest = float("inf")
                 dv = sp = lim = gov = dec = ex = f = e = j = 0.0
             out[a] = {"nearest_distance": near, "min_distance": closest, "delta_violation_s": dv, "speeding_s": sp,

@@ -31,6 +31,10 @@ it lives here, as pure functions of (B, N) arrays, so that the PettingZoo views
   closest distance) is carried into its first full step, so no part of an episode is lost from the
   rewards and infos (before it, the vector view skipped the carry of a vehicle that entered an empty
   road);
+* :class:`SingleScenarioStep`: the same env step for a batch of one (the PettingZoo view), with the
+  scenario's observations and info table (:func:`observe_one`, :func:`info_table`), in two compiled
+  calls with arguments held over the episode: at N = 10 a step is otherwise mostly dispatch (five
+  compiled calls of 1-4 µs each, their argument tuples rebuilt every step);
 * :func:`horizon_reached` and :func:`episode_over`: truncation at the horizon, and the end of
   a scenario once no vehicle is waiting or driving;
 * :func:`step_info_arrays`: the per-slot info of the step as (B, N) arrays;
@@ -47,7 +51,9 @@ from numba import njit
 
 from .config import CAVConfig
 from .controller import ControllerInput
+from .estimator_layout import E_DETECTED, E_FHAT
 from .objective import reward_scale
+from .observations import build_observations, obs_dim
 from .schedule import Scenario
 from .simulator import (
     A_CAUSED_NOW,
@@ -66,15 +72,22 @@ from .simulator import (
     A_SPEEDING_TIME,
     CRASHED,
     DRIVING,
+    EMPTY_RECORD,
     N_ACC,
+    P_DT,
+    P_KC,
+    P_KD,
+    P_KP,
     WAITING,
     BatchScenario,
     SimParams,
     SimState,
     advance,
+    advance_serial,
     current_setpoints,
     received_states,
 )
+from .v2v_channel import C_MAX_AGE, C_RANGE
 
 #: accumulator columns that are integrals over the step (summed when a partial step is carried)
 ADDITIVE = np.array([A_OBJECTIVE, A_DR2, A_DELTA_TIME, A_SPEEDING_TIME, A_ENERGY, A_LIMIT_TIME, A_GOVERNOR_TIME])
@@ -173,6 +186,152 @@ def empty_carry(shape: tuple[int, int]) -> np.ndarray:
     carry = np.zeros((*shape, N_ACC))
     carry[..., A_MIN_DIST] = np.inf
     return carry
+
+
+#: the columns of :func:`info_table`, in order: the info keys of the PettingZoo view (:mod:`cavenv.cavftc_v0`,
+#: "Info"; the last, ``driving``, gives ``present`` with ``fixed_agents``)
+INFO_COLUMNS = ("nearest_distance", "min_distance", "delta_violation_s", "speeding_s", "limit_s", "governor_s",
+                "max_decel", "collided", "exited", "speed", "true_fault", "energy_J", "objective", "x", "y",
+                "driving")
+
+
+@njit(cache=True)
+def info_table(acc, X, status, pose, out):
+    """``out`` (N, 16): per slot of one scenario the values of :data:`INFO_COLUMNS` from the step's
+    accumulators ``acc`` (N, N_ACC), the true speed of ``X`` (N, 4) [m/s], the status and the measured
+    position of ``pose`` (N, 3) [m] (flags as 0 / 1); returns ``out``."""
+    for i in range(acc.shape[0]):
+        a = acc[i]
+        out[i, 0], out[i, 1], out[i, 2] = a[A_NEAREST], a[A_MIN_DIST], a[A_DELTA_TIME]
+        out[i, 3], out[i, 4], out[i, 5] = a[A_SPEEDING_TIME], a[A_LIMIT_TIME], a[A_GOVERNOR_TIME]
+        out[i, 6], out[i, 7], out[i, 8] = a[A_MAX_DECEL], status[i] == CRASHED, a[A_EXITED_NOW] > 0.0
+        out[i, 9], out[i, 10], out[i, 11], out[i, 12] = X[i, 2], a[A_FAULT], a[A_ENERGY], a[A_OBJECTIVE]
+        out[i, 13], out[i, 14], out[i, 15] = pose[i, 0], pose[i, 1], status[i] == DRIVING
+    return out
+
+
+@njit(cache=True)
+def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neighbors, rx_s, rx_y, work, scale,
+                obs, pose):
+    """The observations of one scenario at physics step ``k`` into ``obs`` (N, D) float32, and the measured
+    poses into ``pose`` (N, 3): :func:`cavenv.observations.build_observations` of the measured states
+    ``Y`` (N, 4), the diagnosis in ``est`` (N, E) and the channel's ``rx_s`` / ``rx_y`` (the vehicles' own
+    rows; empty: the ideal channel) into ``work`` (N, obs_dim) float64, then each entry rounded to float32
+    and divided by ``scale`` (obs_dim,) float32 (empty: not normalised).  With D = obs_dim + 1 (the
+    fixed-agent view) the last column is the presence flag, 1 for a driving vehicle, and every other
+    vehicle's row is zero.  ``par`` / ``cpar``: :class:`cavenv.simulator.SimParams`' scalars and channel."""
+    N, n_obs = work.shape[0], work.shape[1]
+    f_hat = np.empty(N)
+    detected = np.empty(N, dtype=np.bool_)
+    for i in range(N):
+        f_hat[i] = est[i, E_FHAT]
+        detected[i] = np.isfinite(est[i, E_DETECTED])
+    build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, par[P_DT], par[P_KP], par[P_KD],
+                       par[P_KC], n_neighbors, cpar[C_RANGE], rx_s, rx_y, cpar[C_MAX_AGE], work, pose)
+    presence = obs.shape[1] > n_obs
+    scaled = scale.shape[0] > 0
+    for i in range(N):
+        if presence and status[i] != DRIVING:
+            obs[i, :] = 0.0
+            continue
+        for c in range(n_obs):
+            x = np.float32(work[i, c])
+            obs[i, c] = x / scale[c] if scaled else x
+        if presence:
+            obs[i, n_obs] = 1.0
+
+
+@njit(cache=True)
+def _settle_and_observe(acc, status_before, carry, carrying, weights, rewards, terminated, X, status, Y, est, k,
+                        route, table, phases, pred, par, cpar, n_neighbors, rx_s, rx_y, work, scale, obs, pose, info):
+    """What follows the kernel in an env step of a batch of one at physics step ``k`` (after the step):
+    :func:`settle_step`, then :func:`observe_one` and :func:`info_table` of the new state; returns whether
+    ``carry`` holds a partial step.  The kernel itself is called apart (:meth:`SingleScenarioStep.step`): a
+    compiled function that calls it is compiled with it, which costs a fresh install 30 s more."""
+    now = settle_step(acc, status_before, status, carry, carrying, weights, rewards, terminated)
+    observe_one(Y[0], status[0], route[0], table, phases[0], pred[0], est[0], k, par, cpar, n_neighbors, rx_s, rx_y,
+                work, scale, obs, pose)
+    info_table(acc[0], X[0], status[0], pose, info)
+    return now
+
+
+class SingleScenarioStep:
+    """The env step of a batch of one scenario (the PettingZoo view) in two compiled calls.
+
+    :meth:`step` is :func:`advance_env_step` (the kernel, then :func:`settle_step`) followed by the new
+    state's observations (:func:`observe_one`) and info table (:func:`info_table`), the same numbers
+    as those calls made one by one (tested): the kernel (:func:`cavenv.simulator.advance_serial`) with the
+    arguments held for the episode, then the rest in one call.  ``state`` is advanced in place; a state
+    whose arrays are not the held ones is held first.
+
+    :param scale: (obs_dim,) float32 observation scales, or None (not normalised).
+    :param presence: append the presence flag (the fixed-agent view).
+    """
+
+    def __init__(self, params: SimParams, batch: BatchScenario, state: SimState, n_sub: int, weights: np.ndarray,
+                 scale: np.ndarray | None = None, presence: bool = False):
+        cfg = params.cfg
+        N = batch.present.shape[1]
+        if batch.present.shape[0] != 1:
+            raise ValueError(f"SingleScenarioStep: a batch of one scenario, got {batch.present.shape[0]}")
+        self.n_sub, self.weights, self.n_neighbors = int(n_sub), weights, int(cfg.n_neighbors)
+        self.obs_width = obs_dim(cfg) + int(presence)
+        self.scale = np.zeros(0, np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32)
+        self.consts = (params.scalars, params.channel, params.matrices, params.inter.table, batch.route,
+                       batch.phases, batch.start_step, batch.pred, batch.fault, batch.present, batch.key)
+        self._obs_consts = (batch.route, params.inter.table, batch.phases, batch.pred, params.scalars, params.channel)
+        self._hold(state)
+        self.acc = np.zeros((1, N, N_ACC))
+        self._k0 = np.zeros(1, dtype=np.int64)  # the kernel's per-scenario step
+        self._status_before = np.zeros((1, N), dtype=np.int8)
+        self.rewards = np.zeros((1, N))
+        self.terminated = np.zeros((1, N), dtype=np.bool_)
+        self.work = np.zeros((N, obs_dim(cfg)))
+        self.pose = np.zeros((N, 3))
+        self.info = np.zeros((N, len(INFO_COLUMNS)))
+
+    def _hold(self, state: SimState) -> None:
+        """Keep the kernel's arguments of ``state`` (its arrays, in the kernel's order, after the scenario's)
+        and what its vehicles have received (the coordinator's row dropped; empty arrays on the ideal
+        channel): the env advances one state in place, so this runs once per episode."""
+        self._held, self._arrays = state.X, self.consts + state.arrays()
+        self._state_arrays = (state.X, state.status, state.Y, state.est)
+        if state.rx_s.shape[1]:
+            self.channel = (state.rx_s[0, :-1], state.rx_y[0, :-1])
+        else:
+            self.channel = (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4)))
+
+    def step(self, state: SimState, delta_r: np.ndarray, carry: np.ndarray, carrying: bool
+             ) -> tuple[SimState, bool, np.ndarray]:
+        """Advance ``state`` one env step with ``delta_r`` (1, N, 2) [m] held (in place).
+
+        :returns: the new state, whether ``carry`` (updated in place) holds a partial step, and the
+            observations (N, D) float32, a new array.  :attr:`acc`, :attr:`rewards`, :attr:`terminated`
+            (1, N) and :attr:`info` (N, 16) hold the step's accumulators, rewards, ends and info table
+            until the next call."""
+        obs = np.empty((delta_r.shape[1], self.obs_width), np.float32)
+        if state.X is not self._held:
+            self._hold(state)
+        k, acc = state.k, self.acc
+        self._k0[0] = k
+        self._status_before[:] = state.status
+        acc.fill(0.0)
+        advance_serial(self.n_sub, False, delta_r, acc, EMPTY_RECORD, self._k0, *self._arrays)
+        k += self.n_sub
+        now = _settle_and_observe(acc, self._status_before, carry, carrying, self.weights, self.rewards,
+                                  self.terminated, *self._state_arrays, k, *self._obs_consts, self.n_neighbors,
+                                  *self.channel, self.work, self.scale, obs, self.pose, self.info)
+        return state.at_step(k), now, obs
+
+    def observe(self, state: SimState) -> np.ndarray:
+        """The observations (N, D) float32 of ``state`` (a new array); fills :attr:`pose`."""
+        obs = np.empty((state.X.shape[1], self.obs_width), np.float32)
+        if state.X is not self._held:
+            self._hold(state)
+        route, table, phases, pred, par, cpar = self._obs_consts
+        observe_one(state.Y[0], state.status[0], route[0], table, phases[0], pred[0], state.est[0], state.k, par, cpar,
+                    self.n_neighbors, *self.channel, self.work, self.scale, obs, self.pose)
+        return obs
 
 
 def step_info_arrays(acc: np.ndarray, state: SimState) -> dict[str, np.ndarray]:

@@ -326,7 +326,7 @@ class SimState:
                  np.zeros((B, N, 5, 5)), np.zeros((B, N, D, N_MSG)), np.full((B, R, D, L), -1, dtype=np.int64),
                  np.full((B, R, L), -1, dtype=np.int64), np.zeros((B, R, L, 4)),
                  np.zeros((B, R, L), dtype=np.bool_), np.full((B, R, L), -1, dtype=np.int8))
-        _advance_serial(0, True, np.zeros((B, N, 2)), np.zeros((B, N, N_ACC)), _EMPTY_RECORD,
+        advance_serial(0, True, np.zeros((B, N, 2)), np.zeros((B, N, N_ACC)), EMPTY_RECORD,
                         *_kernel_args(params, batch, st))
         return st
 
@@ -418,13 +418,13 @@ def advance(params: SimParams, batch: BatchScenario, state: SimState, delta_r: n
     st = state if inplace else state.copy()
     acc = np.zeros((B, N, N_ACC))
     rec = Recording(np.zeros((n_sub, B, N, N_REC))) if record else None
-    kernel = _advance_parallel if B >= 32 else _advance_serial
+    kernel = _advance_parallel if B >= 32 else advance_serial
     kernel(n_sub, False, np.ascontiguousarray(delta_r, dtype=np.float64), acc,
-           rec.data if record else _EMPTY_RECORD, *_kernel_args(params, batch, st))
+           rec.data if record else EMPTY_RECORD, *_kernel_args(params, batch, st))
     return st.at_step(st.k + n_sub), acc, rec
 
 
-_EMPTY_RECORD = np.zeros((0, 0, 0, N_REC))
+EMPTY_RECORD = np.zeros((0, 0, 0, N_REC))  # a recording of no steps: advance_serial records nothing
 
 
 @njit(cache=True)
@@ -853,8 +853,11 @@ def entry_clear(b, i, table, route, phases, status, pose, half_length, half_widt
 
 
 @njit(cache=True)
-def _advance_serial(n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
-                    present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
+def advance_serial(n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred, fault,
+                   present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge):
+    """The kernel of :func:`advance` for small batches, one scenario after the other on one thread (the
+    arguments of :func:`_advance_scenario`; ``rec`` :data:`EMPTY_RECORD` records nothing).  The env view's
+    step calls it directly with the arguments it holds for an episode (:class:`cavenv.episode.SingleScenarioStep`)."""
     for b in range(X.shape[0]):
         _advance_scenario(b, n_sub, start, dr, acc, rec, k0, par, cpar, dm, table, route, phases, start_step, pred,
                           fault, present, key, X, status, Y, est, Pcov, ring, arrivals, rx_s, rx_y, rx_new, ge)

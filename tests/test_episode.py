@@ -1,5 +1,6 @@
 """The episode layer's compiled step settlement (cavenv.episode.settle_step) against the definitions
-written out with numpy, and the env view's fast action path against the checked one."""
+written out with numpy, its single-scenario step (one compiled call) against the calls it fuses, and the
+env view's fast action path against the checked one."""
 
 import numpy as np
 from hypothesis import given, settings
@@ -100,3 +101,75 @@ def test_actions_in_any_key_order_and_type_step_the_same():
                 np.testing.assert_array_equal(o[0][a], out[0][0][a])
                 assert o[1][a] == out[0][1][a] and o[4][a] == out[0][4][a]
     assert clipped > 10
+
+
+def _step_one_by_one(params, batch, state, dr, carry, carrying, weights, scale, presence):
+    """The env step as separate calls: the kernel and settlement (advance_env_step), the observations
+    (build_observations, rounded to float32, scaled, the presence column) and the info table."""
+    from cavenv.episode import advance_env_step, info_table
+    from cavenv.observations import build_observations, obs_dim
+
+    cfg, v = params.cfg, params.cfg.vehicle
+    state, acc, rewards, terminated, carrying = advance_env_step(params, batch, state, dr, cfg.substeps, carry,
+                                                                 carrying, weights)
+    N = batch.present.shape[1]
+    work, pose = np.zeros((N, obs_dim(cfg))), np.zeros((N, 3))
+    rx_s, rx_y = ((state.rx_s[0, :-1], state.rx_y[0, :-1]) if state.rx_s.shape[1]
+                  else (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4))))
+    build_observations(state.Y[0], state.status[0], batch.route[0], params.inter.table, batch.phases[0],
+                       batch.pred[0], state.f_hat[0], state.detected[0], state.k, cfg.dt, v.kp, v.kd, v.kc,
+                       cfg.n_neighbors, cfg.v2v_range, rx_s, rx_y, cfg.channel.max_age, work, pose)
+    obs = work.astype(np.float32)
+    if scale is not None:
+        obs /= scale
+    if presence:
+        driving = state.status[0] == DRIVING
+        obs = np.concatenate([np.where(driving[:, None], obs, np.float32(0.0)),
+                              driving[:, None].astype(np.float32)], axis=1)
+    info = info_table(acc[0], state.X[0], state.status[0], pose, np.zeros((N, 16)))
+    return state, carrying, obs, acc, rewards, terminated, info
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), lossy=st.booleans(), scaled=st.booleans(), presence=st.booleans(),
+       substeps=st.sampled_from([1, 10]))
+def test_the_single_scenario_step_is_the_env_step_made_of_separate_calls(seed, lossy, scaled, presence, substeps):
+    """cavenv.episode.SingleScenarioStep (one compiled call) against the calls it fuses, bit for bit, over
+    whole episodes with random increments, on the ideal and a lossy, delayed, noisy channel."""
+    from cavenv.episode import SingleScenarioStep
+    from cavenv.geometry import C_LTOT
+    from cavenv.observations import observation_scale
+    from cavenv.schedule import build_scenario
+    from cavenv.simulator import BatchScenario, SimParams, SimState
+
+    overrides = {"decision_dt": 0.01 * substeps, "horizon": 30.0}
+    if lossy:
+        overrides.update(channel={"drop_model": "bernoulli", "drop_rate": 0.3, "delay": 0.03},
+                         noise={"position": 0.05, "speed": 0.05})
+    cfg = make_config(**overrides)
+    params = SimParams.from_config(cfg)
+    rng = np.random.default_rng(seed)
+    batch = BatchScenario.stack([build_scenario(cfg, params.inter, rng)])
+    weights = reward_weights(cfg)
+    longest = float(params.inter.table[:, C_LTOT].max())
+    scale = observation_scale(cfg, longest).astype(np.float32) if scaled else None
+    fused, separate = SimState.initial(params, batch), SimState.initial(params, batch)
+    carry_f, carry_s = empty_carry((1, cfg.max_vehicles)), empty_carry((1, cfg.max_vehicles))
+    carrying_f = carrying_s = False
+    core = SingleScenarioStep(params, batch, fused, cfg.substeps, weights, scale, presence)
+    while fused.k < cfg.n_steps and (fused.status[0] <= DRIVING).any():
+        dr = rng.uniform(-cfg.max_delta_r, cfg.max_delta_r, (1, cfg.max_vehicles, 2))
+        fused, carrying_f, obs = core.step(fused, dr, carry_f, carrying_f)
+        separate, carrying_s, obs_s, acc, rewards, terminated, info = _step_one_by_one(
+            params, batch, separate, dr, carry_s, carrying_s, weights, scale, presence)
+        assert fused.k == separate.k and carrying_f == carrying_s
+        for mine, theirs in zip(fused.arrays(), separate.arrays(), strict=True):
+            np.testing.assert_array_equal(mine, theirs)
+        np.testing.assert_array_equal(obs, obs_s)
+        assert obs.dtype == np.float32
+        np.testing.assert_array_equal(core.acc, acc)
+        np.testing.assert_array_equal(core.rewards, rewards)
+        np.testing.assert_array_equal(core.terminated, terminated)
+        np.testing.assert_array_equal(core.info, info)
+        np.testing.assert_array_equal(carry_f, carry_s)
+        np.testing.assert_array_equal(core.observe(fused), obs_s)
