@@ -176,8 +176,8 @@ class _SignalSearch:
                            np.zeros((n_routes, 1), dtype=np.bool_))
         self.res = np.zeros((max(len(routes), 1), 2))  # per reserved vehicle: standstill t_a, t_go [s]
         self.n_res = 0
-        self.headway = 1.0 / sch.saturation_flow if self.rule == RULE_FIXED_TIME else 0.0  # [s]
-        self.lane_box_entry: dict[int, float] = {}  # entry lane -> when its last reserved vehicle enters the box [s]
+        self.headway = 1.0 / sch.saturation_flow  # [s] between a light's box entries of one lane
+        self.lane_box_entry: dict[int, float] = {}  # the light: entry lane -> its last reserved box entry [s]
         self.hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
         self.hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
         self.dmin = cfg.delta + cfg.schedule_margin
@@ -193,7 +193,9 @@ class _SignalSearch:
         cfg, row = self.cfg, self.inter.table[r]
         s_line, s_edge, s_leave = self._spans(r)
         cycle, g_start, g_len, amber, route_phase, conflicting = self.timing
-        t_in_min = self.lane_box_entry.get(self.inter.routes[r].entry_lane_id, -math.inf) + self.headway
+        t_in_min = -math.inf  # the earliest box entry of the light's saturation headway (unused by the all-way stop)
+        if self.rule == RULE_FIXED_TIME:
+            t_in_min = self.lane_box_entry.get(self.inter.routes[r].entry_lane_id, -math.inf) + self.headway
         return _first_feasible_signal(
             ph, self.rule, t0, s0, cfg.speed_limit, vbox, cfg.vehicle.comfort_accel, row[C_LIN], row[C_LBOX],
             row[C_LTOT], r, self.inter.table, dips, bs, self.n_hold, s_line, s_edge, s_leave, cfg.schedule_dt,
@@ -201,8 +203,9 @@ class _SignalSearch:
             conflicting, cfg.scheduler.stop_time, self.res, self.n_res, BOX_TIME_MARGIN, t_in_min)
 
     def reserve(self, ph: np.ndarray, r: int) -> None:
-        """Record the profile ``ph`` just reserved on route r: its standstill (first stopped, first to go) and
-        its box entry (the next vehicle of its lane enters one saturation headway later)."""
+        """Record the profile ``ph`` just reserved on route r: its standstill (first stopped, first to go) and,
+        under the light, its box entry (the next vehicle of its lane enters one saturation headway later)."""
         self.res[self.n_res] = ph[2, 0], ph[3, 0]
         self.n_res += 1
-        self.lane_box_entry[self.inter.routes[r].entry_lane_id] = time_to_reach(ph, self._spans(r)[1])
+        if self.rule == RULE_FIXED_TIME:
+            self.lane_box_entry[self.inter.routes[r].entry_lane_id] = time_to_reach(ph, self._spans(r)[1])
