@@ -138,6 +138,7 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 from .config import CAVConfig, check_int, make_config
 from .controller import ControllerInput
 from .episode import (
+    INFO_COLUMNS,
     SingleScenarioStep,
     controller_input,
     empty_carry,
@@ -227,7 +228,7 @@ class CAVFTCEnv(ParallelEnv):
         self._step_core: SingleScenarioStep | None = None  # the compiled env step, one per episode
         self._no_step = np.zeros((n, N_ACC))  # the accumulators of agents that have not stepped yet:
         self._no_step[:, [A_NEAREST, A_MIN_DIST]] = np.inf  # nobody near, zero integrals
-        self._no_step_info = np.zeros((n, 16))
+        self._no_step_info = np.zeros((n, len(INFO_COLUMNS)))
         self._finished: set[str] = set()
         self._carry = empty_carry((1, n))
         self._carrying = False

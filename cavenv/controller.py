@@ -64,3 +64,25 @@ class Controller(Protocol):
 
     def act(self, obs: ControllerInput) -> np.ndarray:
         """Set-point increments Delta r, shape (N, 2) [m]; rows of inactive vehicles ignored."""
+
+
+def loop_command(cfg: CAVConfig, obs: ControllerInput, idx: np.ndarray | slice, dr_p: np.ndarray | None = None,
+                 forget_stale: bool = False) -> np.ndarray:
+    r"""The loop's commanded acceleration of (2) [m/s^2] of vehicles ``idx``, from what ``obs`` holds:
+
+    .. math:: a^{cmd} = k_p (r^*_p + \Delta r_p - p) - k_d \dot p + u^c,\qquad
+              u^c = k_c (\dot p_{pred} - \dot p)
+
+    with the increments ``dr_p`` [m] (None: 0) and the coupling while the coupled predecessor is on the
+    road (with ``forget_stale``, also only while its newest message is at most ``channel.max_age`` old,
+    as the plant's coupling forgets it on a lossy channel).  Without the fault: the controllers add f-hat
+    where they model it.  Used by the CBF-QP's model and the FTC's effectiveness monitor."""
+    v = cfg.vehicle
+    X = obs.X[idx]
+    j = obs.pred[idx]
+    coupled = (j >= 0) & obs.active[np.maximum(j, 0)]
+    if forget_stale and obs.age is not None and not cfg.channel_ideal:
+        coupled &= obs.age[np.maximum(j, 0)] <= cfg.channel.max_age + 1e-9
+    uc = np.where(coupled, v.kc * (obs.X[np.maximum(j, 0), 2] - X[:, 2]), 0.0)
+    r = obs.r_nominal[idx, 0] if dr_p is None else obs.r_nominal[idx, 0] + dr_p
+    return v.kp * (r - X[:, 0]) - v.kd * X[:, 2] + uc

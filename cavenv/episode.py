@@ -123,9 +123,10 @@ def episode_over(batch: BatchScenario, state: SimState) -> np.ndarray:
 def advance_env_step(params: SimParams, batch: BatchScenario, state: SimState, delta_r: np.ndarray, n_sub: int,
                      carry: np.ndarray, carrying: bool, weights: np.ndarray
                      ) -> tuple[SimState, np.ndarray, np.ndarray, np.ndarray, bool]:
-    """One env step of the kernel for a batch, the one every env view takes: :func:`cavenv.simulator.advance`
-    of ``n_sub`` physics steps with ``delta_r`` (B, N, 2) [m] held (in place: the caller owns ``state``), then
-    :func:`settle_step`: the partial-step carry and the step's rewards and ends.
+    """One env step of the kernel for a batch, the one every env view takes (the PettingZoo view through
+    :class:`SingleScenarioStep`, the same numbers): :func:`cavenv.simulator.advance` of ``n_sub`` physics
+    steps with ``delta_r`` (B, N, 2) [m] held (in place: the caller owns ``state``), then :func:`settle_step`:
+    the partial-step carry and the step's rewards and ends.
 
     :param carry: (B, N, N_ACC) the partial step carried from the step before (:func:`empty_carry`),
         updated in place; ``carrying``: it holds one (some slot entered during the step before).

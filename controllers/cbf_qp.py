@@ -246,7 +246,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from cavenv.config import CAVConfig, IntersectionConfig
-from cavenv.controller import Controller, ControllerInput
+from cavenv.controller import Controller, ControllerInput, loop_command
 from cavenv.geometry import C_LTOT, Intersection
 
 #: OSQP settings: tight tolerances (polishing prints to stdout whatever ``verbose`` says, so it is off)
@@ -625,14 +625,7 @@ class CBFSafetyFilter:
     def accelerations(self, obs: ControllerInput, idx: np.ndarray) -> np.ndarray:
         """a0 (len(idx),) [m/s^2]: the longitudinal accelerations at Delta r_p = 0 of the model (module
         docstring) of vehicles ``idx``, from what ``obs`` holds."""
-        v = self.cfg.vehicle
-        X = obs.X[idx]
-        j = obs.pred[idx]
-        coupled = (j >= 0) & obs.active[np.maximum(j, 0)]
-        if obs.age is not None and not self.cfg.channel_ideal:
-            coupled &= obs.age[np.maximum(j, 0)] <= self.cfg.channel.max_age + 1e-9
-        uc = np.where(coupled, v.kc * (obs.X[np.maximum(j, 0), 2] - X[:, 2]), 0.0)
-        return v.kp * (obs.r_nominal[idx, 0] - X[:, 0]) - v.kd * X[:, 2] + uc + obs.f_hat[idx]
+        return loop_command(self.cfg, obs, idx, forget_stale=True) + obs.f_hat[idx]
 
     def leader_accelerations(self, obs: ControllerInput, idx: np.ndarray, a0: np.ndarray,
                              dr_fix: np.ndarray) -> np.ndarray:

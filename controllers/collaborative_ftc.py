@@ -228,6 +228,7 @@ from .prediction import (
     WindowPrediction,
     advanced_by_age,
     predict_window,
+    reserved_after,
     route_lengths,
     window_grid,
     with_followers,
@@ -501,7 +502,7 @@ class CollaborativeFTC:
         t = obs.t + cfg.decision_dt * np.arange(self._samples() + 1)
         # the vehicles on the road and those reserved to enter within the window (predicted from their entry)
         start = obs.plan[:, 0, 0]
-        road = obs.active | ((start > obs.t + 0.5 * cfg.dt) & (start <= t[-1]))
+        road = obs.active | (reserved_after(start, obs.t, cfg.dt) & (start <= t[-1]))
         act = np.flatnonzero(road)
         driving = obs.active[act]
         length = route_lengths(cfg.intersection)[obs.route[act]]

@@ -49,21 +49,14 @@ from __future__ import annotations
 import numpy as np
 
 from cavenv.config import CAVConfig
-from cavenv.controller import ControllerInput
+from cavenv.controller import ControllerInput, loop_command
 
 
 def commanded_accel(cfg: CAVConfig, obs: ControllerInput, dr_p: np.ndarray) -> np.ndarray:
     r"""(N,) [m/s^2] the loop's command :math:`k_p (r^*_p + \Delta r_p - p) - k_d \dot p + u^c` of every
-    vehicle from what ``obs`` holds (``dr_p`` (N,) [m] the increments applied), with the coupling
-    :math:`u^c = k_c (\dot p_{pred} - \dot p)` while its predecessor is on the road; 0 for vehicles
-    not driving."""
-    v = cfg.vehicle
-    X = obs.X
-    j = obs.pred
-    coupled = (j >= 0) & obs.active[np.maximum(j, 0)]
-    uc = np.where(coupled, v.kc * (X[np.maximum(j, 0), 2] - X[:, 2]), 0.0)
-    cmd = v.kp * (obs.r_nominal[:, 0] + dr_p - X[:, 0]) - v.kd * X[:, 2] + uc
-    return np.where(obs.active, cmd, 0.0)
+    vehicle from what ``obs`` holds (:func:`cavenv.controller.loop_command`, ``dr_p`` (N,) [m] the increments
+    applied, the coupling while its predecessor is on the road); 0 for vehicles not driving."""
+    return np.where(obs.active, loop_command(cfg, obs, slice(None), dr_p), 0.0)
 
 
 class EffectivenessMonitor:

@@ -163,6 +163,13 @@ class WindowPrediction:
         return _limited_kernel(*self.plant, np.ascontiguousarray(dr, dtype=np.float64))
 
 
+def reserved_after(start: np.ndarray, t0: float, dt: float) -> np.ndarray:
+    """Which vehicles, of reserved start times ``start`` [s] (their profiles' first rows; inf: absent), are
+    reserved to start after ``t0`` [s]: not on the road yet, they enter at their start step (by more than
+    half a physics step ``dt`` [s] after t0, so a start on t0's own step is not later)."""
+    return np.isfinite(start) & (start > t0 + 0.5 * dt)
+
+
 def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray, pred: np.ndarray,
                    plan: np.ndarray, f_hat: np.ndarray, faulty: np.ndarray, horizon: float, K: int,
                    present: np.ndarray | None = None, *, route: np.ndarray, tail: float = 0.0,
@@ -198,7 +205,7 @@ def predict_window(cfg: CAVConfig, t0: float, X: np.ndarray, active: np.ndarray,
     pred_local = np.where(pred[idx] >= 0, local[np.maximum(pred[idx], 0)], -1)
     # a vehicle reserved to start after t0 enters at its start step, at its entry state (module docstring)
     start = plan[idx, 0, 0]
-    later = np.isfinite(start) & (start > t0 + 0.5 * cfg.dt)
+    later = reserved_after(start, t0, cfg.dt)
     enter_row = np.zeros(n, dtype=np.int64)
     enter_row[later] = np.round(start[later] / cfg.dt).astype(np.int64) - int(round(t0 / cfg.dt))
     X0 = np.array(X[idx], dtype=np.float64)

@@ -73,6 +73,12 @@ Outputs in ``--out`` (besides ``cells/`` and ``episodes.parquet``):
 * ``bars.png``: collision rate and every metric, bars per controller, grouped by scenario, with
   the intervals; ``family_<name>.png``: the same against the varied parameter, one line per
   controller with its interval as a band; ``curve_<name>.png``: each curve of ``curves``;
+* ``capacity.md`` / ``capacity.csv`` (where scenarios vary a Poisson ``demand.rate``): per family, plant
+  and controller, the estimated capacity [veh/min], the largest mean throughput among its *saturated*
+  points (those whose throughput falls short of the offered demand, rate x 4 approaches, by more than
+  :data:`SATURATED_SHORTFALL`), with its interval, the demand it was measured at and the saturated
+  points' count; "not reached" where no point is saturated (the largest throughput is then a lower
+  bound);
 * ``eval_config.json``: what ran (the base config, every scenario's overrides and config hash,
   the seeds).
 
@@ -98,7 +104,7 @@ import numpy as np
 
 from cavenv.atomic_io import write_json, write_text
 from cavenv.config import CAVConfig, _yaml_loader
-from cavenv.geometry import Intersection
+from cavenv.geometry import APPROACHES, Intersection
 from cavenv.reporting import csv_text, markdown_table, pyplot
 from cavenv.signal_plan import approach_flow, webster_delay
 from cavftc.controllers.registry import controller_names
@@ -575,6 +581,43 @@ def format_interval(mean: float, lo: float, hi: float) -> str:
     return g(mean) if math.isnan(mean) or (lo == mean == hi) else f"{g(mean)} [{g(lo)}, {g(hi)}]"
 
 
+SATURATED_SHORTFALL = 0.05  # a demand point is saturated when its throughput is this share below the offered demand
+
+
+def capacity_rows(ecfg: EvalConfig, rows: Sequence[Mapping]) -> list[dict]:
+    """The estimated capacity of each family, plant and controller (module docstring, ``capacity.md``) from the
+    :func:`summary_rows` ``rows`` (or the same read back from ``summary.csv``); empty when no scenario varies a
+    Poisson ``demand.rate`` or throughput is not among the metrics."""
+    metric = "throughput_veh_per_min"
+    offered = {sc.name: sc.config.demand.rate * len(APPROACHES) * 60.0 for sc in ecfg.scenarios
+               if sc.parameter == "demand.rate" and sc.config.demand.mode == "poisson"}
+    groups: dict[tuple, list[tuple[float, Mapping]]] = {}
+    for r in rows:
+        if r["scenario"] in offered and metric in r:
+            groups.setdefault((r["family"], r["plant"], r["controller"]), []).append((offered[r["scenario"]], r))
+    out = []
+    for (family, plant, ctrl), points in groups.items():
+        saturated = [(q, r) for q, r in points if float(r[metric]) < (1.0 - SATURATED_SHORTFALL) * q]
+        q, best = max(saturated or points, key=lambda p: float(p[1][metric]))
+        out.append({"family": family, "plant": plant, "controller": ctrl, "reached": bool(saturated),
+                    "capacity_veh_per_min": float(best[metric]), "capacity_lo": float(best[f"{metric}_lo"]),
+                    "capacity_hi": float(best[f"{metric}_hi"]), "at_demand_rate": float(best["value"]),
+                    "offered_veh_per_min": q, "saturated_points": len(saturated), "points": len(points)})
+    return out
+
+
+def capacity_markdown(rows: Sequence[Mapping]) -> str:
+    """The Markdown table of :func:`capacity_rows`."""
+    header = ["family", "plant", "controller", "capacity [veh/min]", "at demand.rate [veh/s per approach]",
+              "offered [veh/min]", "saturated points"]
+    body = [[r["family"], r["plant"], r["controller"],
+             format_interval(r["capacity_veh_per_min"], r["capacity_lo"], r["capacity_hi"])
+             + ("" if r["reached"] else " (not reached: a lower bound)"),
+             f"{r['at_demand_rate']:g}", f"{r['offered_veh_per_min']:.3g}", f"{r['saturated_points']} of {r['points']}"]
+            for r in rows]
+    return markdown_table(header, body)
+
+
 def summary_markdown(ecfg: EvalConfig, rows: list[dict]) -> str:
     """The Markdown table of :func:`summary_rows`."""
     header = ["scenario", "controller", "n", "collision rate"] + [LABELS.get(m, m) for m in ecfg.metrics]
@@ -758,6 +801,12 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
     write_text(out / "paired.md", f"{title}Paired differences against {ecfg.baseline} on common seeds.\n\n{pairs}\n")
     write_text(out / "summary.csv", csv_text(rows))
     write_text(out / "paired.csv", csv_text(paired))
+    capacity = capacity_rows(ecfg, rows)
+    if capacity:
+        write_text(out / "capacity.md", f"{title}Estimated capacity: the largest mean throughput among the points "
+                   f"whose throughput is more than {SATURATED_SHORTFALL:.0%} below the offered demand.\n\n"
+                   f"{capacity_markdown(capacity)}\n")
+        write_text(out / "capacity.csv", csv_text(capacity))
     plot_bars(ecfg, rows, out / "bars.png")
     families = dict.fromkeys(sc.family for sc in ecfg.scenarios if sc.family)
     for family in families:
@@ -766,7 +815,8 @@ def run_eval(ecfg: EvalConfig | str | os.PathLike, out_dir: str | os.PathLike, w
         plot_curve(ecfg, rows, curve, out / f"curve_{curve.name}.png")
     seconds = time.perf_counter() - t0
     print(f"{table}\n\n{pairs}\n")
-    print(f"{note}\nwrote {out}/summary.md, summary.csv, paired.md, paired.csv, bars.png"
+    print(f"{note}\nwrote {out}/summary.md, summary.csv, paired.md, paired.csv, "
+          + ("capacity.md, capacity.csv, " if capacity else "") + "bars.png"
           + "".join(f", family_{f}.png" for f in families) + "".join(f", curve_{c.name}.png" for c in ecfg.curves)
           + f", episodes.parquet ({seconds:.1f} s)")
     return {"rows": rows, "paired": paired, "cells": cells, "seconds": seconds}

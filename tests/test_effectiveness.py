@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from conftest import COMPARE_LOE
 
-from cavenv.config import CAVConfig
+from cavenv.config import CAVConfig, make_config
 from cavenv.rollout import rollout
 from cavftc.controllers.collaborative_ftc import CollaborativeFTC
-from cavftc.controllers.effectiveness import EffectivenessMonitor
+from cavftc.controllers.effectiveness import EffectivenessMonitor, commanded_accel
 
 CFG = CAVConfig()
 DT = CFG.decision_dt
@@ -104,3 +104,28 @@ def test_a_bias_released_from_the_governor_is_not_a_loss():
     ftc = CollaborativeFTC()
     rollout(draw.config(), ftc, draw.seed)
     assert ftc.effectiveness_log == []
+
+
+def test_the_loop_command_is_that_of_2_with_the_coupling_while_the_predecessor_is_heard():
+    """cavenv.controller.loop_command against (2) by hand: k_p (r* + dr - p) - k_d p_dot + k_c (p_dot_pred -
+    p_dot); the coupling off for a predecessor not on the road and, with forget_stale on a lossy channel,
+    for one whose newest message is older than channel.max_age."""
+    from cavenv.controller import ControllerInput, loop_command
+
+    cfg = make_config(channel={"drop_model": "bernoulli", "drop_rate": 0.1, "max_age": 0.5})
+    v = cfg.vehicle
+    X = np.array([[50.0, 0.0, 12.0, 0.0], [30.0, 0.0, 10.0, 0.0], [10.0, 0.0, 9.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    obs = ControllerInput(t=3.0, X=X, active=np.array([True, True, True, False]),
+                          r_nominal=np.array([[52.0, 0.0], [31.0, 0.0], [12.0, 0.0], [0.0, 0.0]]),
+                          f_hat=np.zeros(4), detected=np.zeros(4, bool), route=np.zeros(4, dtype=np.int64),
+                          pred=np.array([-1, 0, 1, 2]), plan=np.zeros((4, 1, 4)), age=np.array([0.0, 0.8, 0.1, 0.0]))
+    dr = np.array([0.0, -2.0, 1.0])
+    want = np.array([v.kp * 2.0 - v.kd * 12.0,
+                     v.kp * (31.0 - 2.0 - 30.0) - v.kd * 10.0 + v.kc * (12.0 - 10.0),
+                     v.kp * (12.0 + 1.0 - 10.0) - v.kd * 9.0 + v.kc * (10.0 - 9.0)])
+    idx = np.arange(3)
+    np.testing.assert_allclose(loop_command(cfg, obs, idx, dr), want, rtol=1e-14)
+    stale = want.copy()
+    stale[2] -= v.kc * (10.0 - 9.0)  # vehicle 2's predecessor (1) was last heard 0.8 s ago > 0.5 s
+    np.testing.assert_allclose(loop_command(cfg, obs, idx, dr, forget_stale=True), stale, rtol=1e-14)
+    np.testing.assert_array_equal(commanded_accel(cfg, obs, np.append(dr, 5.0)), np.append(want, 0.0))

@@ -526,6 +526,36 @@ def test_summary_and_paired_rows_known_answers():
     assert eval_sweep.format_interval(0.0, 0.0, 0.0) == "0"
 
 
+
+def test_the_capacity_is_the_largest_throughput_of_the_saturated_points_known_answers():
+    """capacity_rows: offered demand = rate x 4 approaches x 60 [veh/min]; saturated points fall more than 5 %
+    short of it; the capacity is the largest mean throughput among them, or "not reached" (the largest of all)."""
+    ecfg = EvalConfig.from_dict(_spec(seeds=2, controllers=["nominal"], metrics=["throughput_veh_per_min"], scenarios=[
+        {"name": "q", "fault": "none", "overrides": {"demand": {"mode": "poisson", "n_max": 20}},
+         "vary": {"parameter": "demand.rate", "values": [0.05, 0.1, 0.2]}},
+        {"name": "free", "fault": "none"}]))
+
+    def runs(throughput):
+        return [{"collisions": 0, "throughput_veh_per_min": x} for x in throughput]
+
+    # offered 12, 24 and 48 veh/min: 11.9 is within 5 % of 12; 20 and 21 are short of 24 (saturated);
+    # 30 and 32 short of 48; the fault-free scenario has no demand rate and is left out
+    rows = summary_rows(ecfg, runs([11.8, 12.0]) + runs([20.0, 22.0]) + runs([30.0, 32.0]) + runs([5.0, 5.0]))
+    (cap,) = eval_sweep.capacity_rows(ecfg, rows)
+    assert cap["reached"] and cap["saturated_points"] == 2 and cap["points"] == 3
+    assert cap["capacity_veh_per_min"] == 31.0 and cap["at_demand_rate"] == 0.2 and cap["offered_veh_per_min"] == 48.0
+    assert cap["capacity_lo"] <= 31.0 <= cap["capacity_hi"]
+    assert "31 [" in eval_sweep.capacity_markdown([cap])
+    # nothing saturated: the largest throughput, flagged as a lower bound
+    rows = summary_rows(ecfg, runs([12.0, 12.0]) + runs([24.0, 23.5]) + runs([47.0, 46.0]) + runs([5.0, 5.0]))
+    (cap,) = eval_sweep.capacity_rows(ecfg, rows)
+    assert not cap["reached"] and cap["capacity_veh_per_min"] == 46.5 and cap["saturated_points"] == 0
+    assert "not reached" in eval_sweep.capacity_markdown([cap])
+    # no scenario varies a Poisson rate: no table
+    plain = EvalConfig.from_dict(_spec(seeds=2, controllers=["nominal"], metrics=["throughput_veh_per_min"],
+                                       scenarios=[{"name": "free", "fault": "none"}]))
+    assert eval_sweep.capacity_rows(plain, summary_rows(plain, runs([5.0, 5.0]))) == []
+
 def test_rows_show_the_oracles_collisions_as_unavoidable():
     ecfg = EvalConfig.from_dict(_spec(seeds=3, controllers=["nominal", "oracle_brake"],
                                       scenarios=[{"name": "s", "fault": "none"}], metrics=["min_distance_m"]))
