@@ -11,12 +11,12 @@ from the time its front reaches the box edge, s = l_in - L/2, until its rear lea
 s = l_in + l_box + L/2 (:func:`box_span`).  Its *stop line* is one ``schedule_margin`` before the box
 edge: a vehicle stopped there has its centre at s = l_in - L/2 - margin (:func:`stop_line`).
 
-**Conflicting movements** (:func:`route_conflicts`) come from the geometry: routes r and r' conflict
-when, anywhere along their box spans (sampled every 0.25 m), their footprints inflated as in the
-reservation (half length L/2 + margin, half width W/2 + margin/4) overlap or their centres come
-closer than delta + margin: crossing, merging into one exit lane, or passing too close.  Routes
-sharing an entry lane are never in conflict (they queue, and the reservation's footprint check
-keeps them apart), nor is a route with itself.
+**Conflicting movements** (:func:`route_conflicts`) come from the route-pair geometry shared with
+the FTC and the CBF-QP (:mod:`cavenv.route_pairs`, footprint covers sampled every 0.25 m): routes
+r and r' conflict when the stretch along which their covers can touch overlaps the box span of
+each: crossing, merging into one exit lane, or passing too close.  Routes sharing an entry lane
+are never in conflict (they queue, and the reservation's footprint check keeps them apart), nor
+is a route with itself.
 
 **Phases** (``scheduler.phase_plan``) are groups of mutually non-conflicting routes, served in
 this order:
@@ -55,16 +55,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from .config import CAVConfig
 from .geometry import APPROACHES, C_LBOX, C_LIN, Intersection
-from .safety import rectangles_overlap
+from .route_pairs import conflict_lanes
 
 WEBSTER_MIN_CYCLE = 30.0   # [s] shortest cycle Webster's formula is clipped to
 WEBSTER_MAX_CYCLE = 120.0  # [s] longest cycle Webster's formula is clipped to (also when Y >= 1)
 MIN_GREEN = 1.0            # [s] per phase: the lower clip keeps at least this much effective green
-CONFLICT_SAMPLE_STEP = 0.25  # [m] between the samples of a route's box span in the conflict test
 BOX_TIME_MARGIN = 0.1      # [s] a fixed-time light clears the box this long before a conflicting green
 PHASE_PLAN_MOVES = {       # phase plan -> per phase, the (approaches, turns) it serves
     "approach": tuple(((a,), ("straight", "left", "right")) for a in APPROACHES),
@@ -87,43 +85,14 @@ def stop_line(cfg: CAVConfig, inter: Intersection, route: int) -> float:
 
 def route_conflicts(cfg: CAVConfig, inter: Intersection) -> np.ndarray:
     """(R, R) bool: which pairs of routes conflict in the box (module docstring); symmetric."""
-    n = len(inter.routes)
-    spans = [box_span(cfg, inter, r) for r in range(n)]
-    samples = [np.arange(a, b + CONFLICT_SAMPLE_STEP, CONFLICT_SAMPLE_STEP) for a, b in spans]
-    k = max(len(s) for s in samples)
-    poses = np.full((n, k, 3), np.nan)
-    for r in range(n):
-        poses[r, :len(samples[r])] = inter.poses(np.full(len(samples[r]), r), samples[r])
+    lanes = conflict_lanes(cfg)
+    span = np.array([box_span(cfg, inter, r) for r in range(len(inter.routes))])
+    # on route a (rows): does the stretch where its cover can touch route b's reach into its box span?
+    # (NaN where the two never touch compares False)
+    inside = (lanes.ref + lanes.zone_lo <= span[:, 1:]) & (lanes.ref + lanes.zone_hi >= span[:, :1])
     lane = np.array([r.entry_lane_id for r in inter.routes])
-    hl = 0.5 * cfg.vehicle.length + cfg.schedule_margin
-    hw = 0.5 * cfg.vehicle.width + 0.25 * cfg.schedule_margin
-    out = _paths_conflict(poses, lane, hl, hw, cfg.delta + cfg.schedule_margin)
+    out = inside & inside.T & (lane[:, None] != lane[None, :])
     out.setflags(write=False)
-    return out
-
-
-@njit(cache=True)
-def _paths_conflict(poses, lane, hl, hw, dmin):
-    n, k = poses.shape[0], poses.shape[1]
-    out = np.zeros((n, n), dtype=np.bool_)
-    for r in range(n):
-        for q in range(r + 1, n):
-            if lane[r] == lane[q]:
-                continue
-            hit = False
-            for a in range(k):
-                if hit or np.isnan(poses[r, a, 0]):
-                    break
-                for b in range(k):
-                    if np.isnan(poses[q, b, 0]):
-                        break
-                    dx, dy = poses[q, b, 0] - poses[r, a, 0], poses[q, b, 1] - poses[r, a, 1]
-                    if dx * dx + dy * dy < dmin * dmin or rectangles_overlap(
-                            poses[r, a, 0], poses[r, a, 1], poses[r, a, 2],
-                            poses[q, b, 0], poses[q, b, 1], poses[q, b, 2], hl, hw):
-                        hit = True
-                        break
-            out[r, q] = out[q, r] = hit
     return out
 
 

@@ -71,25 +71,17 @@ feasible within the bound at every speed.  The derivative is evaluated at the sp
 the next decision (a bound on :math:`\dot h` over the hold; without it a stopped follower, whose
 barrier has no relative degree at :math:`\dot p_f = 0`, would creep into the gap).
 
-**Virtual lanes** (virtual vehicle mapping).  Each footprint (L x W, ``config.vehicle``) is
-covered by ``n_circles`` = n circles of radius :math:`\varrho = \sqrt{(L/2n)^2 + (W/2)^2}` at the
-offsets :math:`o_k = -L/2 + (2k+1) L / 2n` [m] along the heading; two footprints are taken to
-touch when two of their circles are closer than :math:`D = 2\varrho + \text{margin}` [m] (n = 3,
-5 m x 1.8 m: 2.45 m + 0.5 m).  For every ordered pair of routes (a, b) (:func:`virtual_lanes`,
-sampled every 0.25 m on the centre lines, :math:`q = 0`):
-
-* the *overlap set* :math:`O_{ab}` = the positions :math:`(p_a, p_b)` at which footprints on the
-  two routes touch (empty: the routes never meet, e.g. opposite lanes 3.5 m apart);
-* a *reference point* :math:`c_{ab}` [m] on route a: the meeting point of the two centre lines
-  (a crossing: the middle of the stretch within 0.25 m of route b; a merge: where it begins; a
-  diverge: where it ends; no meeting: the closest approach; one route: 0), and
-  :math:`c_{ba}` the point of route b nearest to it;
-* the virtual-lane coordinates :math:`u_a = p_a - c_{ab}`, :math:`u_b = p_b - c_{ba}` [m] and the
-  *gap* :math:`G_{ab} = \sup_{O_{ab}} (u_b - u_a) + 0.25` [m] for a on route a following b: every
-  configuration with :math:`u_b - u_a \ge G_{ab}` is free of overlap (the two cars as a
-  platoon in one virtual lane; for one route :math:`G = 2L/3 + D` on the straights, 6.3 m, for
-  crossing straights about L + W + margin);
-* the *zone* of a, :math:`[z^{lo}_{ab}, z^{hi}_{ab}]`, the hull of :math:`u_a` over :math:`O_{ab}`.
+**Virtual lanes** (virtual vehicle mapping; the route-pair geometry of :mod:`cavenv.route_pairs`,
+shared with the FTC and the signal plan).  Each footprint (L x W, ``config.vehicle``) is covered
+by ``n_circles`` = n circles of radius :math:`\varrho`; two footprints touch when two circles are
+closer than :math:`D = 2\varrho + \text{margin}` [m] (n = 3, 5 m x 1.8 m: 2.45 m + 0.5 m, the
+shared geometry at the defaults).  For every ordered pair of routes (a, b) that geometry gives the
+reference points :math:`c_{ab}`, :math:`c_{ba}` [m] where their centre lines meet, the
+virtual-lane coordinates :math:`u_a = p_a - c_{ab}`, :math:`u_b = p_b - c_{ba}` [m], the gap
+:math:`G_{ab}` [m] beyond which a car on a following one on b cannot touch it (for one route
+:math:`G = 2L/3 + D` on the straights, 6.3 m; for crossing straights about L + W + margin), and
+the zone :math:`[z^{lo}_{ab}, z^{hi}_{ab}]` of a along which the two can touch; routes whose covers
+never touch (opposite lanes 3.5 m apart) have none.
 
 **Order.**  Of a pair (i, j) of heard vehicles on such routes, the one reserved *earlier* at the
 reference point (its planned time there, :func:`cavenv.schedule.time_to_reach` of its reserved
@@ -235,129 +227,19 @@ authority, a fault it does not model) is the plant's and is reported by the reco
 
 from __future__ import annotations
 
-import functools
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from numba import njit
-from scipy.spatial import cKDTree
 
-from cavenv.config import CAVConfig, IntersectionConfig
+from cavenv.config import CAVConfig
 from cavenv.controller import Controller, ControllerInput, loop_command
-from cavenv.geometry import C_LTOT, Intersection
+from cavenv.route_pairs import GEOMETRY_STEP, VirtualLanes, footprint_lanes
 
 #: OSQP settings: tight tolerances (polishing prints to stdout whatever ``verbose`` says, so it is off)
 OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "verbose": False, "max_iter": 10000,
                  "warm_starting": True}
-GEOMETRY_STEP = 0.25  # [m] sampling of the route centre lines for the virtual-lane geometry
-MEET_TOL = 0.25       # [m] centre lines closer than this meet (crossing, merge, diverge)
-
-
-def circle_cover(length: float, width: float, n: int) -> tuple[np.ndarray, float]:
-    """Offsets o_k [m] along the heading and radius [m] of the n circles covering a footprint."""
-    offsets = -length / 2.0 + (2.0 * np.arange(n) + 1.0) * length / (2.0 * n)
-    return offsets, float(np.hypot(length / (2.0 * n), width / 2.0))
-
-
-@dataclass(frozen=True)
-class VirtualLanes:
-    """Virtual-lane geometry of every ordered route pair (a, b) (module docstring), (R, R) arrays,
-    NaN where the footprints on the two routes never touch: ``ref`` c_ab [m] along route a,
-    ``gap`` G_ab [m] (a follows b), ``zone_lo`` / ``zone_hi`` the hull [m] of u_a over O_ab."""
-
-    ref: np.ndarray
-    gap: np.ndarray
-    zone_lo: np.ndarray
-    zone_hi: np.ndarray
-
-
-@njit(cache=True)
-def _overlap_extent(ca, pa, cb, pb, touch, reach):
-    """Over the pairs of samples (pa[m], pb[n]) whose circles ca[m, k], cb[n, l] (.., 2) come closer
-    than ``touch`` [m]: (min pa, max pa, min pb, max pb, max(pb - pa), min(pb - pa)); NaN if none.
-    Pose pairs whose first circles are farther than ``reach`` apart are skipped."""
-    out = np.full(6, np.nan)
-    t2, r2 = touch * touch, reach * reach
-    nc = ca.shape[1]
-    for m in range(ca.shape[0]):
-        for n in range(cb.shape[0]):
-            dx, dy = ca[m, 0, 0] - cb[n, 0, 0], ca[m, 0, 1] - cb[n, 0, 1]
-            if dx * dx + dy * dy > r2:
-                continue
-            hit = False
-            for k in range(nc):
-                for q in range(nc):
-                    ex, ey = ca[m, k, 0] - cb[n, q, 0], ca[m, k, 1] - cb[n, q, 1]
-                    if ex * ex + ey * ey < t2:
-                        hit = True
-                        break
-                if hit:
-                    break
-            if hit:
-                d = pb[n] - pa[m]
-                if np.isnan(out[0]):
-                    out[:] = pa[m], pa[m], pb[n], pb[n], d, d
-                else:
-                    out[0], out[1] = min(out[0], pa[m]), max(out[1], pa[m])
-                    out[2], out[3] = min(out[2], pb[n]), max(out[3], pb[n])
-                    out[4], out[5] = max(out[4], d), min(out[5], d)
-    return out
-
-
-@functools.lru_cache(maxsize=16)
-def virtual_lanes(intersection: IntersectionConfig, length: float, width: float, n_circles: int,
-                  touch: float) -> VirtualLanes:
-    """:class:`VirtualLanes` of the routes of ``intersection`` for footprints ``length`` x ``width`` [m]
-    covered by ``n_circles`` circles, touching closer than ``touch`` [m] (module docstring)."""
-    inter = Intersection(intersection)
-    R = len(inter.routes)
-    offsets, _ = circle_cover(length, width, n_circles)
-    step = GEOMETRY_STEP
-    ps, lines, circles = [], [], []
-    for r in range(R):
-        p = np.arange(0.0, inter.table[r, C_LTOT] + step, step)
-        pose = inter.poses(np.full(p.shape, r), p)
-        head = np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], axis=-1)
-        ps.append(p)
-        lines.append(pose[:, :2])
-        circles.append(np.ascontiguousarray(pose[:, None, :2] + offsets[None, :, None] * head[:, None, :]))
-    trees = [cKDTree(x) for x in lines]
-    reach = touch + (offsets[-1] - offsets[0]) + 2.0 * step
-    shape = (R, R)
-    ref, gap, lo, hi = (np.full(shape, np.nan) for _ in range(4))
-    for a in range(R):
-        for b in range(a, R):
-            ext = _overlap_extent(circles[a], ps[a], circles[b], ps[b], touch, reach)
-            if np.isnan(ext[0]):
-                continue
-            if a == b:
-                ca = cb = 0.0
-            else:
-                d, _ = trees[b].query(lines[a])
-                meet = ps[a][d < MEET_TOL]
-                end = ps[a][-1]
-                if meet.size == 0:
-                    ca = ps[a][np.argmin(d)]
-                elif meet.max() >= end - 1.0:
-                    ca = meet.min()  # a merge: from where the centre lines meet on
-                elif meet.min() <= 1.0:
-                    ca = meet.max()  # a diverge: up to where they part
-                else:
-                    ca = 0.5 * (meet.min() + meet.max())  # a crossing
-                _, nb = trees[b].query(lines[a][int(round(ca / step))])
-                cb = ps[b][nb]
-            ref[a, b], ref[b, a] = ca, cb
-            # u_b - u_a = (p_b - p_a) - (cb - ca); G_ab = sup (u_b - u_a), G_ba = sup (u_a - u_b)
-            gap[a, b] = ext[4] - (cb - ca) + step
-            gap[b, a] = -ext[5] + (cb - ca) + step
-            lo[a, b], hi[a, b] = ext[0] - ca, ext[1] - ca
-            lo[b, a], hi[b, a] = ext[2] - cb, ext[3] - cb
-    for x in (ref, gap, lo, hi):
-        x.setflags(write=False)
-    return VirtualLanes(ref, gap, lo, hi)
 
 
 def planned_arrival(plan: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -486,10 +368,7 @@ class CBFSafetyFilter:
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         self.cfg = config
         v = config.vehicle
-        _, radius = circle_cover(v.length, v.width, self.n_circles)
-        self.D = 2.0 * radius + self.margin
-        self.lanes = virtual_lanes(config.intersection, float(v.length), float(v.width), self.n_circles,
-                                   round(self.D, 9))
+        self.lanes, self.D = footprint_lanes(config, self.n_circles, self.margin)
         # the plant's limits (cavenv.vehicle_limits): bounds of the QP when on
         self.limits = bool(v.limits)
         self.a_max = float(v.max_accel) if self.limits else np.inf

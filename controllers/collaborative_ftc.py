@@ -151,8 +151,8 @@ coupled predecessors), every other one's as its reserved profile shifted by its 
 from it, and so is the reserved path of every vehicle due to enter within the window (from its
 start; it is predicted from its entry, never tuned).  A healthy driving vehicle is *tuned* when
 
-* its route can meet a faulty vehicle's (the centre lines come within a car width + 0.5 m:
-  shared lanes, merges, crossings; :func:`routes_can_meet`), and at some sample of the window
+* its route can meet a faulty vehicle's (their footprint covers can touch somewhere: shared
+  lanes, merges, crossings; :func:`cavenv.route_pairs.routes_meet`), and at some sample of the window
   while both are on the road their centres come closer than ``scope_distance`` (20 m); or
 * the FTC has displaced it (Delta r_p != 0) and its path still comes that close to another
   vehicle's on a route that can meet its own: off its reservation, the reservation no longer
@@ -216,10 +216,11 @@ import numpy as np
 from numba import njit
 from threadpoolctl import ThreadpoolController
 
-from cavenv.config import CAVConfig, IntersectionConfig
+from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
-from cavenv.geometry import C_LTOT, Intersection, route_pose
+from cavenv.geometry import Intersection, route_pose
 from cavenv.group_model import DiscreteVehicle
+from cavenv.route_pairs import N_CIRCLES, circle_cover, routes_meet
 from cavenv.schedule import profile_eval
 
 from .effectiveness import EffectivenessMonitor, commanded_accel
@@ -303,7 +304,7 @@ class CollaborativeFTC:
         self.cfg = config
         self._bound = min(self.bound, config.max_delta_r)
         self.inter = Intersection(config.intersection)
-        self._can_meet = routes_can_meet(config.intersection, config.vehicle.width + 0.5)
+        self._can_meet = routes_meet(config)
         self.release_rate = release_rate(config, self.release_accel)
         N = config.max_vehicles
         self._plan: np.ndarray | None = None    # (K, N) the increments [m] of the accepted plan
@@ -673,18 +674,17 @@ class CollaborativeFTC:
         return (v.max_accel, v.max_brake) if v.limits else (np.inf, np.inf)
 
     def _circles(self):
-        """Offsets [m] along the heading and radius [m] of the 3 circles covering a footprint."""
-        v = self.cfg.vehicle
-        offsets = np.array([-v.length / 3.0, 0.0, v.length / 3.0])
-        return offsets, float(np.hypot(v.length / 6.0, v.width / 2.0))
+        """Offsets [m] along the heading and radius [m] of the 3 circles covering a footprint
+        (the shared cover of :mod:`cavenv.route_pairs`)."""
+        return circle_cover(self.cfg.vehicle.length, self.cfg.vehicle.width, N_CIRCLES)
 
     def _pair_references(self, P: WindowPrediction, obs: ControllerInput):
         """Pair-samples to keep apart and their references (see :meth:`_constrained`).
 
         Every pair of predicted (driving) vehicles of which z moves at least one (the others are the
-        same in every plan) at every sample while both are on their routes, except pairs whose
-        routes never come within a car width + 0.5 m of each other (parallel lanes: with
-        Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
+        same in every plan) at every sample while both are on their routes, except pairs on
+        routes whose footprint covers never touch (:func:`cavenv.route_pairs.routes_meet`; parallel
+        lanes: with Delta r_q = 0 they cannot meet whatever the timing), and for each of the 3 x 3 circle pairs of their
         footprint covers the reference ``max(min(2 r + margin, planned distance - 0.1 m), 2 r + 0.1 m)``.
         """
         n = len(P.idx)
@@ -910,28 +910,6 @@ class CollaborativeFTC:
                                                                   ("worst_margin_zero", r_zero))}
         return candidate, {"solver_status": status, "accepted": share, **low,
                            "n_pair_constraints": int(sel[0].sum()), "penalty": rho[0]}
-
-
-@functools.lru_cache(maxsize=16)
-def routes_can_meet(intersection: IntersectionConfig, clearance: float, step: float = 1.0) -> np.ndarray:
-    """(R, R) bool: do the centre lines of two routes come within ``clearance`` [m]?
-
-    Vehicles on routes that never do cannot touch whatever their timing (lateral offsets stay
-    0 under this controller), so their pairs need no distance constraint.  Cached per geometry.
-    """
-    inter = Intersection(intersection)
-    pts = []
-    for r in range(len(inter.routes)):
-        p = np.arange(0.0, inter.table[r, C_LTOT] + step, step)
-        pts.append(inter.poses(np.full(p.shape, r), p)[:, :2])
-    R = len(pts)
-    out = np.zeros((R, R), dtype=bool)
-    for a in range(R):
-        for b in range(a, R):
-            d = np.sqrt(((pts[a][:, None, :] - pts[b][None, :, :]) ** 2).sum(-1)).min()
-            out[a, b] = out[b, a] = d < clearance
-    out.setflags(write=False)
-    return out
 
 
 def _levenberg_marquardt(residuals, jacobian, z: np.ndarray, lo: float, hi: float,

@@ -15,7 +15,7 @@ reading the tables, not a controller to deploy (it stops the traffic).
 **Who brakes.**  The set B starts as the faulty vehicles (their own actuators do what they can
 with the fault) and grows to a fixed point: a driving vehicle i on route a joins B when, for some
 j in B on route b whose footprints can touch route a's (the virtual lanes of
-:func:`cavftc.controllers.cbf_qp.virtual_lanes`, with coordinates :math:`u_a = p_a - c_{ab}` [m] and
+:func:`cavenv.route_pairs.virtual_lanes`, with coordinates :math:`u_a = p_a - c_{ab}` [m] and
 zones :math:`[z^{lo}_{ab}, z^{hi}_{ab}]`),
 
 * a = b (the same lane): i is behind j, :math:`p_i < p_j`;
@@ -41,8 +41,8 @@ import numpy as np
 
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
+from cavenv.route_pairs import footprint_lanes
 
-from .cbf_qp import circle_cover, virtual_lanes
 from .learned import hold_margin
 
 
@@ -61,7 +61,6 @@ class OracleBrake:
         if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
             raise ValueError(f"OracleBrake: delay must be a whole number of decision steps >= 0, got {delay!r}")
         self.delay, self.n_circles, self.margin = delay, n_circles, float(margin)
-        self._lanes_key = None
 
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         v = config.vehicle
@@ -70,12 +69,7 @@ class OracleBrake:
             raise ValueError(f"OracleBrake: max_delta_r = {config.max_delta_r} m cannot brake a car at M to a "
                              f"standstill (the loop's lead (k_d/k_p) M plus the hold margin is {need:.3g} m); set "
                              "max_delta_r to 1000 m as the eval presets do")
-        key = (config.intersection, v.length, v.width)
-        if key != self._lanes_key:
-            _, rho = circle_cover(v.length, v.width, self.n_circles)
-            self.lanes = virtual_lanes(config.intersection, float(v.length), float(v.width), self.n_circles,
-                                       2.0 * rho + self.margin)
-            self._lanes_key = key
+        self.lanes = footprint_lanes(config, self.n_circles, self.margin)[0]
         self.cfg = config
         self._hold = hold_margin(config)
         onsets = [f.onset for f in config.faults]

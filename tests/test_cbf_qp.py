@@ -14,16 +14,10 @@ from hypothesis import strategies as st
 from cavenv import CAVConfig, ControllerInput, rollout, summarize
 from cavenv.geometry import Intersection
 from cavenv.group_model import group_matrices, zoh
+from cavenv.route_pairs import GEOMETRY_STEP, circle_cover, virtual_lanes
 from cavenv.schedule import build_scenario, time_to_reach
 from cavftc.controllers import CBFSafetyFilter
-from cavftc.controllers.cbf_qp import (
-    GEOMETRY_STEP,
-    circle_cover,
-    lane_rows,
-    planned_arrival,
-    true_barrier,
-    virtual_lanes,
-)
+from cavftc.controllers.cbf_qp import lane_rows, planned_arrival, true_barrier
 
 CFG = CAVConfig()
 V = CFG.vehicle

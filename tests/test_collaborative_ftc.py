@@ -13,9 +13,10 @@ from hypothesis.strategies import floats
 
 from cavenv import CAVConfig, make_config, rollout, summarize
 from cavenv.group_model import group_discrete
+from cavenv.route_pairs import routes_meet
 from cavenv.simulator import DRIVING, BatchScenario, SimParams, SimState, advance
 from cavftc.controllers.baselines import FixedTheta, LocalAccommodation, OracleFTC
-from cavftc.controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC, routes_can_meet
+from cavftc.controllers.collaborative_ftc import ACCEPT_TOL, CollaborativeFTC
 from cavftc.controllers.nominal import NominalController
 from cavftc.controllers.prediction import advanced_by_age, predict_window, with_followers, with_predecessors
 from cavftc.eval.reproduce import REPRODUCE_CONFIG, REPRODUCE_SEED
@@ -536,7 +537,7 @@ def test_ftc_stands_down_once_the_faulty_vehicle_has_left(batch40_runs):
 def test_a_far_vehicle_on_a_path_that_cannot_meet_the_faulty_ones_is_never_tuned(batch40_runs):
     cfg, c, _, tr = batch40_runs
     i = 5
-    meet = routes_can_meet(cfg.intersection, cfg.vehicle.width + 0.5)
+    meet = routes_meet(cfg)
     apart = [j for j in range(cfg.max_vehicles) if not meet[tr.route[j], tr.route[i]]]
     assert apart
     tuned_ever = set(np.concatenate([e["tuned"] for e in c.log]).tolist())
