@@ -1,7 +1,8 @@
 """cavenv: the plant and everything on board for collaborative fault-tolerant control of CAVs.
 
 ``from cavenv import cavftc_v0; env = cavftc_v0.parallel_env()`` gives the PettingZoo
-environment; :func:`rollout` runs one closed-loop episode for research code.
+environment (``cavftc_v1``: the same with the route-aware observation of version 1);
+:func:`rollout` runs one closed-loop episode for research code.
 """
 
 from pathlib import Path
@@ -13,13 +14,13 @@ drop_stale_caches(Path(__file__).resolve().parent)
 
 import gymnasium  # noqa: E402
 
-from . import cavftc_v0  # noqa: E402
+from . import cavftc_v0, cavftc_v1  # noqa: E402
 from .config import CAVConfig, FaultConfig, make_config  # noqa: E402
 from .controller import Controller, ControllerInput  # noqa: E402
 from .metrics import per_vehicle_objective, summarize  # noqa: E402
 from .rollout import Trajectory, rollout  # noqa: E402
 
-__all__ = ["cavftc_v0", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
+__all__ = ["cavftc_v0", "cavftc_v1", "CAVConfig", "FaultConfig", "make_config", "Controller", "ControllerInput",
            "Trajectory", "rollout", "summarize", "per_vehicle_objective"]
 __version__ = "0.1.0"
 

@@ -58,7 +58,8 @@ Observation space
     ``normalize_observations=True`` every entry is divided by a fixed scale of the config, so all
     are O(1) (:func:`cavenv.observations.observation_scale`: positions by the longest route, speeds
     by M, r*_p - p by the loop's steady lead, fault estimates by the brake limit, ...), and so are
-    the bounds.
+    the bounds.  :mod:`cavenv.cavftc_v1` is this env with the observation of version 1 (stopped
+    flags and route features of the virtual lanes).
 
 Rewards
     Per agent and env step, from the objective (12) and the constraints (6), (8)

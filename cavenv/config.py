@@ -283,6 +283,9 @@ class CAVConfig:
     max_delta_r: float = _f(30.0, 0.0, 1e5, "m", "bound on each component of the set-point increment "
                             "|dr| (env actions and rollout controllers are clipped to it)", lo_open=True)
     n_neighbors: int = _f(4, 0, 64, "", "K nearest received vehicles in an observation")
+    observation_version: int = _f(0, choices=(0, 1), doc="layout of the agents' observation "
+                                  "(cavenv.observations): 0 that of cavftc_v0; 1 that of cavftc_v1 (a stopped "
+                                  "flag per neighbour, route features of the virtual lanes)")
     v2v_range: float = _f(150.0, 0.0, 1e5, "m", "V2V communication range")
     schedule_dt: float = _f(0.05, 0.005, 1.0, "s", "time grid on which the scheduler checks conflicts")
     schedule_margin: float = _f(1.0, 0.0, 20.0, "m", "extra clearance around footprints in the scheduler")

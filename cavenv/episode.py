@@ -53,7 +53,7 @@ from .config import CAVConfig
 from .controller import ControllerInput
 from .estimator_layout import E_DETECTED, E_FHAT
 from .objective import reward_scale
-from .observations import build_observations, obs_dim
+from .observations import build_observations, obs_dim, route_geometry
 from .schedule import Scenario
 from .simulator import (
     A_CAUSED_NOW,
@@ -212,8 +212,8 @@ def info_table(acc, X, status, pose, out):
 
 
 @njit(cache=True)
-def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neighbors, rx_s, rx_y, work, scale,
-                obs, pose):
+def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neighbors, rx_s, rx_y, lanes, touch,
+                work, scale, obs, pose):
     """The observations of one scenario at physics step ``k`` into ``obs`` (N, D) float32, and the measured
     poses into ``pose`` (N, 3): :func:`cavenv.observations.build_observations` of the measured states
     ``Y`` (N, 4), the diagnosis in ``est`` (N, E) and the channel's ``rx_s`` / ``rx_y`` (the vehicles' own
@@ -228,7 +228,7 @@ def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neig
         f_hat[i] = est[i, E_FHAT]
         detected[i] = np.isfinite(est[i, E_DETECTED])
     build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, par[P_DT], par[P_KP], par[P_KD],
-                       par[P_KC], n_neighbors, cpar[C_RANGE], rx_s, rx_y, cpar[C_MAX_AGE], work, pose)
+                       par[P_KC], n_neighbors, cpar[C_RANGE], rx_s, rx_y, cpar[C_MAX_AGE], lanes, touch, work, pose)
     presence = obs.shape[1] > n_obs
     scaled = scale.shape[0] > 0
     for i in range(N):
@@ -244,14 +244,15 @@ def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neig
 
 @njit(cache=True)
 def _settle_and_observe(acc, status_before, carry, carrying, weights, rewards, terminated, X, status, Y, est, k,
-                        route, table, phases, pred, par, cpar, n_neighbors, rx_s, rx_y, work, scale, obs, pose, info):
+                        route, table, phases, pred, par, cpar, n_neighbors, lanes, touch, rx_s, rx_y, work, scale, obs,
+                        pose, info):
     """What follows the kernel in an env step of a batch of one at physics step ``k`` (after the step):
     :func:`settle_step`, then :func:`observe_one` and :func:`info_table` of the new state; returns whether
     ``carry`` holds a partial step.  The kernel itself is called apart (:meth:`SingleScenarioStep.step`): a
     compiled function that calls it is compiled with it, which costs a fresh install 30 s more."""
     now = settle_step(acc, status_before, status, carry, carrying, weights, rewards, terminated)
     observe_one(Y[0], status[0], route[0], table, phases[0], pred[0], est[0], k, par, cpar, n_neighbors, rx_s, rx_y,
-                work, scale, obs, pose)
+                lanes, touch, work, scale, obs, pose)
     info_table(acc[0], X[0], status[0], pose, info)
     return now
 
@@ -275,7 +276,8 @@ class SingleScenarioStep:
         N = batch.present.shape[1]
         if batch.present.shape[0] != 1:
             raise ValueError(f"SingleScenarioStep: a batch of one scenario, got {batch.present.shape[0]}")
-        self.n_sub, self.weights, self.n_neighbors = int(n_sub), weights, int(cfg.n_neighbors)
+        self.n_sub, self.weights = int(n_sub), weights
+        self._obs_layout = (int(cfg.n_neighbors), *route_geometry(cfg))  # K, then the route geometry of version 1
         self.obs_width = obs_dim(cfg) + int(presence)
         self.scale = np.zeros(0, np.float32) if scale is None else np.ascontiguousarray(scale, dtype=np.float32)
         self.consts = (params.scalars, params.channel, params.matrices, params.inter.table, batch.route,
@@ -320,7 +322,7 @@ class SingleScenarioStep:
         advance_serial(self.n_sub, False, delta_r, acc, EMPTY_RECORD, self._k0, *self._arrays)
         k += self.n_sub
         now = _settle_and_observe(acc, self._status_before, carry, carrying, self.weights, self.rewards,
-                                  self.terminated, *self._state_arrays, k, *self._obs_consts, self.n_neighbors,
+                                  self.terminated, *self._state_arrays, k, *self._obs_consts, *self._obs_layout,
                                   *self.channel, self.work, self.scale, obs, self.pose, self.info)
         return state.at_step(k), now, obs
 
@@ -331,7 +333,7 @@ class SingleScenarioStep:
             self._hold(state)
         route, table, phases, pred, par, cpar = self._obs_consts
         observe_one(state.Y[0], state.status[0], route[0], table, phases[0], pred[0], state.est[0], state.k, par, cpar,
-                    self.n_neighbors, *self.channel, self.work, self.scale, obs, self.pose)
+                    self._obs_layout[0], *self.channel, *self._obs_layout[1:], self.work, self.scale, obs, self.pose)
         return obs
 
 

@@ -24,6 +24,45 @@ index  name             unit    meaning
        mask             -       1 if slot k holds a vehicle, else 0 (then the slot is all 0)
 =====  ===============  ======  =======================================================
 
+**Version 1** (``observation_version=1``, :mod:`cavenv.cavftc_v1`; ``obs_dim = 11 + 9 K + 13``): each
+neighbour block gains a flag before its mask, and a block of route features follows the neighbours:
+
+=========  ===============  ======  ===================================================
+index      name             unit    meaning
+=========  ===============  ======  ===================================================
+11+9k      dx ... age       ...     as in version 0 (entries 0-6 of the block)
+11+9k+7    stopped          -       1 if it is crashed, or its received speed is below 0.1 m/s
+11+9k+8    mask             -       1 if slot k holds a vehicle
+R+0        own              -       1 if a vehicle is ahead on the ego's own route
+R+1        own_gap          m       its gap p_j - p_i - G (G the virtual-lane gap of one route)
+R+2        own_closing      m/s     p_dot_i - p_dot_j (positive: closing in)
+R+3        own_stopped      -       1 if it is crashed or stopped
+R+4        yield            -       1 if the ego yields to a vehicle on a route that meets its own
+R+5        yield_gap        m       u_j - u_i - G_ab in their virtual lane, of the nearest such vehicle
+R+6        yield_closing    m/s     p_dot_i - p_dot_j
+R+7        yield_stopped    -       1 if it is crashed or stopped
+R+8        yield_to_zone    m       z_lo_ab - u_i: how far the ego is from where it can touch j's path
+R+9        yield_in_zone    -       1 if j has reached its own zone (u_j >= z_lo_ba)
+R+10       lead             -       1 if a vehicle on a route that meets its own yields to the ego
+R+11       lead_gap         m       u_i - u_j - G_ba, of the nearest such vehicle
+R+12       lead_closing     m/s     p_dot_j - p_dot_i
+=========  ===============  ======  ===================================================
+
+with R = 11 + 9 K.  The virtual lanes are the shared route-pair geometry of
+:mod:`cavenv.route_pairs` (reference points c, gaps G, zones [z_lo, z_hi], touching distance D):
+for the ego i on route a and a vehicle j on route b != a whose covers can touch a's,
+u_i = p_i - c_ab, u_j = p_j - c_ba.  The ego *yields* to j when j is reserved to pass the pair's
+reference point first (planned times of the reserved profiles, :func:`cavenv.schedule.time_to_reach`),
+or is a wreck, and the ego is not a full gap past it (u_i - u_j < G_ba), or when j is reserved after
+the ego but already a full gap ahead of it (u_j - u_i >= G_ab) -- the order of the CBF-QP's virtual
+lanes once a planned leader has fallen behind -- while j has not cleared its zone
+(u_j <= z_hi_ba + D) and the ego has not passed its own (u_i <= z_hi_ab); j yields to the ego
+otherwise (not a wreck), while the ego has not cleared its zone (u_i <= z_hi_ab + D) and j has not
+passed its own.  Of each group the vehicle with the smallest gap is reported (zeros and flag 0 where
+there is none).  Other vehicles enter as received (the neighbours' rule: on the road, newest message
+at most ``channel.max_age`` old, within ``v2v_range``), the ego as it measures itself; positions p
+are along each one's route, the gaps' sign says overlap (< 0: closer than the virtual lane allows).
+
 **Normalised observations** (``normalize_observations=True`` on every view of :mod:`cavenv.cavftc_v0`):
 each entry divided by a fixed scale of the config (:func:`observation_scale`), so that all are O(1):
 positions and distances by the longest route L [m]; q, q_dot by 1; speeds by M [m/s]; r*_p - p by
@@ -31,7 +70,8 @@ the loop's steady lead at M, (k_d/k_p) M [m] (:func:`steady_lead`: 26.8 m with t
 53.6 m with the reproduction's); t by the horizon [s]; fault estimates by the brake limit
 ``vehicle.max_brake`` [m/s^2] (a fault as large as the brakes reads 1; the diagnosis saturates
 estimates at ``f_max``, so they stay within f_max / max_brake); neighbour offsets by
-min(``v2v_range``, L) [m]; message ages by ``channel.max_age`` [s]; flags by 1.  The observation
+min(``v2v_range``, L) [m]; message ages by ``channel.max_age`` [s]; flags by 1; in version 1 the
+route gaps by min(``v2v_range``, L) [m] and the closing speeds by M.  The observation
 space's bounds are divided by the same scales.  One entry is O(1) only while the car follows its
 plan: r*_p - p grows while a car is held behind it (a car standing behind a wreck reads about 0.5
 more per second: 13.5 after 25 s).
@@ -48,16 +88,38 @@ from numba import njit, prange
 
 from .config import CAVConfig
 from .geometry import C_LIN, C_LTOT, route_pose
-from .schedule import setpoint_p
+from .route_pairs import footprint_lanes
+from .schedule import setpoint_p, time_to_reach
 from .status import CRASHED, DRIVING, WAITING, coupled_predecessor
 
 OWN_DIM = 11
-NEIGHBOUR_DIM = 8
+NEIGHBOUR_DIM = 8      # version 0's neighbour block
+NEIGHBOUR_DIM_V1 = 9   # version 1's: a stopped flag before the mask
+ROUTE_DIM = 13         # version 1's route features
+STOPPED_SPEED = 0.1    # [m/s] a received speed below this reads "stopped"
+NO_LANES = np.zeros((0, 0, 0))  # the route geometry argument of a version-0 build
 
 
-def obs_dim(cfg: CAVConfig) -> int:
-    """Length of one agent's observation vector."""
-    return OWN_DIM + NEIGHBOUR_DIM * cfg.n_neighbors
+def neighbour_dim(version: int) -> int:
+    """Length of one neighbour block of observation ``version``."""
+    return NEIGHBOUR_DIM if version == 0 else NEIGHBOUR_DIM_V1
+
+
+def obs_dim(cfg: CAVConfig, version: int | None = None) -> int:
+    """Length of one agent's observation vector (of ``cfg.observation_version`` unless ``version``)."""
+    v = cfg.observation_version if version is None else version
+    return OWN_DIM + neighbour_dim(v) * cfg.n_neighbors + (ROUTE_DIM if v else 0)
+
+
+def route_geometry(cfg: CAVConfig, version: int | None = None) -> tuple[np.ndarray, float]:
+    """The route-pair geometry a build of ``cfg``'s observation (of ``cfg.observation_version`` unless
+    ``version``) takes: (4, R, R) (reference points, gaps, zone_lo, zone_hi [m] of
+    :func:`cavenv.route_pairs.conflict_lanes`) and the touching distance D [m]; :data:`NO_LANES` for
+    version 0."""
+    if (cfg.observation_version if version is None else version) == 0:
+        return NO_LANES, 0.0
+    lanes, touch = footprint_lanes(cfg)
+    return np.ascontiguousarray(np.stack([lanes.ref, lanes.gap, lanes.zone_lo, lanes.zone_hi])), touch
 
 
 F_HAT = 9  # index of the own fault estimate, and of a neighbour's within its block
@@ -69,15 +131,17 @@ def steady_lead(cfg: CAVConfig) -> float:
     return cfg.vehicle.kd * cfg.speed_limit / cfg.vehicle.kp
 
 
-def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
+def observation_scale(cfg: CAVConfig, route_length: float, version: int | None = None) -> np.ndarray:
     """(obs_dim,) the fixed scales of the normalised observation (module docstring), for the longest
-    route ``route_length`` [m]."""
+    route ``route_length`` [m] (of ``cfg.observation_version`` unless ``version``)."""
+    version = cfg.observation_version if version is None else version
     M, f = cfg.speed_limit, cfg.vehicle.max_brake
     own = [route_length, 1.0, M, 1.0, steady_lead(cfg), 1.0, route_length, route_length, cfg.horizon, f, 1.0]
     rng = min(cfg.v2v_range, route_length)
-    nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt), 1.0]
-    assert len(own) == OWN_DIM and len(nb) == NEIGHBOUR_DIM
-    return np.array(own + nb * cfg.n_neighbors)
+    nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt)] + [1.0] * (neighbour_dim(version) - 7)
+    route = [1.0, rng, M, 1.0, 1.0, rng, M, 1.0, rng, 1.0, 1.0, rng, M] if version else []
+    assert len(own) == OWN_DIM and len(route) in (0, ROUTE_DIM)
+    return np.array(own + nb * cfg.n_neighbors + route)
 
 
 def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -90,10 +154,15 @@ def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.
     own_hi = np.array([P, P, V, V, P, P, P, P, cfg.horizon + cfg.decision_dt, F, 1.0])
     own_lo = -own_hi
     own_lo[8] = own_lo[10] = 0.0
-    nb_hi = np.array([P, P, 2 * V, 2 * V, F, 1.0, cfg.channel.max_age, 1.0])
-    nb_lo = np.array([-P, -P, -2 * V, -2 * V, -F, 0.0, 0.0, 0.0])
-    hi = np.concatenate([own_hi, np.tile(nb_hi, cfg.n_neighbors)]).astype(np.float32)
-    lo = np.concatenate([own_lo, np.tile(nb_lo, cfg.n_neighbors)]).astype(np.float32)
+    flags = neighbour_dim(cfg.observation_version) - 7
+    nb_hi = np.array([P, P, 2 * V, 2 * V, F, 1.0, cfg.channel.max_age] + [1.0] * flags)
+    nb_lo = np.array([-P, -P, -2 * V, -2 * V, -F, 0.0, 0.0] + [0.0] * flags)
+    route_hi, route_lo = np.zeros(0), np.zeros(0)
+    if cfg.observation_version:  # own (flag, gap, closing, stopped), yield (the same, to_zone, in_zone), lead
+        route_hi = np.array([1.0, P, 2 * V, 1.0] * 2 + [P, 1.0] + [1.0, P, 2 * V])
+        route_lo = np.array([0.0, -P, -2 * V, 0.0] * 2 + [-P, 0.0] + [0.0, -P, -2 * V])
+    hi = np.concatenate([own_hi, np.tile(nb_hi, cfg.n_neighbors), route_hi]).astype(np.float32)
+    lo = np.concatenate([own_lo, np.tile(nb_lo, cfg.n_neighbors), route_lo]).astype(np.float32)
     return lo, hi
 
 
@@ -108,14 +177,63 @@ def _plane_state(x, y, h, v_p, v_q, out, row):
 
 
 @njit(cache=True)
+def _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y, row, base):
+    """Version 1's route block (module docstring) of ego ``i`` into ``row[base:base + ROUTE_DIM]``
+    (zeros on entry), over the vehicles j heard within range (``dist[j]`` finite)."""
+    a = route[i]
+    pi, vi = Y[i, 0], Y[i, 2]
+    best_own, best_yield, best_lead = np.inf, np.inf, np.inf
+    for j in range(Y.shape[0]):
+        if not dist[j] < np.inf:
+            continue
+        b = route[j]
+        g_ab = lanes[1, a, b]
+        if not np.isfinite(g_ab):  # the two routes' covers never touch
+            continue
+        if ideal:
+            pj, vj = Y[j, 0], Y[j, 2]
+        else:
+            pj, vj = rx_y[i, j, 0], rx_y[i, j, 2]
+        stopped = 1.0 if status[j] == CRASHED or abs(vj) < STOPPED_SPEED else 0.0
+        if b == a:
+            gap = pj - pi - g_ab
+            if pj > pi and gap < best_own:
+                best_own = gap
+                row[base + 0], row[base + 1], row[base + 2], row[base + 3] = 1.0, gap, vi - vj, stopped
+            continue
+        ui, uj = pi - lanes[0, a, b], pj - lanes[0, b, a]
+        g_ba = lanes[1, b, a]
+        if status[j] == CRASHED or time_to_reach(phases[j], lanes[0, b, a]) < time_to_reach(phases[i],
+                                                                                          lanes[0, a, b]):
+            j_first = ui - uj < g_ba  # reserved first (a wreck: always), unless the ego is a full gap past it
+        else:
+            j_first = uj - ui >= g_ab  # reserved after the ego, but already a full gap ahead of it
+        if j_first:
+            gap = uj - ui - g_ab
+            if uj <= lanes[3, b, a] + touch and ui <= lanes[3, a, b] and gap < best_yield:
+                best_yield = gap
+                row[base + 4], row[base + 5], row[base + 6], row[base + 7] = 1.0, gap, vi - vj, stopped
+                row[base + 8] = lanes[2, a, b] - ui
+                row[base + 9] = 1.0 if lanes[2, b, a] <= uj else 0.0
+        elif status[j] != CRASHED:
+            gap = ui - uj - g_ba
+            if ui <= lanes[3, a, b] + touch and uj <= lanes[3, b, a] and gap < best_lead:
+                best_lead = gap
+                row[base + 10], row[base + 11], row[base + 12] = 1.0, gap, vj - vi
+
+
+@njit(cache=True)
 def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
-                       v2v_range, rx_s, rx_y, max_age, out, pose):
+                       v2v_range, rx_s, rx_y, max_age, lanes, touch, out, pose):
     """Fill ``out`` (N, obs_dim) for one scenario at step k (rows of vehicles not yet entered are
     zero) and ``pose`` (N, 3) with the plane poses the vehicles measure.
 
     ``Y`` (N, 4) are the measured states; ``rx_s`` (N, N) / ``rx_y`` (N, N, 4) what each
-    vehicle has received from each other (empty arrays: the ideal channel, Y itself).
+    vehicle has received from each other (empty arrays: the ideal channel, Y itself).  ``lanes``
+    and ``touch``: :func:`route_geometry` (:data:`NO_LANES`: version 0's layout, else version 1's).
     """
+    v1 = lanes.shape[0] > 0
+    nd = NEIGHBOUR_DIM_V1 if v1 else NEIGHBOUR_DIM
     N = Y.shape[0]
     t = k * dt
     ideal = rx_s.shape[0] == 0
@@ -161,6 +279,9 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             d = np.sqrt(dx * dx + dy * dy)
             if d <= v2v_range:
                 dist[j] = d
+        if v1 and status[i] == DRIVING:
+            _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y, row,
+                            OWN_DIM + nd * n_neighbors)
         c, s = np.cos(pose[i, 2]), np.sin(pose[i, 2])
         vxi, vyi = own[i, 2], own[i, 3]
         for k2 in range(n_neighbors):  # the K nearest, nearest first (a selection: K << N, no sort)
@@ -172,7 +293,7 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             if j < 0:
                 break
             dist[j] = np.inf
-            base = OWN_DIM + NEIGHBOUR_DIM * k2
+            base = OWN_DIM + nd * k2
             dx, dy = nb[j, 0] - pose[i, 0], nb[j, 1] - pose[i, 1]
             dvx, dvy = nb[j, 2] - vxi, nb[j, 3] - vyi
             row[base + 0] = c * dx + s * dy
@@ -182,17 +303,20 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             row[base + 4] = f_hat[j]
             row[base + 5] = 1.0 if detected[j] else 0.0
             row[base + 6] = nb[j, 4]
-            row[base + 7] = 1.0
+            if v1:
+                speed = np.sqrt(nb[j, 2] * nb[j, 2] + nb[j, 3] * nb[j, 3])
+                row[base + 7] = 1.0 if status[j] == CRASHED or speed < STOPPED_SPEED else 0.0
+            row[base + nd - 1] = 1.0
 
 
 @njit(cache=True, parallel=True)
 def build_observations_batch(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
-                             v2v_range, rx_s, rx_y, max_age, rows, out, pose):
+                             v2v_range, rx_s, rx_y, max_age, lanes, touch, rows, out, pose):
     """:func:`build_observations` for the scenarios b with ``rows[b]`` of a batch, in parallel:
     ``Y`` (B, N, 4), ``status`` ... ``detected`` (B, N), ``k`` (B,) per-scenario steps, ``rx_s``
     (B, N + 1, N) / ``rx_y`` (B, N + 1, N, 4) the channel state (row N the coordinator, not
-    used; empty arrays (B, 0, 0): the ideal channel), ``out`` (B, N, obs_dim) (float32 is fine)
-    and ``pose`` (B, N, 3)."""
+    used; empty arrays (B, 0, 0): the ideal channel), ``lanes`` / ``touch`` as there, ``out``
+    (B, N, obs_dim) (float32 is fine) and ``pose`` (B, N, 3)."""
     ideal = rx_s.shape[1] == 0
     for b in prange(Y.shape[0]):
         if not rows[b]:
@@ -202,4 +326,4 @@ def build_observations_batch(Y, status, route, table, phases, pred, f_hat, detec
         else:
             rs, ry = rx_s[b, :-1], rx_y[b, :-1]
         build_observations(Y[b], status[b], route[b], table, phases[b], pred[b], f_hat[b], detected[b], k[b], dt,
-                           kp, kd, kc, n_neighbors, v2v_range, rs, ry, max_age, out[b], pose[b])
+                           kp, kd, kc, n_neighbors, v2v_range, rs, ry, max_age, lanes, touch, out[b], pose[b])

@@ -66,7 +66,7 @@ from .episode import (
     step_info_arrays,
 )
 from .geometry import C_LTOT
-from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale
+from .observations import build_observations_batch, obs_bounds, obs_dim, observation_scale, route_geometry
 from .schedule import Scenario, build_scenario
 from .simulator import DRIVING, BatchScenario, SimParams, SimState
 
@@ -100,6 +100,7 @@ class CAVFTCVectorEnv:
         self._weights = reward_weights(self.config)
         self.n_agents = self.config.max_vehicles
         self.obs_dim = obs_dim(self.config)
+        self._lanes = route_geometry(self.config)  # the route geometry of observation version 1
         longest = float(self.params.inter.table[:, C_LTOT].max())
         self.obs_low, self.obs_high = obs_bounds(self.config, longest)
         if not isinstance(normalize_observations, (bool, np.bool_)):
@@ -253,7 +254,7 @@ class CAVFTCVectorEnv:
         v = cfg.vehicle
         build_observations_batch(st.Y, st.status, b.route, self.params.inter.table, b.phases, b.pred, st.f_hat,
                                  st.detected, st.k, cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range,
-                                 st.rx_s, st.rx_y, cfg.channel.max_age, rows, self._obs, self._pose)
+                                 st.rx_s, st.rx_y, cfg.channel.max_age, *self._lanes, rows, self._obs, self._pose)
         if self._obs_scale is not None:
             self._obs[rows] /= self._obs_scale
         return self._obs

@@ -18,7 +18,9 @@ evaluated without torch:
 
 with :math:`o_j` the vehicle's observation (the layout of :mod:`cavenv.observations`: its own
 state and what V2V delivers about its K nearest neighbours, their fault estimates, detection
-flags and message ages) followed by the presence flag 1 and, for a policy trained with them
+flags and message ages; with ``meta["observation_version"] = 1`` the layout of ``cavftc_v1``, which
+adds stopped flags and the route features of the virtual lanes, so that a policy trained in that env
+runs here on the same inputs) followed by the presence flag 1 and, for a policy trained with them
 (``meta["route_features"]``, the behaviour-cloned policy of :mod:`cavftc.training.behaviour_cloning`),
 the 14 route features of :mod:`cavftc.controllers.route_features` (the most urgent braking-distance
 barrier of the vehicle in the CBF-QP's virtual lanes, on its own route and on crossing ones);
@@ -79,7 +81,16 @@ from cavenv.atomic_io import atomic_write
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
 from cavenv.geometry import Intersection
-from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, NEIGHBOUR_DIM, OWN_DIM, build_observations, obs_dim, steady_lead
+from cavenv.observations import (
+    F_HAT,
+    F_HAT_NEIGHBOUR,
+    OWN_DIM,
+    build_observations,
+    neighbour_dim,
+    obs_dim,
+    route_geometry,
+    steady_lead,
+)
 from cavenv.observations import observation_scale as env_observation_scale
 from cavenv.status import CRASHED, DRIVING, WAITING
 
@@ -132,15 +143,16 @@ def hold_margin(cfg: CAVConfig) -> float:
     return M * dt + (2.0 * v.comfort_accel + v.kc * M + (v.kd + 2.0 * v.kc) * v.comfort_accel * dt) / v.kp
 
 
-def observation_scale(cfg: CAVConfig, route_length: float) -> np.ndarray:
-    """(obs_dim + 1,) the fixed scales s dividing an observation (and its presence flag): those of the
+def observation_scale(cfg: CAVConfig, route_length: float, version: int = 0) -> np.ndarray:
+    """(obs_dim + 1,) the fixed scales s dividing an observation of ``version`` (and its presence flag): those of the
     env's normalised observation (:func:`cavenv.observations.observation_scale`: positions by the
     longest route ``route_length`` [m], the set-point offset by the loop's steady lead at M, speeds by
     M, time by the horizon, neighbour offsets by the V2V range, ages by ``channel.max_age``) except the
     fault estimates, divided by ``diagnosis.threshold`` [m/s^2] as the PPO policy was trained; flags by 1."""
-    s = env_observation_scale(cfg, route_length)
+    s = env_observation_scale(cfg, route_length, version)
+    nd = neighbour_dim(version)
     s[F_HAT] = cfg.diagnosis.threshold
-    s[OWN_DIM + F_HAT_NEIGHBOUR::NEIGHBOUR_DIM] = cfg.diagnosis.threshold
+    s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + nd * cfg.n_neighbors:nd] = cfg.diagnosis.threshold
     return np.append(s, 1.0)
 
 
@@ -171,6 +183,10 @@ class LearnedPolicy:
         if self.ahead_scale not in ("fixed", "lead"):
             raise ValueError(f"LearnedPolicy: meta['ahead_scale'] must be 'fixed' or 'lead', got {self.ahead_scale!r}")
         self._scale = self.scale
+        self.observation_version = self.meta.get("observation_version", 0)
+        if self.observation_version not in (0, 1) or isinstance(self.observation_version, bool):
+            raise ValueError(f"LearnedPolicy: meta['observation_version'] must be 0 or 1 (cavenv.observations), got "
+                             f"{self.observation_version!r}")
         self.route_features = self.meta.get("route_features", False)
         if not isinstance(self.route_features, bool):
             raise ValueError(f"LearnedPolicy: meta['route_features'] must be true or false, got "
@@ -227,9 +243,11 @@ class LearnedPolicy:
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         """Check the policy fits ``config`` (observation size) and prepare the geometry."""
         extra = N_FEATURES if self.route_features else 0
-        if obs_dim(config) + 1 + extra != len(self.scale):
+        version = self.observation_version
+        if obs_dim(config, version) + 1 + extra != len(self.scale):
             raise ValueError(f"LearnedPolicy: trained for observations of {len(self.scale) - 1 - extra} values, but "
-                             f"this config gives {obs_dim(config)} (n_neighbors = {config.n_neighbors})")
+                             f"this config gives {obs_dim(config, version)} (observation version {version}, "
+                             f"n_neighbors = {config.n_neighbors})")
         self._features = None
         if self.route_features:
             self._features = RouteFeatures()
@@ -241,7 +259,8 @@ class LearnedPolicy:
             self._scale[AHEAD] = steady_lead(config)
         self._table = Intersection(config.intersection).table
         n = config.max_vehicles
-        self._obs = np.zeros((n, obs_dim(config)))
+        self._obs = np.zeros((n, obs_dim(config, version)))  # the layout it was trained on, whatever the config's
+        self._geometry = route_geometry(config, version)
         self._pose = np.zeros((n, 3))
         self._hold = hold_margin(config)
 
@@ -264,7 +283,7 @@ class LearnedPolicy:
         v = cfg.vehicle
         build_observations(X, status, obs.route, self._table, obs.plan, obs.pred, obs.f_hat, obs.detected, k,
                            cfg.dt, v.kp, v.kd, v.kc, cfg.n_neighbors, cfg.v2v_range, rx_s, rx_y, cfg.channel.max_age,
-                           self._obs, self._pose)
+                           *self._geometry, self._obs, self._pose)
         parts = [self._obs, obs.active[:, None].astype(np.float64)]
         if self._features is not None:
             parts.append(self._features(obs))

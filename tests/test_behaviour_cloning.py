@@ -150,3 +150,30 @@ def test_a_share_of_the_demonstration_episodes_has_poisson_arrivals(monkeypatch)
     assert len(seen) == 12 and 0 < len(poisson) < 12
     assert all(0.1 <= c.demand.rate <= 0.3 and c.demand.n_max == 16 for c in poisson)
     assert all(c.vehicle.kp == 0.25 for c in seen)  # the loop gains are drawn for every episode
+
+
+def test_a_clone_of_observation_version_1_reads_what_cavftc_v1_gives_its_agents(tmp_path):
+    """With the training env's observation_version 1 the student's input is the cavftc_v1 observation and
+    the presence flag (no controller-side features): the cloned file runs as a controller, and its
+    observation of a driving vehicle is the env agent's, divided by the stored scales."""
+    from cavenv import cavftc_v1
+    from cavenv.observations import obs_dim
+
+    cfg = TrainConfig.from_dict({**TINY, "env": {**TINY["env"], "observation_version": 1}})
+    result = train_cloning(cfg, tmp_path / "v1", progress=False)
+    policy = LearnedPolicy.load(result.policy)
+    assert policy.observation_version == 1 and not policy.route_features
+    assert len(policy.scale) == obs_dim(cfg.cav_config) + 1 == 61
+    env = cavftc_v1.parallel_env(cfg.cav_config, fixed_agents=True)
+    obs, _ = env.reset(seed=3)
+    policy.reset(env.config)
+    seen = 0
+    while env.agents and seen < 20:
+        mine = policy.observations(env.controller_input())
+        for i, a in enumerate(env.possible_agents):
+            if obs[a][-1] == 1.0:
+                np.testing.assert_allclose(mine[i], obs[a], rtol=1e-5, atol=1e-4)
+                seen += 1
+        obs = env.step({a: np.zeros(2, np.float32) for a in env.agents})[0]
+    assert seen >= 20
+    assert rollout(cfg.cav_config, policy, seed=3).t[-1] > 0.0

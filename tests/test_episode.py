@@ -107,7 +107,7 @@ def _step_one_by_one(params, batch, state, dr, carry, carrying, weights, scale, 
     """The env step as separate calls: the kernel and settlement (advance_env_step), the observations
     (build_observations, rounded to float32, scaled, the presence column) and the info table."""
     from cavenv.episode import advance_env_step, info_table
-    from cavenv.observations import build_observations, obs_dim
+    from cavenv.observations import build_observations, obs_dim, route_geometry
 
     cfg, v = params.cfg, params.cfg.vehicle
     state, acc, rewards, terminated, carrying = advance_env_step(params, batch, state, dr, cfg.substeps, carry,
@@ -118,7 +118,8 @@ def _step_one_by_one(params, batch, state, dr, carry, carrying, weights, scale, 
                   else (np.zeros((0, 0), dtype=np.int64), np.zeros((0, 0, 4))))
     build_observations(state.Y[0], state.status[0], batch.route[0], params.inter.table, batch.phases[0],
                        batch.pred[0], state.f_hat[0], state.detected[0], state.k, cfg.dt, v.kp, v.kd, v.kc,
-                       cfg.n_neighbors, cfg.v2v_range, rx_s, rx_y, cfg.channel.max_age, work, pose)
+                       cfg.n_neighbors, cfg.v2v_range, rx_s, rx_y, cfg.channel.max_age, *route_geometry(cfg), work,
+                       pose)
     obs = work.astype(np.float32)
     if scale is not None:
         obs /= scale
@@ -132,17 +133,19 @@ def _step_one_by_one(params, batch, state, dr, carry, carrying, weights, scale, 
 
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), lossy=st.booleans(), scaled=st.booleans(), presence=st.booleans(),
-       substeps=st.sampled_from([1, 10]))
-def test_the_single_scenario_step_is_the_env_step_made_of_separate_calls(seed, lossy, scaled, presence, substeps):
+       substeps=st.sampled_from([1, 10]), version=st.sampled_from([0, 1]))
+def test_the_single_scenario_step_is_the_env_step_made_of_separate_calls(seed, lossy, scaled, presence, substeps,
+                                                                         version):
     """cavenv.episode.SingleScenarioStep (one compiled call) against the calls it fuses, bit for bit, over
-    whole episodes with random increments, on the ideal and a lossy, delayed, noisy channel."""
+    whole episodes with random increments, on the ideal and a lossy, delayed, noisy channel, for both
+    observation versions."""
     from cavenv.episode import SingleScenarioStep
     from cavenv.geometry import C_LTOT
     from cavenv.observations import observation_scale
     from cavenv.schedule import build_scenario
     from cavenv.simulator import BatchScenario, SimParams, SimState
 
-    overrides = {"decision_dt": 0.01 * substeps, "horizon": 30.0}
+    overrides = {"decision_dt": 0.01 * substeps, "horizon": 30.0, "observation_version": version}
     if lossy:
         overrides.update(channel={"drop_model": "bernoulli", "drop_rate": 0.3, "delay": 0.03},
                          noise={"position": 0.05, "speed": 0.05})

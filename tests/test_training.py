@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("stable_baselines3", reason="needs the 'rl' extra (torch, stable-baselines3)")
 pytest.importorskip("torch", reason="needs the 'rl' extra (torch, stable-baselines3)")
 
-from cavenv import cavftc_v0  # noqa: E402
+from cavenv import cavftc_v0, cavftc_v1  # noqa: E402
 from cavenv.metrics import summarize  # noqa: E402
 from cavenv.rollout import rollout  # noqa: E402
 from cavenv.vector_env import CAVFTCVectorEnv  # noqa: E402
@@ -99,23 +99,32 @@ def test_resume_refuses_a_missing_or_different_run(tmp_path):
         train(_tiny(seed=4), tmp_path / "run", resume=True, progress=False)
 
 
-def test_learned_policy_loads_without_torch_or_pickle_and_matches_the_env_observation(tmp_path):
-    """The policy file is plain arrays; as a controller it sees what the env's agents see."""
+@pytest.mark.parametrize("version", [0, 1])
+def test_learned_policy_loads_without_torch_or_pickle_and_matches_the_env_observation(tmp_path, version):
+    """The policy file is plain arrays; as a controller it sees what the env's agents see (cavftc_v0, or
+    cavftc_v1 for a policy of observation version 1)."""
     rng = np.random.default_rng(0)
-    cfg = cavftc_v0.parallel_env(**SMALL_ENV).config
+    module = cavftc_v1 if version else cavftc_v0
+    cfg = module.parallel_env(**SMALL_ENV).config
     from cavenv.geometry import C_LTOT, Intersection
-    from cavftc.controllers.learned import observation_scale
+    from cavenv.observations import obs_dim, observation_scale
 
-    D = 11 + 8 * cfg.n_neighbors + 1
-    scale = observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max()))
+    D = obs_dim(cfg) + 1
+    scale = np.append(observation_scale(cfg, float(Intersection(cfg.intersection).table[:, C_LTOT].max())), 1.0)
     pol = LearnedPolicy([(rng.normal(size=(8, D)) * 0.3, np.zeros(8)), (rng.normal(size=(1, 8)), np.zeros(1))], scale,
-                        {"note": "random", "action_map": {"speedup": 5.0, "deadzone": 0.5}})
+                        {"note": "random", "action_map": {"speedup": 5.0, "deadzone": 0.5},
+                         "observation_version": version})
     path = pol.save(tmp_path / "p.npz")
     with np.load(path, allow_pickle=False) as z:
         assert all(z[name].dtype != object for name in z.files)
     pol = LearnedPolicy.load(path)
+    assert pol.observation_version == version
+    with pytest.raises(ValueError, match=r"meta\['observation_version'\] must be 0 or 1 .*got 2"):
+        LearnedPolicy(pol.weights, pol.scale, {**pol.meta, "observation_version": 2})
+    with pytest.raises(ValueError, match=rf"observations of {D - 1} values.*observation version {version}"):
+        pol.reset(module.parallel_env(**SMALL_ENV, n_neighbors=2).config)
     # the controller's observation equals the env's (ideal channel), for every driving vehicle
-    env = cavftc_v0.parallel_env(fixed_agents=True, **SMALL_ENV)
+    env = module.parallel_env(fixed_agents=True, **SMALL_ENV)
     obs, _ = env.reset(seed=5)
     pol.reset(env.config)
     for _ in range(30):
@@ -326,3 +335,44 @@ def test_the_horizon_can_be_reported_as_a_termination():
             ends += [infos[k]["TimeLimit.truncated"] for k in np.flatnonzero(dones) if "episode" in infos[k]]
         seen[flag] = ends
     assert any(seen[False]) and seen[True] and not any(seen[True])
+
+
+def test_ppo_starts_from_a_policy_of_the_env_s_observation_and_refuses_one_that_does_not_fit(tmp_path):
+    """ppo.init_policy: the actor starts as the given policy (exported before any update it is that policy,
+    weights, scales and deterministic actions), on observation version 1; a policy the run cannot take
+    (controller-side features, another version or widths) is refused naming what differs."""
+    from cavenv.observations import obs_dim
+    from cavftc.training.ppo_trainer import build_model, export_policy
+
+    env = {**SMALL_ENV, "observation_version": 1}
+    cav = TrainConfig.from_dict({"env": env}).cav_config
+    d = obs_dim(cav) + 1
+    rng = np.random.default_rng(0)
+    scale = rng.uniform(0.5, 2.0, d)
+    meta = {"action_map": {"speedup": 5.0, "deadzone": 0.5, "brake_decel": None}, "observation_version": 1,
+            "ahead_scale": "lead"}
+    start = LearnedPolicy([(rng.normal(size=(16, d)) * 0.3, rng.normal(size=16)),
+                           (rng.normal(size=(16, 16)) * 0.3, rng.normal(size=16)),
+                           (rng.normal(size=(1, 16)) * 0.3, rng.normal(size=1))], scale, meta)
+    path = start.save(tmp_path / "start.npz")
+    cfg = _tiny(env=env, ppo={"n_steps": 8, "batch_size": 32, "n_epochs": 2, "hidden": [16, 16],
+                              "init_policy": str(path)})
+    model, vec = build_model(cfg)
+    np.testing.assert_array_equal(vec.scale, scale.astype(np.float32))
+    out = export_policy(model, cfg, 0)
+    for (W, b), (W0, b0) in zip(out.weights, start.weights, strict=True):
+        np.testing.assert_allclose(W, W0, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(b, b0, rtol=1e-6, atol=1e-7)
+    assert out.observation_version == 1 and out.ahead_scale == "lead"
+    obs = vec.reset()
+    sb3_action, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(np.clip(sb3_action, -1, 1), start.forward(obs * vec.scale), atol=1e-5)
+    for bad_meta, match in (({**meta, "route_features": True}, "controller-side route features"),
+                            ({**meta, "observation_version": 0}, "observation version 0, the env's is 1")):
+        bad = LearnedPolicy(start.weights, scale, bad_meta).save(tmp_path / "bad.npz")
+        with pytest.raises(ValueError, match=rf"^ppo.init_policy: .*bad.npz: .*{match}"):
+            build_model(_tiny(env=env, ppo={"hidden": [16, 16], "init_policy": str(bad)}))
+    with pytest.raises(ValueError, match=r"hidden widths \[16, 16\], ppo.hidden is \[8\]"):
+        build_model(_tiny(env=env, ppo={"hidden": [8], "init_policy": str(path)}))
+    with pytest.raises(ValueError, match=r"^ppo.init_policy: .*nothing.npz"):
+        build_model(_tiny(env=env, ppo={"hidden": [16, 16], "init_policy": str(tmp_path / "nothing.npz")}))

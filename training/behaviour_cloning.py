@@ -3,7 +3,9 @@ r"""Behaviour cloning of the CBF-QP into the learned set-point law h(X_j) of (18
 The teacher is :class:`cavftc.controllers.cbf_qp.CBFSafetyFilter` over the nominal controller, on the
 plant with physical limits; the student is the MLP of :mod:`cavftc.controllers.learned`, whose
 observation is the vehicle's own (:mod:`cavenv.observations`) followed by the route features of
-:mod:`cavftc.controllers.route_features` (``meta["route_features"] = true``).
+:mod:`cavftc.controllers.route_features` (``meta["route_features"] = true``), or, with the training env's
+``observation_version: 1``, the observation of ``cavftc_v1`` alone (its own route features; what the
+env gives its agents, so a PPO run in that env can start from the clone) (:func:`student_input`).
 
 **Labels.**  The teacher's set-point increment :math:`\Delta r_p` [m] is mapped into the action
 space of the :class:`~cavftc.controllers.learned.ActionMap` (d_0 = ``deadzone``, d_+ = ``speedup``, the
@@ -53,18 +55,19 @@ from cavenv.atomic_io import atomic_write
 from cavenv.config import CAVConfig
 from cavenv.controller import ControllerInput
 from cavenv.geometry import C_LTOT, Intersection
-from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, NEIGHBOUR_DIM, OWN_DIM, obs_dim, steady_lead
+from cavenv.observations import F_HAT, F_HAT_NEIGHBOUR, OWN_DIM, neighbour_dim, obs_dim, steady_lead
+from cavenv.observations import observation_scale as env_observation_scale
 from cavenv.rollout import rollout
 from cavenv.schedule import build_scenario
 from cavenv.simulator import SimParams
 from cavftc.controllers.cbf_qp import CBFSafetyFilter
-from cavftc.controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin, observation_scale
+from cavftc.controllers.learned import AHEAD, SPEED, ActionMap, LearnedPolicy, hold_margin
 from cavftc.controllers.route_features import FEATURE_SCALE, N_FEATURES
 
 from .learning_curve import evaluate, plot_learning_curve, write_evaluations, write_references
 from .train_config import TrainConfig
 
-__all__ = ["Demonstrations", "label_actions", "policy_scale", "train_cloning"]
+__all__ = ["Demonstrations", "label_actions", "policy_scale", "student_input", "train_cloning"]
 
 EPS = 1e-6  # [m]
 
@@ -83,14 +86,27 @@ def label_actions(dr_p: np.ndarray, ahead: np.ndarray, speed: np.ndarray, action
     return np.where(brake, -(d0 + beta * (1.0 - d0)), np.where(hurry, np.minimum(dr_p / speedup, 1.0), -0.5 * d0))
 
 
+def student_input(cav: CAVConfig) -> tuple[int, dict]:
+    """(input width, meta) of the student for the training env ``cav``: observation version 0 (the default)
+    reads the env's observation, the presence flag and the 14 route features of
+    :mod:`cavftc.controllers.route_features`; version 1 (``env: {observation_version: 1}``) reads the
+    observation of ``cavftc_v1`` and the presence flag only, all of which the env gives its agents."""
+    v = cav.observation_version
+    return obs_dim(cav) + 1 + (0 if v else N_FEATURES), {"route_features": v == 0, "observation_version": v}
+
+
 def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
-    """The student's fixed input scales: :func:`cavftc.controllers.learned.observation_scale` with the fault
-    estimates divided by ``fault_scale`` [m/s^2] (O(1) for a stopped car, which the diagnosis threshold
-    would make -500), then :data:`cavftc.controllers.route_features.FEATURE_SCALE`."""
-    s = observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
+    """The student's fixed input scales: those of the env's normalised observation
+    (:func:`cavenv.observations.observation_scale`) with the fault estimates divided by ``fault_scale``
+    [m/s^2] (O(1) for a stopped car, which the diagnosis threshold would make -500), 1 for the presence
+    flag, then (observation version 0) :data:`cavftc.controllers.route_features.FEATURE_SCALE`."""
+    v, K = cav.observation_version, cav.n_neighbors
+    s = env_observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
+    nd = neighbour_dim(v)
     s[F_HAT] = fault_scale
-    s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + NEIGHBOUR_DIM * cav.n_neighbors:NEIGHBOUR_DIM] = fault_scale
-    return np.concatenate([s, FEATURE_SCALE])
+    s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + nd * K:nd] = fault_scale
+    s = np.append(s, 1.0)
+    return s if v else np.concatenate([s, FEATURE_SCALE])
 
 
 class Demonstrations:
@@ -113,9 +129,9 @@ class Demonstrations:
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         self.cfg = config
         self.teacher.reset(config, seed)
-        d = obs_dim(config) + 1 + N_FEATURES
+        d, student = student_input(config)
         meta = {"action_map": {"speedup": self.action_map.speedup, "deadzone": self.action_map.deadzone,
-                               "brake_decel": self.action_map.brake_decel}, "route_features": True}
+                               "brake_decel": self.action_map.brake_decel}, **student}
         self.viewer = LearnedPolicy([(np.zeros((1, d)), np.zeros(1))], np.ones(d), meta)
         self.viewer.reset(config, seed)
         self._hold = hold_margin(config)
@@ -173,8 +189,7 @@ def collect_episodes(cfg_dict: dict, student_path: str | None, seeds: list[int])
         tr = rollout(cav_e, rec, scenario=sc)
         crashed += int((tr.status[-1] == 3).any())
     if not rec.obs:
-        d = obs_dim(cav) + 1 + N_FEATURES
-        return np.zeros((0, d), np.float32), np.zeros(0, np.float32), crashed
+        return np.zeros((0, student_input(cav)[0]), np.float32), np.zeros(0, np.float32), crashed
     return np.concatenate(rec.obs), np.concatenate(rec.labels), crashed
 
 
@@ -262,7 +277,7 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
     cav = cfg.cav_config
     scale = policy_scale(cav, cfg.cloning.fault_scale)
     meta = {"action_map": {"speedup": cfg.speedup, "deadzone": cfg.deadzone, "brake_decel": cfg.brake_decel},
-            "route_features": True, "ahead_scale": "lead", "trainer": "behaviour cloning of cbf_qp with DAgger",
+            **student_input(cav)[1], "ahead_scale": "lead", "trainer": "behaviour cloning of cbf_qp with DAgger",
             "train_config": cfg.to_dict()}
     data_O, data_A, crashed, evals = [], [], [], []
     eval_s = 0.0  # [s] spent on held-out evaluations: not training time

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from cavenv.atomic_io import write_json
+from cavenv.observations import obs_dim
 from cavenv.vector_env import CAVFTCVectorEnv
 from cavftc.controllers.learned import ActionMap, LearnedPolicy
 
@@ -58,18 +59,59 @@ class TrainResult:
     last: Path
 
 
-def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
-    """The deterministic actor of an SB3 PPO ``model`` as a numpy :class:`LearnedPolicy`."""
+def _actor_layers(model) -> list:
     import torch
 
     layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
-    layers.append(model.policy.action_net)
-    weights = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy()) for m in layers]
+    return layers + [model.policy.action_net]
+
+
+def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
+    """The deterministic actor of an SB3 PPO ``model`` as a numpy :class:`LearnedPolicy`."""
+    weights = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy())
+               for m in _actor_layers(model)]
     vec: SlotVecEnv = model.get_env()
+    v = cfg.cav_config.observation_version
     meta = {"trainer": "stable-baselines3 PPO", "seed": cfg.seed, "samples": int(samples),
-            "action_map": asdict(vec.action_map),
+            "action_map": asdict(vec.action_map), "observation_version": v,
             "train_config": cfg.to_dict(), "obs_dim": int(vec.observation_space.shape[0])}
+    init = initial_policy(cfg)
+    if init is not None:
+        meta["ahead_scale"] = init.ahead_scale
     return LearnedPolicy(weights, vec.scale.astype(np.float64), meta)
+
+
+def initial_policy(cfg: TrainConfig) -> LearnedPolicy | None:
+    """The policy ``ppo.init_policy`` that PPO starts from (None without one), checked against the run:
+    it must read what the env gives its agents (observation of the env's version and the presence
+    flag, no controller-side route features), with the run's hidden widths and action map.  Its
+    weights start the actor (:func:`build_model`), its scales divide the learner's observations
+    (:class:`SlotVecEnv`), and its ``ahead_scale`` is kept by the exported policy."""
+    path = cfg.ppo.init_policy
+    if not path:
+        return None
+    try:
+        pol = LearnedPolicy.load(path)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"ppo.init_policy: {exc}") from None
+    cav = cfg.cav_config
+    widths = [W.shape[0] for W, _ in pol.weights[:-1]]
+    problems = []
+    if pol.route_features:
+        problems.append("it reads the controller-side route features, which the env does not give its agents "
+                        "(clone with env.observation_version 1)")
+    if pol.observation_version != cav.observation_version:
+        problems.append(f"observation version {pol.observation_version}, the env's is {cav.observation_version}")
+    if len(pol.scale) != obs_dim(cav) + 1:
+        problems.append(f"{len(pol.scale)} inputs, the env gives {obs_dim(cav) + 1}")
+    if widths != list(cfg.ppo.hidden):
+        problems.append(f"hidden widths {widths}, ppo.hidden is {list(cfg.ppo.hidden)}")
+    if pol.action_map != ActionMap(cfg.speedup, cfg.deadzone, cfg.brake_decel):
+        problems.append(f"action map {asdict(pol.action_map)}, the run's is speedup {cfg.speedup}, deadzone "
+                        f"{cfg.deadzone}, brake_decel {cfg.brake_decel}")
+    if problems:
+        raise ValueError(f"ppo.init_policy: {path}: " + "; ".join(problems))
+    return pol
 
 
 def _make(cfg: TrainConfig) -> SlotVecEnv:
@@ -77,7 +119,9 @@ def _make(cfg: TrainConfig) -> SlotVecEnv:
                            scenario_pool=cfg.scenario_pool or None, normalize_actions=False,
                            scenario_hook=cfg.fault_mix)
     action_map = ActionMap(cfg.speedup, cfg.deadzone, cfg.brake_decel)
-    return SlotVecEnv(venv, action_map, cfg.ttc_weight, cfg.ttc_horizon, cfg.ttc_distance, cfg.horizon_terminal)
+    init = initial_policy(cfg)
+    return SlotVecEnv(venv, action_map, cfg.ttc_weight, cfg.ttc_horizon, cfg.ttc_distance, cfg.horizon_terminal,
+                      scale=None if init is None else init.scale)
 
 
 def build_model(cfg: TrainConfig):
@@ -95,6 +139,12 @@ def build_model(cfg: TrainConfig):
                 normalize_advantage=p.normalize_advantage, seed=cfg.seed, device="cpu", verbose=0,
                 policy_kwargs={"net_arch": {"pi": list(p.hidden), "vf": list(p.hidden)},
                                "activation_fn": torch.nn.Tanh, "log_std_init": p.log_std_init})
+    init = initial_policy(cfg)
+    if init is not None:  # the actor starts as that policy (the value net and log std as PPO's own)
+        with torch.no_grad():
+            for m, (W, b) in zip(_actor_layers(model), init.weights, strict=True):
+                m.weight.copy_(torch.as_tensor(W, dtype=m.weight.dtype))
+                m.bias.copy_(torch.as_tensor(b, dtype=m.bias.dtype))
     return model, vec
 
 

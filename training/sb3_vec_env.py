@@ -47,10 +47,11 @@ Closing-in penalty (training only)
     evaluations and the exported policy's tables report J and collisions without it.
 
 Observations are scaled by the fixed scales of :func:`cavftc.controllers.learned.observation_scale`
-and carry the presence flag last.  The action is one number a in [-1, 1] per vehicle, turned into
-Delta r_p [m] by the action map of :mod:`cavftc.controllers.learned` (a braking fraction of r*_p - p below
--d_0, an advance of at most d_+ metres above 0), with Delta r_q = 0: the same
-:class:`~cavftc.controllers.learned.ActionMap` that the exported policy runs.
+(or those given, e.g. a cloned policy's that PPO starts from) and carry the presence flag last.  The
+action is one number a in [-1, 1] per vehicle, turned into Delta r_p [m] by the action map of
+:mod:`cavftc.controllers.learned` (a braking fraction of r*_p - p below -d_0, an advance of at most d_+
+metres above 0), with Delta r_q = 0: the same :class:`~cavftc.controllers.learned.ActionMap` that the
+exported policy runs.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from cavenv.geometry import C_LTOT
 from cavenv.metrics import pair_time_to_collision
-from cavenv.observations import NEIGHBOUR_DIM, OWN_DIM
+from cavenv.observations import OWN_DIM, neighbour_dim
 from cavenv.vector_env import CAVFTCVectorEnv
 from cavftc.controllers.learned import AHEAD, SPEED, ActionMap, hold_margin, observation_scale
 
@@ -75,7 +76,8 @@ class SlotVecEnv(VecEnv):
     """SB3's view of a :class:`CAVFTCVectorEnv` (module docstring); ``num_envs`` = B x n_max."""
 
     def __init__(self, venv: CAVFTCVectorEnv, action_map: ActionMap | None = None, ttc_weight: float = 0.0,
-                 ttc_horizon: float = 3.0, ttc_distance: float = 3.0, horizon_terminal: bool = False):
+                 ttc_horizon: float = 3.0, ttc_distance: float = 3.0, horizon_terminal: bool = False,
+                 scale: np.ndarray | None = None):
         if venv.normalize_actions:
             raise ValueError("SlotVecEnv: build the vector env with normalize_actions=False (the action map gives "
                              "Delta r in metres)")
@@ -93,7 +95,12 @@ class SlotVecEnv(VecEnv):
         self.venv = venv
         self.B, self.N = venv.num_envs, venv.n_agents
         cfg = venv.config
-        self.scale = observation_scale(cfg, float(venv.params.inter.table[:, C_LTOT].max())).astype(np.float32)
+        if scale is None:
+            scale = observation_scale(cfg, float(venv.params.inter.table[:, C_LTOT].max()), cfg.observation_version)
+        elif np.shape(scale) != (venv.obs_dim + 1,):
+            raise ValueError(f"SlotVecEnv: scale: expected {venv.obs_dim + 1} scales (the observation and the presence "
+                             f"flag), got {np.shape(scale)}")
+        self.scale = np.asarray(scale, np.float32)
         lo = np.append(venv.obs_low, 0.0).astype(np.float32) / self.scale
         hi = np.append(venv.obs_high, 1.0).astype(np.float32) / self.scale
         obs_space = gymnasium.spaces.Box(lo, hi, (venv.obs_dim + 1,), np.float32)
@@ -115,9 +122,11 @@ class SlotVecEnv(VecEnv):
     def closing_in(self, obs: np.ndarray) -> np.ndarray:
         """(B, N) the sum over received neighbours ahead of max(0, 1 - tau_k / tau_0) (module docstring),
         from raw observations (B, N, obs_dim)."""
-        nb = obs[..., OWN_DIM:].reshape(self.B, self.N, -1, NEIGHBOUR_DIM).astype(np.float64)
+        cfg = self.venv.config
+        K, nd = cfg.n_neighbors, neighbour_dim(cfg.observation_version)
+        nb = obs[..., OWN_DIM:OWN_DIM + nd * K].reshape(self.B, self.N, K, nd).astype(np.float64)
         tau = pair_time_to_collision(nb[..., 0:2], nb[..., 2:4], self.ttc_distance)
-        ahead = (nb[..., 7] > 0.0) & (nb[..., 0] > 0.0)  # the follower is the one to brake
+        ahead = (nb[..., nd - 1] > 0.0) & (nb[..., 0] > 0.0)  # present (the mask, last) and ahead: the follower brakes
         near = np.maximum(0.0, 1.0 - tau / self.ttc_horizon) * ahead
         return near.sum(axis=-1)
 

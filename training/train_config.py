@@ -39,6 +39,9 @@ class PPOConfig(_Validated):
     hidden: tuple = _f((64, 64), doc="hidden layer widths of the policy and value MLPs (tanh)")
     normalize_advantage: bool = _f(False, doc="normalise advantages per minibatch (off: padding samples keep "
                                    "advantage 0, cavftc.training.sb3_vec_env)")
+    init_policy: str = _f("", doc="a learned policy file (.npz, e.g. a clone of observation version 1) whose "
+                          "weights start the actor and whose input scales the learner reads (empty: a fresh network; "
+                          "cavftc.training.ppo_trainer.initial_policy)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
