@@ -2,20 +2,21 @@
 
 The same environment, dynamics, actions, rewards, infos and views as ``cavftc_v0``; only the
 observation differs (``observation_version=1``, table in :mod:`cavenv.observations`): every
-neighbour block gains a stopped flag (crashed, or slower than 0.1 m/s as received), and 13 route
+neighbour block gains a stopped flag (crashed, or slower than 0.1 m/s as received), and 15 route
 features follow the neighbours, from the virtual lanes of the route-pair geometry the CBF-QP and the
 FTC use (:mod:`cavenv.route_pairs`): the gap and closing speed to the nearest vehicle ahead on the
-ego's own route, to the nearest vehicle on a route that meets it which is reserved to pass first
-(the ego yields; with how far the ego is from that conflict and whether the other car is in it),
-and to the nearest one reserved after it (it yields to the ego).  The observation has
-``11 + 9 K + 13`` entries (K = ``n_neighbors``; 60 at the default K = 4);
+ego's own route and to the most urgent vehicle on a route that meets it which is reserved to pass
+first (the ego yields; with how far the ego is from that conflict and whether the other car is in
+it), each with its braking-distance margin (the CBF-QP's barrier), and to the nearest one reserved
+after it (it yields to the ego).  The observation has
+``11 + 9 K + 15`` entries (K = ``n_neighbors``; 62 at the default K = 4);
 ``normalize_observations=True`` divides them by fixed scales, as in v0.
 
 >>> from cavenv import cavftc_v1
 >>> env = cavftc_v1.parallel_env()
 >>> obs, infos = env.reset(seed=0)
 >>> env.observation_space("cav_0").shape
-(60,)
+(62,)
 
 Version History
     * v1: the observation of version 1 (PettingZoo versions an env whose observation changes;

@@ -24,7 +24,7 @@ index  name             unit    meaning
        mask             -       1 if slot k holds a vehicle, else 0 (then the slot is all 0)
 =====  ===============  ======  =======================================================
 
-**Version 1** (``observation_version=1``, :mod:`cavenv.cavftc_v1`; ``obs_dim = 11 + 9 K + 13``): each
+**Version 1** (``observation_version=1``, :mod:`cavenv.cavftc_v1`; ``obs_dim = 11 + 9 K + 15``): each
 neighbour block gains a flag before its mask, and a block of route features follows the neighbours:
 
 =========  ===============  ======  ===================================================
@@ -37,15 +37,17 @@ R+0        own              -       1 if a vehicle is ahead on the ego's own rou
 R+1        own_gap          m       its gap p_j - p_i - G (G the virtual-lane gap of one route)
 R+2        own_closing      m/s     p_dot_i - p_dot_j (positive: closing in)
 R+3        own_stopped      -       1 if it is crashed or stopped
-R+4        yield            -       1 if the ego yields to a vehicle on a route that meets its own
-R+5        yield_gap        m       u_j - u_i - G_ab in their virtual lane, of the nearest such vehicle
-R+6        yield_closing    m/s     p_dot_i - p_dot_j
-R+7        yield_stopped    -       1 if it is crashed or stopped
-R+8        yield_to_zone    m       z_lo_ab - u_i: how far the ego is from where it can touch j's path
-R+9        yield_in_zone    -       1 if j has reached its own zone (u_j >= z_lo_ba)
-R+10       lead             -       1 if a vehicle on a route that meets its own yields to the ego
-R+11       lead_gap         m       u_i - u_j - G_ba, of the nearest such vehicle
-R+12       lead_closing     m/s     p_dot_j - p_dot_i
+R+4        own_margin       m       the braking-distance margin h_lane = gap - (phi_i - phi_j)_+
+R+5        yield            -       1 if the ego yields to a vehicle on a route that meets its own
+R+6        yield_gap        m       u_j - u_i - G_ab in their virtual lane
+R+7        yield_closing    m/s     p_dot_i - p_dot_j
+R+8        yield_stopped    -       1 if it is crashed or stopped
+R+9        yield_margin     m       max(h_lane, h_zone), h_zone = z_lo_ab - 0.25 - u_i - phi_i
+R+10       yield_to_zone    m       z_lo_ab - u_i: how far the ego is from where it can touch j's path
+R+11       yield_in_zone    -       1 if j has reached its own zone (u_j >= z_lo_ba)
+R+12       lead             -       1 if a vehicle on a route that meets its own yields to the ego
+R+13       lead_gap         m       u_i - u_j - G_ba, of the nearest such vehicle
+R+14       lead_closing     m/s     p_dot_j - p_dot_i
 =========  ===============  ======  ===================================================
 
 with R = 11 + 9 K.  The virtual lanes are the shared route-pair geometry of
@@ -58,10 +60,15 @@ the ego but already a full gap ahead of it (u_j - u_i >= G_ab) -- the order of t
 lanes once a planned leader has fallen behind -- while j has not cleared its zone
 (u_j <= z_hi_ba + D) and the ego has not passed its own (u_i <= z_hi_ab); j yields to the ego
 otherwise (not a wreck), while the ego has not cleared its zone (u_i <= z_hi_ab + D) and j has not
-passed its own.  Of each group the vehicle with the smallest gap is reported (zeros and flag 0 where
-there is none).  Other vehicles enter as received (the neighbours' rule: on the road, newest message
-at most ``channel.max_age`` old, within ``v2v_range``), the ego as it measures itself; positions p
-are along each one's route, the gaps' sign says overlap (< 0: closer than the virtual lane allows).
+passed its own.  The margins are the CBF-QP's braking-distance barriers
+(:mod:`cavftc.controllers.cbf_qp`) with one braking b = ``vehicle.max_brake`` for both cars:
+phi = p_dot^2 / (2 b) [m] (0 for a wreck); h >= 0 says the ego, braking at b, stays a gap behind j
+braking at b (or, for h_zone, stops before its conflict zone).  Of the own and the yield group the
+vehicle with the smallest margin is reported, of the lead group the one with the smallest gap
+(zeros and flag 0 where there is none).  Other vehicles enter as received (the neighbours' rule: on
+the road, newest message at most ``channel.max_age`` old, within ``v2v_range``), the ego as it
+measures itself; positions p are along each one's route, the gaps' sign says overlap (< 0: closer
+than the virtual lane allows).
 
 **Normalised observations** (``normalize_observations=True`` on every view of :mod:`cavenv.cavftc_v0`):
 each entry divided by a fixed scale of the config (:func:`observation_scale`), so that all are O(1):
@@ -88,14 +95,14 @@ from numba import njit, prange
 
 from .config import CAVConfig
 from .geometry import C_LIN, C_LTOT, route_pose
-from .route_pairs import footprint_lanes
+from .route_pairs import GEOMETRY_STEP, footprint_lanes
 from .schedule import setpoint_p, time_to_reach
 from .status import CRASHED, DRIVING, WAITING, coupled_predecessor
 
 OWN_DIM = 11
 NEIGHBOUR_DIM = 8      # version 0's neighbour block
 NEIGHBOUR_DIM_V1 = 9   # version 1's: a stopped flag before the mask
-ROUTE_DIM = 13         # version 1's route features
+ROUTE_DIM = 15         # version 1's route features
 STOPPED_SPEED = 0.1    # [m/s] a received speed below this reads "stopped"
 NO_LANES = np.zeros((0, 0, 0))  # the route geometry argument of a version-0 build
 
@@ -111,15 +118,16 @@ def obs_dim(cfg: CAVConfig, version: int | None = None) -> int:
     return OWN_DIM + neighbour_dim(v) * cfg.n_neighbors + (ROUTE_DIM if v else 0)
 
 
-def route_geometry(cfg: CAVConfig, version: int | None = None) -> tuple[np.ndarray, float]:
+def route_geometry(cfg: CAVConfig, version: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The route-pair geometry a build of ``cfg``'s observation (of ``cfg.observation_version`` unless
     ``version``) takes: (4, R, R) (reference points, gaps, zone_lo, zone_hi [m] of
-    :func:`cavenv.route_pairs.conflict_lanes`) and the touching distance D [m]; :data:`NO_LANES` for
-    version 0."""
+    :func:`cavenv.route_pairs.conflict_lanes`) and (2,) the touching distance D [m] and the braking
+    b = ``vehicle.max_brake`` [m/s^2] of the margins; :data:`NO_LANES` for version 0."""
     if (cfg.observation_version if version is None else version) == 0:
-        return NO_LANES, 0.0
+        return NO_LANES, np.zeros(2)
     lanes, touch = footprint_lanes(cfg)
-    return np.ascontiguousarray(np.stack([lanes.ref, lanes.gap, lanes.zone_lo, lanes.zone_hi])), touch
+    return (np.ascontiguousarray(np.stack([lanes.ref, lanes.gap, lanes.zone_lo, lanes.zone_hi])),
+            np.array([touch, cfg.vehicle.max_brake]))
 
 
 F_HAT = 9  # index of the own fault estimate, and of a neighbour's within its block
@@ -139,7 +147,7 @@ def observation_scale(cfg: CAVConfig, route_length: float, version: int | None =
     own = [route_length, 1.0, M, 1.0, steady_lead(cfg), 1.0, route_length, route_length, cfg.horizon, f, 1.0]
     rng = min(cfg.v2v_range, route_length)
     nb = [rng, rng, M, M, f, 1.0, max(cfg.channel.max_age, cfg.dt)] + [1.0] * (neighbour_dim(version) - 7)
-    route = [1.0, rng, M, 1.0, 1.0, rng, M, 1.0, rng, 1.0, 1.0, rng, M] if version else []
+    route = [1.0, rng, M, 1.0, rng, 1.0, rng, M, 1.0, rng, rng, 1.0, 1.0, rng, M] if version else []
     assert len(own) == OWN_DIM and len(route) in (0, ROUTE_DIM)
     return np.array(own + nb * cfg.n_neighbors + route)
 
@@ -158,9 +166,9 @@ def obs_bounds(cfg: CAVConfig, route_length_max: float) -> tuple[np.ndarray, np.
     nb_hi = np.array([P, P, 2 * V, 2 * V, F, 1.0, cfg.channel.max_age] + [1.0] * flags)
     nb_lo = np.array([-P, -P, -2 * V, -2 * V, -F, 0.0, 0.0] + [0.0] * flags)
     route_hi, route_lo = np.zeros(0), np.zeros(0)
-    if cfg.observation_version:  # own (flag, gap, closing, stopped), yield (the same, to_zone, in_zone), lead
-        route_hi = np.array([1.0, P, 2 * V, 1.0] * 2 + [P, 1.0] + [1.0, P, 2 * V])
-        route_lo = np.array([0.0, -P, -2 * V, 0.0] * 2 + [-P, 0.0] + [0.0, -P, -2 * V])
+    if cfg.observation_version:  # own (flag, gap, closing, stopped, margin), yield (the same, to_zone, in_zone), lead
+        route_hi = np.array([1.0, P, 2 * V, 1.0, P] * 2 + [P, 1.0] + [1.0, P, 2 * V])
+        route_lo = np.array([0.0, -P, -2 * V, 0.0, -2 * P] * 2 + [-P, 0.0] + [0.0, -P, -2 * V])
     hi = np.concatenate([own_hi, np.tile(nb_hi, cfg.n_neighbors), route_hi]).astype(np.float32)
     lo = np.concatenate([own_lo, np.tile(nb_lo, cfg.n_neighbors), route_lo]).astype(np.float32)
     return lo, hi
@@ -177,11 +185,13 @@ def _plane_state(x, y, h, v_p, v_q, out, row):
 
 
 @njit(cache=True)
-def _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y, row, base):
+def _route_features(i, Y, status, route, phases, lanes, consts, dist, ideal, rx_y, row, base):
     """Version 1's route block (module docstring) of ego ``i`` into ``row[base:base + ROUTE_DIM]``
-    (zeros on entry), over the vehicles j heard within range (``dist[j]`` finite)."""
+    (zeros on entry), over the vehicles j heard within range (``dist[j]`` finite); ``consts`` = (D, b)."""
+    touch, two_b = consts[0], 2.0 * consts[1]
     a = route[i]
     pi, vi = Y[i, 0], Y[i, 2]
+    stop_i = vi * vi / two_b  # the ego's braking distance at b [m]
     best_own, best_yield, best_lead = np.inf, np.inf, np.inf
     for j in range(Y.shape[0]):
         if not dist[j] < np.inf:
@@ -195,11 +205,13 @@ def _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y
         else:
             pj, vj = rx_y[i, j, 0], rx_y[i, j, 2]
         stopped = 1.0 if status[j] == CRASHED or abs(vj) < STOPPED_SPEED else 0.0
+        phi = max(stop_i - (0.0 if status[j] == CRASHED else vj * vj / two_b), 0.0)
         if b == a:
             gap = pj - pi - g_ab
-            if pj > pi and gap < best_own:
-                best_own = gap
+            if pj > pi and gap - phi < best_own:
+                best_own = gap - phi
                 row[base + 0], row[base + 1], row[base + 2], row[base + 3] = 1.0, gap, vi - vj, stopped
+                row[base + 4] = gap - phi
             continue
         ui, uj = pi - lanes[0, a, b], pj - lanes[0, b, a]
         g_ba = lanes[1, b, a]
@@ -210,27 +222,29 @@ def _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y
             j_first = uj - ui >= g_ab  # reserved after the ego, but already a full gap ahead of it
         if j_first:
             gap = uj - ui - g_ab
-            if uj <= lanes[3, b, a] + touch and ui <= lanes[3, a, b] and gap < best_yield:
-                best_yield = gap
-                row[base + 4], row[base + 5], row[base + 6], row[base + 7] = 1.0, gap, vi - vj, stopped
-                row[base + 8] = lanes[2, a, b] - ui
-                row[base + 9] = 1.0 if lanes[2, b, a] <= uj else 0.0
+            margin = max(gap - phi, lanes[2, a, b] - GEOMETRY_STEP - ui - stop_i)  # max(h_lane, h_zone)
+            if uj <= lanes[3, b, a] + touch and ui <= lanes[3, a, b] and margin < best_yield:
+                best_yield = margin
+                row[base + 5], row[base + 6], row[base + 7], row[base + 8] = 1.0, gap, vi - vj, stopped
+                row[base + 9] = margin
+                row[base + 10] = lanes[2, a, b] - ui
+                row[base + 11] = 1.0 if lanes[2, b, a] <= uj else 0.0
         elif status[j] != CRASHED:
             gap = ui - uj - g_ba
             if ui <= lanes[3, a, b] + touch and uj <= lanes[3, b, a] and gap < best_lead:
                 best_lead = gap
-                row[base + 10], row[base + 11], row[base + 12] = 1.0, gap, vj - vi
+                row[base + 12], row[base + 13], row[base + 14] = 1.0, gap, vj - vi
 
 
 @njit(cache=True)
 def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
-                       v2v_range, rx_s, rx_y, max_age, lanes, touch, out, pose):
+                       v2v_range, rx_s, rx_y, max_age, lanes, consts, out, pose):
     """Fill ``out`` (N, obs_dim) for one scenario at step k (rows of vehicles not yet entered are
     zero) and ``pose`` (N, 3) with the plane poses the vehicles measure.
 
     ``Y`` (N, 4) are the measured states; ``rx_s`` (N, N) / ``rx_y`` (N, N, 4) what each
     vehicle has received from each other (empty arrays: the ideal channel, Y itself).  ``lanes``
-    and ``touch``: :func:`route_geometry` (:data:`NO_LANES`: version 0's layout, else version 1's).
+    and ``consts``: :func:`route_geometry` (:data:`NO_LANES`: version 0's layout, else version 1's).
     """
     v1 = lanes.shape[0] > 0
     nd = NEIGHBOUR_DIM_V1 if v1 else NEIGHBOUR_DIM
@@ -280,7 +294,7 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
             if d <= v2v_range:
                 dist[j] = d
         if v1 and status[i] == DRIVING:
-            _route_features(i, Y, status, route, phases, lanes, touch, dist, ideal, rx_y, row,
+            _route_features(i, Y, status, route, phases, lanes, consts, dist, ideal, rx_y, row,
                             OWN_DIM + nd * n_neighbors)
         c, s = np.cos(pose[i, 2]), np.sin(pose[i, 2])
         vxi, vyi = own[i, 2], own[i, 3]
@@ -311,11 +325,11 @@ def build_observations(Y, status, route, table, phases, pred, f_hat, detected, k
 
 @njit(cache=True, parallel=True)
 def build_observations_batch(Y, status, route, table, phases, pred, f_hat, detected, k, dt, kp, kd, kc, n_neighbors,
-                             v2v_range, rx_s, rx_y, max_age, lanes, touch, rows, out, pose):
+                             v2v_range, rx_s, rx_y, max_age, lanes, consts, rows, out, pose):
     """:func:`build_observations` for the scenarios b with ``rows[b]`` of a batch, in parallel:
     ``Y`` (B, N, 4), ``status`` ... ``detected`` (B, N), ``k`` (B,) per-scenario steps, ``rx_s``
     (B, N + 1, N) / ``rx_y`` (B, N + 1, N, 4) the channel state (row N the coordinator, not
-    used; empty arrays (B, 0, 0): the ideal channel), ``lanes`` / ``touch`` as there, ``out``
+    used; empty arrays (B, 0, 0): the ideal channel), ``lanes`` / ``consts`` as there, ``out``
     (B, N, obs_dim) (float32 is fine) and ``pose`` (B, N, 3)."""
     ideal = rx_s.shape[1] == 0
     for b in prange(Y.shape[0]):
@@ -326,4 +340,4 @@ def build_observations_batch(Y, status, route, table, phases, pred, f_hat, detec
         else:
             rs, ry = rx_s[b, :-1], rx_y[b, :-1]
         build_observations(Y[b], status[b], route[b], table, phases[b], pred[b], f_hat[b], detected[b], k[b], dt,
-                           kp, kd, kc, n_neighbors, v2v_range, rs, ry, max_age, lanes, touch, out[b], pose[b])
+                           kp, kd, kc, n_neighbors, v2v_range, rs, ry, max_age, lanes, consts, out[b], pose[b])

@@ -163,7 +163,7 @@ def test_a_clone_of_observation_version_1_reads_what_cavftc_v1_gives_its_agents(
     result = train_cloning(cfg, tmp_path / "v1", progress=False)
     policy = LearnedPolicy.load(result.policy)
     assert policy.observation_version == 1 and not policy.route_features
-    assert len(policy.scale) == obs_dim(cfg.cav_config) + 1 == 61
+    assert len(policy.scale) == obs_dim(cfg.cav_config) + 1 == 63
     env = cavftc_v1.parallel_env(cfg.cav_config, fixed_agents=True)
     obs, _ = env.reset(seed=3)
     policy.reset(env.config)

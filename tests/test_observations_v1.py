@@ -30,6 +30,7 @@ LANES = conflict_lanes(CFG)
 NS, ES = INTER.route_index("N", "straight"), INTER.route_index("E", "straight")
 K = CFG.n_neighbors
 R = OWN_DIM + NEIGHBOUR_DIM_V1 * K  # where the route block starts
+B = CFG.vehicle.max_brake  # [m/s^2] the braking of the margins
 STOP = {"faults": [{"vehicle": 6, "onset": 5.0, "kind": "stop"}], "horizon": 30.0, "max_delta_r": 1000.0}
 
 
@@ -56,7 +57,7 @@ def _observe(route, p, v, status=None, plan_p=None):
 
 
 def test_the_layout_is_version_0_plus_flags_and_the_route_block():
-    assert obs_dim(CFG) == OWN_DIM + 9 * K + ROUTE_DIM == 60 and obs_dim(CFG, 0) == OWN_DIM + NEIGHBOUR_DIM * K
+    assert obs_dim(CFG) == OWN_DIM + 9 * K + ROUTE_DIM == 62 and obs_dim(CFG, 0) == OWN_DIM + NEIGHBOUR_DIM * K
     assert len(observation_scale(CFG, 300.0)) == obs_dim(CFG) and len(observation_scale(CFG, 300.0, 0)) == 43
     with pytest.raises(ValueError, match=r"^observation_version: 2 is not one of \[0, 1\]"):
         CAVConfig(observation_version=2)
@@ -67,8 +68,8 @@ def test_the_layout_is_version_0_plus_flags_and_the_route_block():
 def test_own_route_leader_stopped_ahead_known_answer():
     out = _observe([NS, NS], [150.0, 170.0], [10.0, 0.0])
     g = LANES.gap[NS, NS]
-    np.testing.assert_allclose(out[0, R:R + 4], [1.0, 20.0 - g, 10.0, 1.0])
-    assert not out[0, R + 4:].any()  # nobody on a crossing route
+    np.testing.assert_allclose(out[0, R:R + 5], [1.0, 20.0 - g, 10.0, 1.0, 20.0 - g - 10.0 ** 2 / (2 * B)])
+    assert not out[0, R + 5:].any()  # nobody on a crossing route
     assert out[0, OWN_DIM + 7] == 1.0 and out[0, OWN_DIM + 8] == 1.0  # nearest neighbour: stopped, present
     assert not out[1, R:].any()  # the leader follows nobody (the follower behind is on its own route)
     assert out[1, OWN_DIM + 7] == 0.0  # ... and its neighbour drives
@@ -80,12 +81,14 @@ def test_a_crossing_car_reserved_first_is_yielded_to_and_one_reserved_after_yiel
     p = [ca - 40.0, cb - 30.0, cb - 100.0]
     out = _observe([NS, ES, ES], p, [10.0, 10.0, 10.0])
     u0, u1, u2 = -40.0, -30.0, -100.0
-    np.testing.assert_allclose(out[0, R + 4:R + 10], [1.0, u1 - u0 - LANES.gap[NS, ES], 0.0, 0.0,
+    gap = u1 - u0 - LANES.gap[NS, ES]
+    zone = LANES.zone_lo[NS, ES] - 0.25 - u0 - 10.0 ** 2 / (2 * B)  # it can still stop before its zone
+    np.testing.assert_allclose(out[0, R + 5:R + 12], [1.0, gap, 0.0, 0.0, max(gap, zone),
                                                         LANES.zone_lo[NS, ES] - u0, 0.0])
-    np.testing.assert_allclose(out[0, R + 10:R + 13], [1.0, u0 - u2 - LANES.gap[ES, NS], 0.0])
+    np.testing.assert_allclose(out[0, R + 12:R + 15], [1.0, u0 - u2 - LANES.gap[ES, NS], 0.0])
     # car 1 (reserved first) yields to nobody on NS; the ego is reserved after it
-    np.testing.assert_allclose(out[1, R + 10:R + 13], [1.0, u1 - u0 - LANES.gap[ES, NS], 0.0])
-    assert out[1, R + 4] == 0.0
+    np.testing.assert_allclose(out[1, R + 12:R + 15], [1.0, u1 - u0 - LANES.gap[ES, NS], 0.0])
+    assert out[1, R + 5] == 0.0
 
 
 def test_a_planned_leader_fallen_a_gap_behind_no_longer_leads():
@@ -93,24 +96,26 @@ def test_a_planned_leader_fallen_a_gap_behind_no_longer_leads():
     # car 1 has fallen 55 m behind its plan, which still passes its point first (0.5 s, the ego's 2 s),
     # but the ego is 20 m from its own point, car 1 60 m: the ego is a full gap past it
     out = _observe([NS, ES], [ca - 20.0, cb - 60.0], [10.0, 10.0], plan_p=[ca - 20.0, cb - 5.0])
-    assert out[0, R + 4] == 0.0  # not yielded to
-    np.testing.assert_allclose(out[0, R + 10:R + 13], [1.0, -20.0 + 60.0 - LANES.gap[ES, NS], 0.0])
+    assert out[0, R + 5] == 0.0  # not yielded to
+    np.testing.assert_allclose(out[0, R + 12:R + 15], [1.0, -20.0 + 60.0 - LANES.gap[ES, NS], 0.0])
     # nearer (5 m apart, less than the gap G, 7.75 m) it still leads: the ego yields
     out = _observe([NS, ES], [ca - 20.0, cb - 25.0], [10.0, 10.0], plan_p=[ca - 20.0, cb - 5.0])
-    assert LANES.gap[ES, NS] > 5.0 and out[0, R + 4] == 1.0 and out[0, R + 10] == 0.0
-    assert out[0, R + 5] == pytest.approx(-5.0 - LANES.gap[NS, ES])
+    assert LANES.gap[ES, NS] > 5.0 and out[0, R + 5] == 1.0 and out[0, R + 12] == 0.0
+    assert out[0, R + 6] == pytest.approx(-5.0 - LANES.gap[NS, ES])
     # and without the lag the same positions make the ego first: car 1 then yields
     out = _observe([NS, ES], [ca - 20.0, cb - 60.0], [10.0, 0.0])  # plans at the points: 2 s, 60 s
-    assert out[0, R + 4] == 0.0  # not yielded to
-    np.testing.assert_allclose(out[0, R + 10:R + 13], [1.0, -20.0 + 60.0 - LANES.gap[ES, NS], -10.0])
+    assert out[0, R + 5] == 0.0  # not yielded to
+    np.testing.assert_allclose(out[0, R + 12:R + 15], [1.0, -20.0 + 60.0 - LANES.gap[ES, NS], -10.0])
 
 
 def test_a_wreck_is_yielded_to_until_the_ego_is_a_gap_past_it():
     ca, cb = LANES.ref[NS, ES], LANES.ref[ES, NS]
     # the wreck stands in its zone at its reference point; it would be planned after the ego
     out = _observe([NS, ES], [ca - 50.0, cb], [10.0, 0.0], status=[DRIVING, CRASHED])
-    np.testing.assert_allclose(out[0, R + 4:R + 10], [1.0, 0.0 + 50.0 - LANES.gap[NS, ES], 10.0, 1.0,
-                                                        LANES.zone_lo[NS, ES] + 50.0, 1.0])
+    gap, phi = 50.0 - LANES.gap[NS, ES], 10.0 ** 2 / (2 * B)
+    margin = max(gap - phi, LANES.zone_lo[NS, ES] - 0.25 + 50.0 - phi)
+    np.testing.assert_allclose(out[0, R + 5:R + 12], [1.0, gap, 10.0, 1.0, margin, LANES.zone_lo[NS, ES] + 50.0,
+                                                        1.0])
     past = _observe([NS, ES], [ca + LANES.gap[ES, NS] + 1.0, cb], [10.0, 0.0], status=[DRIVING, CRASHED])
     assert not past[0, R:].any()  # past it by a full gap (and past its own zone): nothing to yield to
 
@@ -142,7 +147,7 @@ def test_version_1_keeps_version_0s_entries_and_its_values_stay_in_the_space():
                 np.testing.assert_array_equal(x0[b0:b0 + 7], x1[b1:b1 + 7])
                 assert x0[b0 + 7] == x1[b1 + 8]  # the mask, last in either block
                 stopped += int(x1[b1 + 7])
-            yielding += int(x1[R + 4])
+            yielding += int(x1[R + 5])
     assert stopped > 0 and yielding > 0  # the stopped car is seen, and crossings are
 
 
@@ -167,6 +172,8 @@ def test_normalised_version_1_is_the_raw_one_divided_by_its_scales():
 
 
 def test_the_batched_view_builds_the_same_version_1_observation():
+    gym_view = cavftc_v1.vector_env(num_scenarios=2, seed=11, **STOP)
+    assert gym_view.single_observation_space.shape == (obs_dim(CFG) + 1,)  # the presence flag last
     venv = cavftc_v1.batched_env(num_envs=2, seed=11, **STOP)
     vobs, vinfo = venv.reset()
     assert venv.obs_dim == obs_dim(CFG)

@@ -276,9 +276,11 @@ def test_fixed_time_light_agrees_with_sumo_below_capacity():
 
 
 def test_all_way_stop_capacity_agrees_with_sumo():
-    """Past capacity (0.56 veh/s of demand) the throughput is the capacity: within 20 % of SUMO's
+    """Past both capacities (0.72 veh/s of demand, 43 veh/min: at 0.56 SUMO's all-way stop still passed
+    all but 4 % of the schedulers preset's demand) the throughput is the capacity: within 20 % of SUMO's
     ``allway_stop`` junction (conflicts resolved where paths cross, in both)."""
-    ours, sumo = _side_by_side("all_way_stop", 0.14, (11,))
+    ours, sumo = _side_by_side("all_way_stop", 0.18, (11,))
+    assert max(ours["throughput_veh_per_min"], sumo["throughput_veh_per_min"]) < 0.95 * 0.18 * 4 * 60  # saturated
     assert ours["throughput_veh_per_min"] == pytest.approx(sumo["throughput_veh_per_min"], rel=0.20)
     assert ours["throughput_veh_per_min"] > 25.0  # the old box-occupancy rule gave 17-18 veh/min
 
