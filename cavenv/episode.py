@@ -212,12 +212,13 @@ def info_table(acc, X, status, pose, out):
 
 
 @njit(cache=True)
-def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neighbors, rx_s, rx_y, lanes, touch,
+def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neighbors, rx_s, rx_y, lanes, consts,
                 work, scale, obs, pose):
     """The observations of one scenario at physics step ``k`` into ``obs`` (N, D) float32, and the measured
     poses into ``pose`` (N, 3): :func:`cavenv.observations.build_observations` of the measured states
     ``Y`` (N, 4), the diagnosis in ``est`` (N, E) and the channel's ``rx_s`` / ``rx_y`` (the vehicles' own
-    rows; empty: the ideal channel) into ``work`` (N, obs_dim) float64, then each entry rounded to float32
+    rows; empty: the ideal channel) and the route geometry ``lanes`` / ``consts`` of
+    :func:`cavenv.observations.route_geometry` into ``work`` (N, obs_dim) float64, then each entry rounded to float32
     and divided by ``scale`` (obs_dim,) float32 (empty: not normalised).  With D = obs_dim + 1 (the
     fixed-agent view) the last column is the presence flag, 1 for a driving vehicle, and every other
     vehicle's row is zero.  ``par`` / ``cpar``: :class:`cavenv.simulator.SimParams`' scalars and channel."""
@@ -228,7 +229,7 @@ def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neig
         f_hat[i] = est[i, E_FHAT]
         detected[i] = np.isfinite(est[i, E_DETECTED])
     build_observations(Y, status, route, table, phases, pred, f_hat, detected, k, par[P_DT], par[P_KP], par[P_KD],
-                       par[P_KC], n_neighbors, cpar[C_RANGE], rx_s, rx_y, cpar[C_MAX_AGE], lanes, touch, work, pose)
+                       par[P_KC], n_neighbors, cpar[C_RANGE], rx_s, rx_y, cpar[C_MAX_AGE], lanes, consts, work, pose)
     presence = obs.shape[1] > n_obs
     scaled = scale.shape[0] > 0
     for i in range(N):
@@ -244,7 +245,7 @@ def observe_one(Y, status, route, table, phases, pred, est, k, par, cpar, n_neig
 
 @njit(cache=True)
 def _settle_and_observe(acc, status_before, carry, carrying, weights, rewards, terminated, X, status, Y, est, k,
-                        route, table, phases, pred, par, cpar, n_neighbors, lanes, touch, rx_s, rx_y, work, scale, obs,
+                        route, table, phases, pred, par, cpar, n_neighbors, lanes, consts, rx_s, rx_y, work, scale, obs,
                         pose, info):
     """What follows the kernel in an env step of a batch of one at physics step ``k`` (after the step):
     :func:`settle_step`, then :func:`observe_one` and :func:`info_table` of the new state; returns whether
@@ -252,7 +253,7 @@ def _settle_and_observe(acc, status_before, carry, carrying, weights, rewards, t
     compiled function that calls it is compiled with it, which costs a fresh install 30 s more."""
     now = settle_step(acc, status_before, status, carry, carrying, weights, rewards, terminated)
     observe_one(Y[0], status[0], route[0], table, phases[0], pred[0], est[0], k, par, cpar, n_neighbors, rx_s, rx_y,
-                lanes, touch, work, scale, obs, pose)
+                lanes, consts, work, scale, obs, pose)
     info_table(acc[0], X[0], status[0], pose, info)
     return now
 

@@ -78,7 +78,7 @@ the loop's steady lead at M, (k_d/k_p) M [m] (:func:`steady_lead`: 26.8 m with t
 ``vehicle.max_brake`` [m/s^2] (a fault as large as the brakes reads 1; the diagnosis saturates
 estimates at ``f_max``, so they stay within f_max / max_brake); neighbour offsets by
 min(``v2v_range``, L) [m]; message ages by ``channel.max_age`` [s]; flags by 1; in version 1 the
-route gaps by min(``v2v_range``, L) [m] and the closing speeds by M.  The observation
+route gaps, margins and distances by min(``v2v_range``, L) [m] and the closing speeds by M.  The observation
 space's bounds are divided by the same scales.  One entry is O(1) only while the car follows its
 plan: r*_p - p grows while a car is held behind it (a car standing behind a wreck reads about 0.5
 more per second: 13.5 after 25 s).

@@ -34,7 +34,8 @@ ordered pair of routes (a, b):
   different entry lanes whose zones overlap the box span of each (a signal phase must not hold
   both; cars of one entry lane queue and the reservation's footprint check keeps them apart).
 * The CBF-QP (:mod:`cavftc.controllers.cbf_qp`) reads the whole geometry, for its own
-  ``n_circles`` and ``margin`` (the shared one at its defaults).
+  ``n_circles`` and ``margin`` (the shared one at its defaults), and so do the route features of
+  the observation of version 1 (:mod:`cavenv.observations`, ``cavftc_v1``).
 
 One sampling (0.25 m), one cover and one clearance for all three; the reservation itself checks
 the exact footprint rectangles on its time grid (:mod:`cavenv.schedule.conflict_grid`), which
