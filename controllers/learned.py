@@ -96,7 +96,8 @@ from cavenv.status import CRASHED, DRIVING, WAITING
 
 from .route_features import N_FEATURES, RouteFeatures
 
-# README, "Learned baseline": the shipped policy (behaviour cloning of the CBF-QP) and the PPO one
+# README, "Learned baseline": the shipped policy (behaviour cloning of the CBF-QP, controller-side route features)
+# and the PPO one (configs/train/default.yaml: PPO from a clone, on the observation of cavftc_v1)
 SHIPPED_POLICY = Path(__file__).resolve().parent / "policies" / "cloned_default.npz"
 PPO_POLICY = Path(__file__).resolve().parent / "policies" / "ppo_default.npz"
 FORMAT = "cavftc-mlp-policy-v2"  # v2: one output, the braking-fraction action map

@@ -20,7 +20,8 @@ name                   controller
 ``oracle_brake``       :class:`~cavftc.controllers.oracle_brake.OracleBrake` (the bound of unavoidable
                        collisions)
 ``learned``            the shipped policy, :meth:`~cavftc.controllers.learned.LearnedPolicy.shipped`
-``learned_ppo``        the PPO policy without route features (:data:`~cavftc.controllers.learned.PPO_POLICY`)
+``learned_ppo``        the PPO policy (:data:`~cavftc.controllers.learned.PPO_POLICY`): PPO from a clone of the
+                       CBF-QP, both on the env's observation of ``cavftc_v1`` (``configs/train/default.yaml``)
 ``learned_shielded``   the shipped policy under the CBF-QP filter (its Delta r filtered as the nominal's)
 =====================  ==================================================================================
 """

@@ -153,7 +153,8 @@ def _parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train the set-point law h(X_j) of (18) by PPO or by cloning the CBF-QP "
                         "(the config's method; needs the 'rl' extra)")
     tr.add_argument("--config", type=_train_config_file, default="default",
-                    help="training YAML or preset name: default (PPO, the default), cloning")
+                    help="training YAML or preset name: default (the default: cloning of the CBF-QP on "
+                         "cavftc_v1's observation, then PPO from the clone; ~29 min), cloning (the shipped clone)")
     tr.add_argument("--out", type=_out_folder, default=Path("out/train"), help="output folder (default out/train)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
 
@@ -222,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
             except ImportError as exc:
                 raise ValueError(f"needs the 'rl' extra (torch, stable-baselines3): {exc}") from None
             result = train(args.config, args.out, resume=args.resume)
-            print(f"trained on {result.samples:,} samples in {result.seconds / 60:.1f} min "
+            start = f"from the clone in {args.out / 'cloning'} " if args.config.ppo.init_policy == "cloning" else ""
+            print(f"trained {start}on {result.samples:,} samples in {result.seconds / 60:.1f} min "
                   f"({100 * result.env_share:.0f} % in the environment, {100 * result.padded_share:.0f} % padding); "
                   f"best policy: {result.best}")
         elif args.command == "warmup":

@@ -83,6 +83,7 @@ import math
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 import time
 import warnings
@@ -280,22 +281,46 @@ class SweepInterrupted(KeyboardInterrupt):
         self.done, self.total = done, total
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int) -> None:
     """Pool initializer: one BLAS and one numba thread in the worker, Ctrl-C left to the parent (which stops
     the pool), a thread lock for tqdm's bars (its default is a multiprocessing lock, which a stopped
     worker would leave registered: "leaked semaphore objects" at exit), and a watch on the parent: a
-    worker whose sweep was killed (``kill``, the OOM killer), so that nobody stops the pool, exits within
-    ORPHAN_POLL seconds instead of waiting for work forever."""
+    worker whose sweep was killed (``kill``, the OOM killer), so that nobody stops the pool, exits at once
+    (Linux: :func:`_die_with_parent`) or within ORPHAN_POLL seconds instead of waiting for work forever.
+    ``parent`` is the sweep's process id as the sweep gave it: a worker still importing when the sweep was
+    killed has been handed to another parent before its first look."""
     import numba
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     tqdm.set_lock(threading.RLock())
     numba.set_num_threads(1)
     threadpool_limits(1)
-    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True, name="orphan-watch").start()
+    _die_with_parent(parent)
+    threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True, name="orphan-watch").start()
 
 
 ORPHAN_POLL = 1.0  # [s] between a pool worker's checks that its sweep is alive
+
+
+def _die_with_parent(parent: int) -> None:
+    """On Linux, have the kernel kill this process when the thread that started it ends (``prctl``
+    PR_SET_PDEATHSIG; the pool starts its workers from the thread that submits, which runs the sweep to its
+    end).  The watch thread of :func:`_exit_when_orphaned` needs the GIL, which a long compiled call (a
+    kernel run or a numba compilation) holds for seconds; the signal does not.  Elsewhere a no-op."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # no prctl in this C library: the watch thread alone
+        return
+    if os.getppid() != parent:  # the parent went before the request was made
+        os._exit(1)
+
+
+PR_SET_PDEATHSIG = 1  # <sys/prctl.h>
 
 
 def _exit_when_orphaned(parent: int) -> None:
@@ -430,7 +455,7 @@ def _run_pool(todo: list[Cell], workers: int, finished: Callable[[Cell, dict], N
     before = set(multiprocessing.active_children())
     with _single_threaded_children(), ProcessPoolExecutor(
             max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker) as pool:
+            initializer=_init_worker, initargs=(os.getpid(),)) as pool:
         try:
             with _ctrl_c_ignored():  # the workers start during the submits
                 futures = {pool.submit(simulate_cell, cell): cell for cell in todo}

@@ -217,9 +217,22 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process parents from Linux's /proc")
-def test_the_workers_of_a_killed_sweep_exit(tmp_path):
+def _workers(pid: int) -> list[int]:
+    out = []
+    for c in _children(pid):
+        try:
+            if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text():
+                out.append(c)
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.parametrize("when", ["running", "starting"])
+def test_the_workers_of_a_killed_sweep_exit(tmp_path, when):
     # only the sweep's own process is killed (as `kill PID` or the OOM killer does), not its process group: nobody
-    # stops the pool, and the workers must see it and go instead of waiting for work forever
+    # stops the pool, and the workers must see it and go instead of waiting for work forever; "starting": killed
+    # as soon as both workers exist, while they still import (handed to another parent before their first look)
     n = 40
     folder = tmp_path / "cells"
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_SWEEP, REPRODUCE, str(tmp_path), str(n)],
@@ -228,11 +241,13 @@ def test_the_workers_of_a_killed_sweep_exit(tmp_path):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            if folder.exists() and list(folder.glob("*.json")):
+            if when == "starting" and len(_workers(proc.pid)) == 2:
                 break
-            time.sleep(0.05)
+            if when == "running" and folder.exists() and list(folder.glob("*.json")):
+                break
+            time.sleep(0.01)
         assert proc.poll() is None, "the sweep ended before it could be killed"
-        workers += [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        workers += _workers(proc.pid)
         assert len(workers) == 2
         proc.kill()
         proc.wait()

@@ -32,6 +32,17 @@ def test_the_shipped_policies_are_plain_arrays_and_small(path, trainer, route):
     assert LearnedPolicy.load(path).route_features is route
 
 
+@pytest.mark.parametrize("path, preset", [(SHIPPED_POLICY, "train/cloning.yaml"), (PPO_POLICY, "train/default.yaml")])
+def test_each_shipped_policy_was_trained_by_its_preset(path, preset):
+    """The training config a shipped file records is its preset's (defaults filled in): a changed recipe
+    needs the file retrained."""
+    from cavftc.presets import preset_path
+    from cavftc.training.train_config import TrainConfig
+
+    recorded = TrainConfig.from_dict(LearnedPolicy.load(path).meta["train_config"])
+    assert recorded.to_dict() == TrainConfig.from_yaml(preset_path(preset)).to_dict()
+
+
 def test_the_shipped_policy_runs_without_torch():
     """In a fresh interpreter: load the policy and drive one short episode; torch never imported."""
     code = ("import sys\n"

@@ -376,3 +376,35 @@ def test_ppo_starts_from_a_policy_of_the_env_s_observation_and_refuses_one_that_
         build_model(_tiny(env=env, ppo={"hidden": [8], "init_policy": str(path)}))
     with pytest.raises(ValueError, match=r"^ppo.init_policy: .*nothing.npz"):
         build_model(_tiny(env=env, ppo={"hidden": [16, 16], "init_policy": str(tmp_path / "nothing.npz")}))
+
+
+def test_a_run_with_init_policy_cloning_clones_first_and_starts_ppo_from_that_clone(tmp_path):
+    """ppo.init_policy 'cloning': the run's first stage is the cloning run of its cloning group (seed
+    cloning.seed), in <out>/cloning, byte for byte the policy of that run alone; PPO's actor starts as it;
+    without the run's folder there is nothing to start from."""
+    from cavftc.training.behaviour_cloning import train_cloning
+    from cavftc.training.ppo_trainer import build_model, cloned_start, cloning_stage, export_policy, train
+
+    cfg = _tiny(env={**SMALL_ENV, "max_delta_r": 1000.0, "observation_version": 1}, deadzone=0.3,
+                fault_mix={"weights": [0, 0, 0, 0, 1]},
+                cloning={"seed": 7, "teacher_episodes": 2, "dagger_rounds": 0, "epochs": 1, "workers": 1,
+                         "hidden": [16, 16]},
+                ppo={"n_steps": 8, "batch_size": 32, "n_epochs": 2, "hidden": [16, 16], "init_policy": "cloning"})
+    stage = cloning_stage(cfg)
+    assert (stage.method, stage.seed, stage.ppo) == ("cloning", 7, cfg.ppo)
+    assert cloning_stage(TrainConfig.from_dict({"seed": 4})).seed == 4  # null: the run's seed
+    result = train(cfg, tmp_path / "run", progress=False)
+    clone = cloned_start(tmp_path / "run")
+    assert clone == tmp_path / "run" / "cloning" / "policy.npz"
+    alone = train_cloning(stage, tmp_path / "alone", progress=False)
+    assert clone.read_bytes() == alone.policy.read_bytes()
+    start = LearnedPolicy.load(clone)
+    model, vec = build_model(cfg, tmp_path / "run")
+    np.testing.assert_array_equal(vec.scale, start.scale.astype(np.float32))
+    for (W, b), (W0, b0) in zip(export_policy(model, cfg, 0, tmp_path / "run").weights, start.weights, strict=True):
+        np.testing.assert_allclose(W, W0, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(b, b0, rtol=1e-6, atol=1e-7)
+    trained = LearnedPolicy.load(result.last)
+    assert trained.observation_version == 1 and trained.meta["train_config"]["ppo"]["init_policy"] == "cloning"
+    with pytest.raises(ValueError, match="^ppo.init_policy: 'cloning' .* none was given"):
+        build_model(cfg)

@@ -2,7 +2,12 @@
 
 ``train(config, out)`` runs :class:`stable_baselines3.PPO` with one MLP shared by every vehicle
 (:class:`cavftc.training.sb3_vec_env.SlotVecEnv` over :class:`cavenv.vector_env.CAVFTCVectorEnv`,
-faults drawn per episode from :class:`cavftc.training.fault_mix.FaultMix`), and writes to ``out``:
+faults drawn per episode from :class:`cavftc.training.fault_mix.FaultMix`), the actor started from
+``ppo.init_policy`` when given (with ``cloning``, the run first clones the CBF-QP by its ``cloning`` group,
+:func:`cloning_stage`, and starts from that clone), and writes to ``out``:
+
+* ``cloning/``: that first stage (:func:`cavftc.training.behaviour_cloning.train_cloning`: its rounds'
+  demonstrations, which a rerun after an interruption reuses, ``policy.npz``, its own learning curve);
 
 * ``checkpoint/``: the model (``model.zip``: weights and optimiser) and ``state.npz`` (the
   vector env, the slots' episode counters, the last observations, torch's and numpy's global
@@ -29,7 +34,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +49,7 @@ from .sb3_vec_env import SlotVecEnv
 from .train_config import TrainConfig
 
 _SLOT_ARRAYS = ("_alive", "_ahead", "_speed", "_ret", "_len")
+CLONING = "cloning"  # ppo.init_policy of a run that clones the CBF-QP first, and the sub-folder it clones into
 
 
 @dataclass(frozen=True)
@@ -66,8 +72,9 @@ def _actor_layers(model) -> list:
     return layers + [model.policy.action_net]
 
 
-def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
-    """The deterministic actor of an SB3 PPO ``model`` as a numpy :class:`LearnedPolicy`."""
+def export_policy(model, cfg: TrainConfig, samples: int, out: str | Path | None = None) -> LearnedPolicy:
+    """The deterministic actor of an SB3 PPO ``model`` as a numpy :class:`LearnedPolicy` (``out``: the run's
+    folder, where ``ppo.init_policy: cloning`` finds its start)."""
     weights = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy())
                for m in _actor_layers(model)]
     vec: SlotVecEnv = model.get_env()
@@ -75,14 +82,28 @@ def export_policy(model, cfg: TrainConfig, samples: int) -> LearnedPolicy:
     meta = {"trainer": "stable-baselines3 PPO", "seed": cfg.seed, "samples": int(samples),
             "action_map": asdict(vec.action_map), "observation_version": v,
             "train_config": cfg.to_dict(), "obs_dim": int(vec.observation_space.shape[0])}
-    init = initial_policy(cfg)
+    init = initial_policy(cfg, out)
     if init is not None:
         meta["ahead_scale"] = init.ahead_scale
     return LearnedPolicy(weights, vec.scale.astype(np.float64), meta)
 
 
-def initial_policy(cfg: TrainConfig) -> LearnedPolicy | None:
-    """The policy ``ppo.init_policy`` that PPO starts from (None without one), checked against the run:
+def cloning_stage(cfg: TrainConfig) -> TrainConfig:
+    """The behaviour-cloning run that ``ppo.init_policy: cloning`` puts before PPO: the same config with
+    ``method: cloning`` and the seed ``cloning.seed`` (the run's seed when null)."""
+    seed = cfg.seed if cfg.cloning.seed is None else cfg.cloning.seed
+    return replace(cfg, method="cloning", seed=seed)
+
+
+def cloned_start(out: str | Path) -> Path:
+    """Where a run into ``out`` with ``ppo.init_policy: cloning`` keeps its clone (``out/cloning``, the
+    folder of :func:`cavftc.training.behaviour_cloning.train_cloning`) and the policy PPO starts from."""
+    return Path(out) / CLONING / "policy.npz"
+
+
+def initial_policy(cfg: TrainConfig, out: str | Path | None = None) -> LearnedPolicy | None:
+    """The policy ``ppo.init_policy`` that PPO starts from (None without one; for ``cloning`` the clone of
+    the run into ``out``, :func:`cloned_start`), checked against the run:
     it must read what the env gives its agents (observation of the env's version and the presence
     flag, no controller-side route features), with the run's hidden widths and action map.  Its
     weights start the actor (:func:`build_model`), its scales divide the learner's observations
@@ -90,6 +111,10 @@ def initial_policy(cfg: TrainConfig) -> LearnedPolicy | None:
     path = cfg.ppo.init_policy
     if not path:
         return None
+    if path == CLONING:
+        if out is None:
+            raise ValueError("ppo.init_policy: 'cloning' starts from the clone in the run's folder; none was given")
+        path = cloned_start(out)
     try:
         pol = LearnedPolicy.load(path)
     except (OSError, ValueError) as exc:
@@ -114,23 +139,24 @@ def initial_policy(cfg: TrainConfig) -> LearnedPolicy | None:
     return pol
 
 
-def _make(cfg: TrainConfig) -> SlotVecEnv:
+def _make(cfg: TrainConfig, out: str | Path | None) -> SlotVecEnv:
     venv = CAVFTCVectorEnv(cfg.num_envs, cfg.cav_config, seed=cfg.seed,
                            scenario_pool=cfg.scenario_pool or None, normalize_actions=False,
                            scenario_hook=cfg.fault_mix)
     action_map = ActionMap(cfg.speedup, cfg.deadzone, cfg.brake_decel)
-    init = initial_policy(cfg)
+    init = initial_policy(cfg, out)
     return SlotVecEnv(venv, action_map, cfg.ttc_weight, cfg.ttc_horizon, cfg.ttc_distance, cfg.horizon_terminal,
                       scale=None if init is None else init.scale)
 
 
-def build_model(cfg: TrainConfig):
-    """A fresh SB3 PPO of ``cfg`` (seeded) over a fresh :class:`SlotVecEnv`: ``(model, vec)``."""
+def build_model(cfg: TrainConfig, out: str | Path | None = None):
+    """A fresh SB3 PPO of ``cfg`` (seeded) over a fresh :class:`SlotVecEnv`: ``(model, vec)`` (``out``: the
+    run's folder, as :func:`export_policy`)."""
     import torch
     from stable_baselines3 import PPO
 
     torch.manual_seed(cfg.seed)
-    vec = _make(cfg)
+    vec = _make(cfg, out)
     vec.seed(cfg.seed)
     p = cfg.ppo
     model = PPO("MlpPolicy", vec, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
@@ -139,7 +165,7 @@ def build_model(cfg: TrainConfig):
                 normalize_advantage=p.normalize_advantage, seed=cfg.seed, device="cpu", verbose=0,
                 policy_kwargs={"net_arch": {"pi": list(p.hidden), "vf": list(p.hidden)},
                                "activation_fn": torch.nn.Tanh, "log_std_init": p.log_std_init})
-    init = initial_policy(cfg)
+    init = initial_policy(cfg, out)
     if init is not None:  # the actor starts as that policy (the value net and log std as PPO's own)
         with torch.no_grad():
             for m, (W, b) in zip(_actor_layers(model), init.weights, strict=True):
@@ -186,11 +212,11 @@ def _save_checkpoint(model, vec: SlotVecEnv, folder: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _load_checkpoint(folder: Path, cfg: TrainConfig):
+def _load_checkpoint(folder: Path, cfg: TrainConfig, out: Path):
     import torch
     from stable_baselines3 import PPO
 
-    vec = _make(cfg)
+    vec = _make(cfg, out)
     model = PPO.load(folder / "model.zip", env=vec, device="cpu")
     with np.load(folder / "state.npz", allow_pickle=False) as z:
         vec.venv.set_state({name.removeprefix("venv."): z[name] for name in z.files if name.startswith("venv.")})
@@ -227,14 +253,18 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         saved = json.loads(cfg_file.read_text())
         if saved != cfg.to_dict():
             raise ValueError(f"--resume: the config differs from the one {out} was trained with ({cfg_file})")
-        model, vec = _load_checkpoint(ckpt, cfg)
+        model, vec = _load_checkpoint(ckpt, cfg, out)
         evals = read_evaluations(out)
     else:
         if (ckpt / "model.zip").exists():
             raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         write_json(cfg_file, cfg.to_dict())
+        if cfg.ppo.init_policy == CLONING:  # the first stage; a rerun reuses its rounds' demonstrations
+            from .behaviour_cloning import train_cloning
+
+            train_cloning(cloning_stage(cfg), out / CLONING, progress=progress)
         write_references(out, cfg)  # nominal, FTC and CBF-QP on the held-out episodes, for the figure
-        model, vec = build_model(cfg)
+        model, vec = build_model(cfg, out)
         evals = []
     best = {"key": None}
     for row in evals:
@@ -297,7 +327,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         return prog
 
     def _evaluate_and_keep(samples: int) -> None:
-        policy = export_policy(model, cfg, samples)
+        policy = export_policy(model, cfg, samples, out)
         row = {"samples": samples, "seconds": round(wall(), 1), **evaluate(policy, cfg)}
         evals.append(row)
         write_evaluations(out, evals)
@@ -322,7 +352,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         return TrainResult(int(model.num_timesteps), prog["seconds"], prog["env_share"], vec.padded_share,
                            out / "policy_best.npz", out / "policy_last.npz")
     _evaluate_and_keep(model.num_timesteps)
-    last = export_policy(model, cfg, model.num_timesteps).save(out / "policy_last.npz")
+    last = export_policy(model, cfg, model.num_timesteps, out).save(out / "policy_last.npz")
     prog = write_progress()
     return TrainResult(int(model.num_timesteps), prog["seconds"], prog["env_share"], vec.padded_share,
                        out / "policy_best.npz", last)

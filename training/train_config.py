@@ -40,8 +40,9 @@ class PPOConfig(_Validated):
     normalize_advantage: bool = _f(False, doc="normalise advantages per minibatch (off: padding samples keep "
                                    "advantage 0, cavftc.training.sb3_vec_env)")
     init_policy: str = _f("", doc="a learned policy file (.npz, e.g. a clone of observation version 1) whose "
-                          "weights start the actor and whose input scales the learner reads (empty: a fresh network; "
-                          "cavftc.training.ppo_trainer.initial_policy)")
+                          "weights start the actor and whose input scales the learner reads; 'cloning': first clone "
+                          "the CBF-QP by the config's cloning group into <out>/cloning and start from that "
+                          "(empty: a fresh network; cavftc.training.ppo_trainer.initial_policy)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -72,8 +73,12 @@ class CloningConfig(_Validated):
                               "the env's demand (rate uniform in poisson_rate, at most poisson_n_max vehicles)")
     poisson_rate: tuple = _f((0.1, 0.3), doc="[low, high] arrival rate [veh/s] of those episodes")
     poisson_n_max: int = _f(16, 1, 4096, "", "vehicle slots of those episodes")
+    seed: int | None = _f(None, 0, 2**31 - 1, "", "root seed of the demonstrations and the fit when cloning is the "
+                          "first stage of a PPO run (ppo.init_policy 'cloning'; null: the run's seed)")
 
     def __post_init__(self) -> None:
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)):
+            raise ValueError(f"cloning.seed: expected null or an integer, got {self.seed!r}")
         super().__post_init__()
         if not self.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096
                                       for h in self.hidden):

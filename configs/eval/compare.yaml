@@ -4,10 +4,11 @@
 # a root seed no training used.  learned: controllers/policies/cloned_default.npz (configs/train/cloning.yaml,
 # behaviour cloning of the CBF-QP; its episodes come from SeedSequence((20261222, round, episode)));
 # learned_shielded: the same under the CBF-QP filter; learned_ppo: controllers/policies/ppo_default.npz
-# (configs/train/default.yaml, SeedSequence((20261215, row, episode)) streams, evaluations on rollout seeds
-# 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and (b) large faults: an
-# accident (`stop`), a large bias, a near-total loss of effectiveness; then (c) large faults on other vehicles
-# and onsets, under Poisson demand and over a lossy, delayed channel.
+# (configs/train/default.yaml: a clone of the CBF-QP on cavftc_v1's observation, episodes from
+# SeedSequence((20261222, round, episode)), then PPO from it, SeedSequence((20261225, row, episode)) streams;
+# evaluations on rollout seeds 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and
+# (b) large faults: an accident (`stop`), a large bias, a near-total loss of effectiveness; then (c) large faults
+# on other vehicles and onsets, under Poisson demand and over a lossy, delayed channel.
 description: "learned policy vs nominal / FTC / CBF-QP, held-out seeds, 40 s"
 overrides:
   horizon: 40.0
