@@ -22,6 +22,9 @@ name                   controller
 ``learned``            the shipped policy, :meth:`~cavftc.controllers.learned.LearnedPolicy.shipped`
 ``learned_ppo``        the PPO policy (:data:`~cavftc.controllers.learned.PPO_POLICY`): PPO from a clone of the
                        CBF-QP, both on the env's observation of ``cavftc_v1`` (``configs/train/default.yaml``)
+``learned_ppo_*``      its ablations (``configs/train/ablation_*.yaml``): ``no_cloning`` (PPO from a fresh
+                       network), ``equal_blame`` (the car hit pays as much as the one that caused the collision),
+                       ``no_route_features`` (the clone and PPO on the observation of ``cavftc_v0``)
 ``learned_shielded``   the shipped policy under the CBF-QP filter (its Delta r filtered as the nominal's)
 =====================  ==================================================================================
 """
@@ -74,12 +77,20 @@ def _learned() -> Controller:
     return LearnedPolicy.shipped()
 
 
-def _learned_ppo() -> Controller:
-    from .learned import PPO_POLICY, LearnedPolicy
+# the PPO policies by name: their files in controllers/policies/
+PPO_FILES = {"learned_ppo": "ppo_default.npz", "learned_ppo_no_cloning": "ppo_no_cloning.npz",
+             "learned_ppo_equal_blame": "ppo_equal_blame.npz",
+             "learned_ppo_no_route_features": "ppo_no_route_features.npz"}
 
-    policy = LearnedPolicy.load(PPO_POLICY)
-    policy.name = "learned_ppo"
-    return policy
+
+def _ppo_policy(name: str) -> Callable[[], Controller]:
+    def factory() -> Controller:
+        from .learned import PPO_POLICY, LearnedPolicy
+
+        policy = LearnedPolicy.load(PPO_POLICY.with_name(PPO_FILES[name]))
+        policy.name = name
+        return policy
+    return factory
 
 
 def _nominal() -> None:
@@ -91,7 +102,7 @@ def _nominal() -> None:
 # that run in this process (workers=1); register new controllers here.
 FACTORIES: dict[str, Callable[..., Controller | None]] = {
     "nominal": _nominal, **{name: _built(name) for name in _CLASSES if name != "learned_shielded"},
-    "learned_shielded": _learned_shielded, "learned": _learned, "learned_ppo": _learned_ppo}
+    "learned_shielded": _learned_shielded, "learned": _learned, **{name: _ppo_policy(name) for name in PPO_FILES}}
 
 
 def controller_names() -> list[str]:

@@ -177,3 +177,19 @@ def test_a_clone_of_observation_version_1_reads_what_cavftc_v1_gives_its_agents(
         obs = env.step({a: np.zeros(2, np.float32) for a in env.agents})[0]
     assert seen >= 20
     assert rollout(cfg.cav_config, policy, seed=3).t[-1] > 0.0
+
+
+def test_a_clone_without_route_features_reads_the_v0_observation_alone(tmp_path):
+    """cloning.route_features false (observation version 0): the student reads what cavftc_v0 gives its
+    agents and the presence flag, nothing computed by a controller; a PPO run in that env can start from it."""
+    from cavenv.observations import obs_dim
+    from cavftc.training.ppo_trainer import initial_policy
+
+    cfg = TrainConfig.from_dict({**TINY, "cloning": {**TINY["cloning"], "route_features": False, "dagger_rounds": 0}})
+    policy = LearnedPolicy.load(train_cloning(cfg, tmp_path / "v0", progress=False).policy)
+    assert not policy.route_features and policy.observation_version == 0
+    assert len(policy.scale) == obs_dim(cfg.cav_config) + 1
+    clone = tmp_path / "v0" / "policy.npz"
+    start = TrainConfig.from_dict({**TINY, "method": "ppo", "ppo": {"init_policy": str(clone)}})
+    assert initial_policy(start).weights[0][0].shape == policy.weights[0][0].shape
+    assert rollout(cfg.cav_config, policy, seed=3).t[-1] > 0.0

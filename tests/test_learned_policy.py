@@ -15,12 +15,25 @@ from conftest import single_vehicle
 from cavenv import rollout, summarize
 from cavenv.config import CAVConfig
 from cavftc.controllers.learned import PPO_POLICY, SHIPPED_POLICY, LearnedPolicy, hold_margin
+from cavftc.controllers.registry import PPO_FILES
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("path, trainer, route", [(SHIPPED_POLICY, "behaviour cloning of cbf_qp with DAgger", True),
-                                                  (PPO_POLICY, "stable-baselines3 PPO", False)])
+# every shipped policy file, the preset that trained it, its trainer and whether it reads controller-side features
+SHIPPED = [(SHIPPED_POLICY, "train/cloning.yaml", "behaviour cloning of cbf_qp with DAgger", True)] + [
+    (PPO_POLICY.with_name(PPO_FILES[name]), f"train/{preset}.yaml", "stable-baselines3 PPO", False)
+    for name, preset in (("learned_ppo", "default"), ("learned_ppo_no_cloning", "ablation_no_cloning"),
+                         ("learned_ppo_equal_blame", "ablation_equal_blame"),
+                         ("learned_ppo_no_route_features", "ablation_no_route_features"))]
+
+
+def test_every_policy_file_is_registered():
+    files = {p.name for p in SHIPPED_POLICY.parent.glob("*.npz")}
+    assert files == {path.name for path, *_ in SHIPPED}
+
+
+@pytest.mark.parametrize("path, trainer, route", [(path, trainer, route) for path, _, trainer, route in SHIPPED])
 def test_the_shipped_policies_are_plain_arrays_and_small(path, trainer, route):
     assert path.exists(), f"{path} is missing"
     assert path.stat().st_size < 300_000
@@ -32,7 +45,7 @@ def test_the_shipped_policies_are_plain_arrays_and_small(path, trainer, route):
     assert LearnedPolicy.load(path).route_features is route
 
 
-@pytest.mark.parametrize("path, preset", [(SHIPPED_POLICY, "train/cloning.yaml"), (PPO_POLICY, "train/default.yaml")])
+@pytest.mark.parametrize("path, preset", [(path, preset) for path, preset, *_ in SHIPPED])
 def test_each_shipped_policy_was_trained_by_its_preset(path, preset):
     """The training config a shipped file records is its preset's (defaults filled in): a changed recipe
     needs the file retrained."""

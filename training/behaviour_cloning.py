@@ -5,7 +5,8 @@ plant with physical limits; the student is the MLP of :mod:`cavftc.controllers.l
 observation is the vehicle's own (:mod:`cavenv.observations`) followed by the route features of
 :mod:`cavftc.controllers.route_features` (``meta["route_features"] = true``), or, with the training env's
 ``observation_version: 1``, the observation of ``cavftc_v1`` alone (its own route features; what the
-env gives its agents, so a PPO run in that env can start from the clone) (:func:`student_input`).
+env gives its agents, so a PPO run in that env can start from the clone), or, with ``cloning.route_features:
+false``, the observation of ``cavftc_v0`` alone (:func:`student_input`).
 
 **Labels.**  The teacher's set-point increment :math:`\Delta r_p` [m] is mapped into the action
 space of the :class:`~cavftc.controllers.learned.ActionMap` (d_0 = ``deadzone``, d_+ = ``speedup``, the
@@ -86,27 +87,30 @@ def label_actions(dr_p: np.ndarray, ahead: np.ndarray, speed: np.ndarray, action
     return np.where(brake, -(d0 + beta * (1.0 - d0)), np.where(hurry, np.minimum(dr_p / speedup, 1.0), -0.5 * d0))
 
 
-def student_input(cav: CAVConfig) -> tuple[int, dict]:
+def student_input(cav: CAVConfig, route_features: bool = True) -> tuple[int, dict]:
     """(input width, meta) of the student for the training env ``cav``: observation version 0 (the default)
-    reads the env's observation, the presence flag and the 14 route features of
-    :mod:`cavftc.controllers.route_features`; version 1 (``env: {observation_version: 1}``) reads the
-    observation of ``cavftc_v1`` and the presence flag only, all of which the env gives its agents."""
+    reads the env's observation, the presence flag and (``route_features``, ``cloning.route_features``) the
+    14 route features of :mod:`cavftc.controllers.route_features`; version 1 (``env: {observation_version:
+    1}``) reads the observation of ``cavftc_v1`` and the presence flag only, all of which the env gives its
+    agents (as version 0 without the route features)."""
     v = cav.observation_version
-    return obs_dim(cav) + 1 + (0 if v else N_FEATURES), {"route_features": v == 0, "observation_version": v}
+    extra = v == 0 and route_features
+    return obs_dim(cav) + 1 + (N_FEATURES if extra else 0), {"route_features": extra, "observation_version": v}
 
 
-def policy_scale(cav: CAVConfig, fault_scale: float) -> np.ndarray:
+def policy_scale(cav: CAVConfig, fault_scale: float, route_features: bool = True) -> np.ndarray:
     """The student's fixed input scales: those of the env's normalised observation
     (:func:`cavenv.observations.observation_scale`) with the fault estimates divided by ``fault_scale``
     [m/s^2] (O(1) for a stopped car, which the diagnosis threshold would make -500), 1 for the presence
-    flag, then (observation version 0) :data:`cavftc.controllers.route_features.FEATURE_SCALE`."""
+    flag, then (observation version 0 with ``route_features``)
+    :data:`cavftc.controllers.route_features.FEATURE_SCALE`."""
     v, K = cav.observation_version, cav.n_neighbors
     s = env_observation_scale(cav, float(Intersection(cav.intersection).table[:, C_LTOT].max()))
     nd = neighbour_dim(v)
     s[F_HAT] = fault_scale
     s[OWN_DIM + F_HAT_NEIGHBOUR:OWN_DIM + nd * K:nd] = fault_scale
     s = np.append(s, 1.0)
-    return s if v else np.concatenate([s, FEATURE_SCALE])
+    return np.concatenate([s, FEATURE_SCALE]) if v == 0 and route_features else s
 
 
 class Demonstrations:
@@ -129,7 +133,7 @@ class Demonstrations:
     def reset(self, config: CAVConfig, seed: int | None = None) -> None:
         self.cfg = config
         self.teacher.reset(config, seed)
-        d, student = student_input(config)
+        d, student = student_input(config, self.train_cfg.cloning.route_features)
         meta = {"action_map": {"speedup": self.action_map.speedup, "deadzone": self.action_map.deadzone,
                                "brake_decel": self.action_map.brake_decel}, **student}
         self.viewer = LearnedPolicy([(np.zeros((1, d)), np.zeros(1))], np.ones(d), meta)
@@ -189,7 +193,7 @@ def collect_episodes(cfg_dict: dict, student_path: str | None, seeds: list[int])
         tr = rollout(cav_e, rec, scenario=sc)
         crashed += int((tr.status[-1] == 3).any())
     if not rec.obs:
-        return np.zeros((0, student_input(cav)[0]), np.float32), np.zeros(0, np.float32), crashed
+        return np.zeros((0, student_input(cav, c.route_features)[0]), np.float32), np.zeros(0, np.float32), crashed
     return np.concatenate(rec.obs), np.concatenate(rec.labels), crashed
 
 
@@ -275,9 +279,10 @@ def train_cloning(cfg: TrainConfig, out: str | Path, progress: bool = True) -> C
     atomic_write(saved, lambda fh: fh.write(text.encode()))
     t0 = time.perf_counter()
     cav = cfg.cav_config
-    scale = policy_scale(cav, cfg.cloning.fault_scale)
+    scale = policy_scale(cav, cfg.cloning.fault_scale, cfg.cloning.route_features)
     meta = {"action_map": {"speedup": cfg.speedup, "deadzone": cfg.deadzone, "brake_decel": cfg.brake_decel},
-            **student_input(cav)[1], "ahead_scale": "lead", "trainer": "behaviour cloning of cbf_qp with DAgger",
+            **student_input(cav, cfg.cloning.route_features)[1], "ahead_scale": "lead",
+            "trainer": "behaviour cloning of cbf_qp with DAgger",
             "train_config": cfg.to_dict()}
     data_O, data_A, crashed, evals = [], [], [], []
     eval_s = 0.0  # [s] spent on held-out evaluations: not training time

@@ -73,6 +73,9 @@ class CloningConfig(_Validated):
                               "the env's demand (rate uniform in poisson_rate, at most poisson_n_max vehicles)")
     poisson_rate: tuple = _f((0.1, 0.3), doc="[low, high] arrival rate [veh/s] of those episodes")
     poisson_n_max: int = _f(16, 1, 4096, "", "vehicle slots of those episodes")
+    route_features: bool = _f(True, doc="observation version 0: the student also reads the 14 controller-side route "
+                              "features (cavftc.controllers.route_features); false: the env's observation alone "
+                              "(version 1 never reads them: it has route features of its own)")
     seed: int | None = _f(None, 0, 2**31 - 1, "", "root seed of the demonstrations and the fit when cloning is the "
                           "first stage of a PPO run (ppo.init_policy 'cloning'; null: the run's seed)")
 

@@ -9,11 +9,13 @@
 # evaluations on rollout seeds 1,000,000 ...).  (a) small faults, where the linear theta-law (17) applies, and
 # (b) large faults: an accident (`stop`), a large bias, a near-total loss of effectiveness; then (c) large faults
 # on other vehicles and onsets, under Poisson demand and over a lossy, delayed channel.
+# learned_ppo_*: its ablations, each without one part (configs/train/ablation_*.yaml).
 description: "learned policy vs nominal / FTC / CBF-QP, held-out seeds, 40 s"
 overrides:
   horizon: 40.0
   max_delta_r: 1000.0
-controllers: [nominal, ftc, cbf_qp, learned, learned_shielded, learned_ppo, oracle_brake]  # oracle_brake: the unavoidable collisions
+controllers: [nominal, ftc, cbf_qp, learned, learned_shielded, learned_ppo, oracle_brake, learned_ppo_no_cloning,
+              learned_ppo_equal_blame, learned_ppo_no_route_features]  # oracle_brake: the unavoidable collisions
 baseline: nominal
 seeds: 32
 root_seed: 20261217

@@ -1,0 +1,41 @@
+# Ablation of default.yaml without the caused-collision reward (docs/learned.md): PPO from the same clone with
+# the vehicle hit paying as much as the one that caused the collision (reward.victim_share 1, default 0.5).
+# cavftc train --config default --out out/train, then (from the same folder)
+# cavftc train --config configs/train/ablation_equal_blame.yaml --out out/ablation_equal_blame
+# (controller learned_ppo_equal_blame ships its result)
+seed: 20261225          # root seed of the PPO stage, fixed before its run
+speedup: 5.0            # d_+ [m]: the policy may move its set-point up to 5 m ahead of r*
+deadzone: 0.3           # d_0: outputs in [-0.3, 0] keep r*; below, it brakes by a fraction of r*_p - p
+ttc_weight: 1.0         # closing-in penalty [1/s] of the learner's reward (cavftc.training.sb3_vec_env), dense before a crash
+ttc_horizon: 3.0        # [s] time to collision below which it starts
+ttc_distance: 3.0       # [m] centre distance counted as contact for it
+total_timesteps: 20000000  # PPO samples (slots x steps, padding included)
+num_envs: 64            # scenarios stepped together: 640 sample streams
+scenario_pool: 512      # scenarios built once, reused with fresh noise keys
+checkpoint_minutes: 3.0
+eval_every: 4000000
+eval_episodes: 24
+eval_seed: 1000000      # held-out rollout seeds 1000000 ... (training draws from SeedSequence streams)
+env:
+  horizon: 40.0
+  max_delta_r: 1000.0   # room for braking to a standstill: Delta r_p down to -(r*_p - p)
+  observation_version: 1  # cavftc_v1: stopped flags and route features of the virtual lanes
+  reward:
+    collision_penalty: 300.0  # above the cost in (12) of waiting 30 s behind a wreck (about 130)
+    victim_share: 1.0   # the ablated term: the vehicle hit pays the whole penalty too, as the one that caused it
+ppo:
+  learning_rate: 1.0e-5 # small steps: the clone is already collision-free on most episodes
+  n_steps: 128
+  batch_size: 16384
+  n_epochs: 4
+  gamma: 0.999          # per decision step (0.1 s): a 100 s horizon (with 0.99 every run collapsed into stopping)
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  log_std_init: -2.0    # exploration around the clone's actions
+  hidden: [64, 64]
+  init_policy: out/train/cloning/policy.npz  # the clone of default.yaml's first stage (run that first)
+fault_mix:
+  weights: [0.2, 0.3, 0.15, 0.15, 0.2]   # none, small, large_bias, loss, stop
+  onset_min: 1.0
+  onset_max: 15.0
