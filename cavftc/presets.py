@@ -42,15 +42,16 @@ def available() -> list[str]:
 
 
 def resolve_config(text: str | Path, kind: str = "plant") -> Path:
-    """A config named on the command line: a path as given (if it exists, or has a folder part), else the
-    preset of that bare name (``"quick"`` or ``"quick.yaml"`` of ``kind="eval"`` is ``eval/quick.yaml``).
+    """A config named on the command line: a path as given (if it is a file, or has a folder part), else the
+    preset of that bare name (``"quick"`` or ``"quick.yaml"`` of ``kind="eval"`` is ``eval/quick.yaml``; a
+    folder of that name in the working directory, an eval's output say, does not hide the preset).
 
     :raises FileNotFoundError: a bare name that is neither a file nor a preset of ``kind``; the message
         lists the presets of that kind."""
     if kind not in KINDS:
         raise ValueError(f"kind: {kind!r}; expected one of {list(KINDS)}")
     path = Path(text)
-    if path.exists() or path.parent != Path("."):
+    if path.is_file() or path.parent != Path("."):
         return path
     name = path.name if path.suffix == ".yaml" else f"{path.name}.yaml"
     candidate = presets_folder() / KINDS[kind] / name

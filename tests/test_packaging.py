@@ -119,8 +119,11 @@ def test_the_installed_command_reproduces_from_an_empty_folder(installed):
     assert "no eval preset of that name (eval presets: compare, full" in bad.stderr
 
 
-def test_a_preset_name_or_a_path_resolves(tmp_path):
+def test_a_preset_name_or_a_path_resolves(tmp_path, monkeypatch):
     assert presets.resolve_config("quick", "eval") == presets.preset_path("eval/quick.yaml")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "compare").mkdir()  # an eval's output folder named as the preset does not hide it
+    assert presets.resolve_config("compare", "eval") == presets.preset_path("eval/compare.yaml")
     assert presets.resolve_config("default.yaml", "train") == presets.preset_path("train/default.yaml")
     mine = tmp_path / "quick.yaml"
     mine.write_text("{}")
