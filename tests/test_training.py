@@ -383,6 +383,7 @@ def test_a_run_with_init_policy_cloning_clones_first_and_starts_ppo_from_that_cl
     cloning.seed), in <out>/cloning, byte for byte the policy of that run alone; PPO's actor starts as it;
     without the run's folder there is nothing to start from."""
     from cavftc.training.behaviour_cloning import train_cloning
+    from cavftc.training.learning_curve import read_references
     from cavftc.training.ppo_trainer import build_model, cloned_start, cloning_stage, export_policy, train
 
     cfg = _tiny(env={**SMALL_ENV, "max_delta_r": 1000.0, "observation_version": 1}, deadzone=0.3,
@@ -398,6 +399,7 @@ def test_a_run_with_init_policy_cloning_clones_first_and_starts_ppo_from_that_cl
     assert clone == tmp_path / "run" / "cloning" / "policy.npz"
     alone = train_cloning(stage, tmp_path / "alone", progress=False)
     assert clone.read_bytes() == alone.policy.read_bytes()
+    assert read_references(tmp_path / "run") == read_references(tmp_path / "alone")  # the same held-out episodes
     start = LearnedPolicy.load(clone)
     model, vec = build_model(cfg, tmp_path / "run")
     np.testing.assert_array_equal(vec.scale, start.scale.astype(np.float32))

@@ -263,7 +263,10 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
             from .behaviour_cloning import train_cloning
 
             train_cloning(cloning_stage(cfg), out / CLONING, progress=progress)
-        write_references(out, cfg)  # nominal, FTC and CBF-QP on the held-out episodes, for the figure
+            # its references are this run's: the held-out episodes depend on neither the seed nor the method
+            shutil.copyfile(out / CLONING / "reference.json", out / "reference.json")
+        else:
+            write_references(out, cfg)  # nominal, FTC and CBF-QP on the held-out episodes, for the figure
         model, vec = build_model(cfg, out)
         evals = []
     best = {"key": None}
